@@ -1,0 +1,101 @@
+"""The one frozen training configuration, its per-env defaults and their sources."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+# Hyper-parameters that a sweep may vmap over (they enter the compiled program as arrays).
+def _f(default, help_text: str):
+    if isinstance(default, (list, tuple, dict)):
+        return dataclasses.field(default_factory=lambda: default, metadata={"help": help_text})
+    return dataclasses.field(default=default, metadata={"help": help_text})
+
+
+VMAPPABLE = (
+    "actor_lr", "critic_lr", "alpha_lr", "circuit_lr", "input_scale_lr", "head_lr",
+    "tau", "gamma", "reward_scale", "init_alpha",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    # What to train.
+    env: str = _f("walker2d", "environment: walker2d | humanoid | point (tiny CPU test task)")
+    quantum: bool = _f(False, "quantum actor (re-uploading circuit + linear head)")
+    quantum_critic: bool = _f(False, "quantum twin critics")
+    n_qubits: int = _f(0, "0: one qubit per observation dim when obs_dim <= 32, else 17 with an encoder")
+    n_layers: int = _f(2, "re-uploading layers L of the circuit")
+    qubits_per_obs: bool = _f(False, "force n_qubits = obs_dim (e.g. 244 for humanoid), no encoder")
+    circuit_method: str = _f("auto", "expvals method: auto | statevector | lightcone")
+    seed: int = _f(0, "random seed (params, envs, exploration)")
+    # Budget. Env steps count transitions summed over all envs (brax's convention).
+    total_steps: int = _f(1_000_000, "env steps to train for, summed over envs (random prefill included)")
+    num_envs: int = _f(128, "parallel MJX environments")
+    steps_per_chunk: int = _f(64, "compiled steps per lax.scan chunk; host work happens between chunks")
+    # SAC. Walker2d defaults follow brax's training-notebook SAC config (128 envs, batch 128,
+    # 32 updates per env step, lr 6e-4, gamma 0.997, reward scaling 5, min replay 8192);
+    # tau and the initial alpha of 1 follow brax's sac.train and CleanRL's sac_continuous_action.
+    batch_size: int = _f(128, "replay minibatch size per gradient update")
+    updates_per_step: int = _f(32, "gradient updates per vectorised env step")
+    buffer_size: int = _f(1_000_000, "replay capacity in transitions")
+    learning_starts: int = _f(8192, "random-action transitions collected before the first update")
+    gamma: float = _f(0.997, "discount")
+    tau: float = _f(0.005, "Polyak rate of the target critics")
+    reward_scale: float = _f(5.0, "reward multiplier in the critic target")
+    init_alpha: float = _f(1.0, "initial entropy temperature (auto-tuned to target entropy -|A|)")
+    actor_lr: float = _f(6e-4, "classical actor learning rate")
+    critic_lr: float = _f(6e-4, "critic learning rate")
+    alpha_lr: float = _f(6e-4, "entropy temperature learning rate")
+    # Quantum actor parameter groups get their own rates (RL with circuits is fragile).
+    circuit_lr: float = _f(3e-3, "variational angles theta")
+    input_scale_lr: float = _f(3e-3, "re-uploading input scales lam")
+    head_lr: float = _f(6e-4, "classical head (and encoder, when present)")
+    hidden: tuple[int, ...] = _f((256, 256), "hidden widths of the classical MLPs, comma separated")
+    log_std_min: float = _f(-5.0, "CleanRL's clamp of the tanh-Gaussian's log-std")
+    log_std_max: float = _f(2.0, "upper clamp of the log-std")
+    normalize_observations: bool = _f(True, "brax's default for SAC; needed for the circuit's angle map")
+    # Episodes and evaluation.
+    episode_length: int = _f(1000, "time limit (truncation, bootstrapped through)")
+    eval_every: int = _f(0, "chunks between deterministic evaluations (0: only at the end)")
+    eval_episodes: int = _f(16, "deterministic evaluation episodes, on separate envs")
+    # Output.
+    out: str = _f("", "run directory (default runs/<env>-<kind>-<seed>-<time>)")
+    checkpoint_every: int = _f(20, "chunks between checkpoints (and one at the end)")
+    max_checkpoints: int = _f(3, "checkpoints kept on disk")
+
+    @property
+    def kind(self) -> str:
+        return "quantum" if self.quantum else "classical"
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown config keys: {', '.join(unknown)}")
+        data = dict(data)
+        if "hidden" in data:
+            data["hidden"] = tuple(data["hidden"])
+        return cls(**data)
+
+
+# Defaults that differ by env; the CLI applies them unless a flag overrides the value.
+ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    "walker2d": {},
+    # Brax's humanoid SAC settings (brax/training/learner.py era configs): larger replay and
+    # reward scale 1 since humanoid rewards are already large per step.
+    "humanoid": {"reward_scale": 1.0, "num_envs": 256, "batch_size": 256, "updates_per_step": 32},
+    # Tiny pure-JAX task for CPU tests: short episodes, learns in a few thousand steps.
+    "point": {
+        "num_envs": 16, "batch_size": 64, "updates_per_step": 4, "learning_starts": 512,
+        "buffer_size": 20_000, "gamma": 0.95, "reward_scale": 1.0, "hidden": (64, 64),
+        "episode_length": 50, "steps_per_chunk": 50, "actor_lr": 3e-3, "critic_lr": 3e-3,
+        "alpha_lr": 3e-3, "head_lr": 3e-3, "circuit_lr": 1e-2, "input_scale_lr": 1e-2,
+        "total_steps": 20_000, "init_alpha": 0.2,
+    },
+}

@@ -1,0 +1,144 @@
+"""Actors and critics: classical MLPs and the paper's hybrid quantum actor (flax)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from qdrl_jax import quantum
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(self.out)(x)
+
+
+class Circuit(nn.Module):
+    """Re-uploading circuit as a layer: angles in, <Z_i> out.
+
+    The angle map is ``lam * tanh(x)``: tanh keeps every encoding angle bounded (no aliasing
+    of large observations onto small ones through the rotation's 2*pi period) while staying
+    monotone, hence informative, over the few standard deviations that running observation
+    normalisation leaves; the trainable input scales ``lam`` then choose each qubit's range.
+    """
+
+    n_qubits: int
+    n_layers: int
+    method: str = "auto"
+
+    @nn.compact
+    def __call__(self, x):
+        shapes = quantum.param_shapes(self.n_qubits, self.n_layers)
+        init = lambda key: quantum.init_params(key, self.n_qubits, self.n_layers)  # noqa: E731
+        theta = self.param("theta", lambda key: init(key)["theta"], shapes["theta"])
+        lam = self.param("lam", lambda key: init(key)["lam"], shapes["lam"])
+        return quantum.expvals(jnp.tanh(x), theta, lam, method=self.method)
+
+
+class ClassicalActor(nn.Module):
+    act_dim: int
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs):
+        out = MLP(self.hidden, 2 * self.act_dim, name="mlp")(obs)
+        return jnp.split(out, 2, axis=-1)
+
+
+class QuantumActor(nn.Module):
+    """obs -> [encoder] -> circuit -> <Z> -> linear head -> (mean, log_std)."""
+
+    act_dim: int
+    n_qubits: int
+    n_layers: int
+    use_encoder: bool
+    method: str = "auto"
+
+    @nn.compact
+    def __call__(self, obs):
+        x = nn.Dense(self.n_qubits, name="encoder")(obs) if self.use_encoder else obs
+        z = Circuit(self.n_qubits, self.n_layers, self.method, name="circuit")(x)
+        out = nn.Dense(2 * self.act_dim, name="head")(z)
+        return jnp.split(out, 2, axis=-1)
+
+
+class ClassicalQ(nn.Module):
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs, action):
+        return MLP(self.hidden, 1, name="mlp")(jnp.concatenate([obs, action], -1))[..., 0]
+
+
+class QuantumQ(nn.Module):
+    """[obs, action] -> linear encoder -> circuit -> <Z> -> linear head -> Q."""
+
+    n_qubits: int
+    n_layers: int
+    method: str = "auto"
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = nn.Dense(self.n_qubits, name="encoder")(jnp.concatenate([obs, action], -1))
+        z = Circuit(self.n_qubits, self.n_layers, self.method, name="circuit")(x)
+        return nn.Dense(1, name="head")(z)[..., 0]
+
+
+def twin(module_cls, **kwargs):
+    """Two independently initialised critics evaluated as one batched module: Q of shape [2, ...]."""
+    return nn.vmap(
+        module_cls,
+        variable_axes={"params": 0},
+        split_rngs={"params": True},
+        in_axes=None,
+        out_axes=0,
+        axis_size=2,
+    )(**kwargs)
+
+
+def clamp_log_std(raw, log_std_min: float, log_std_max: float):
+    # Smooth clamp (CleanRL): keeps gradients alive at the bounds, unlike jnp.clip.
+    return log_std_min + 0.5 * (log_std_max - log_std_min) * (jnp.tanh(raw) + 1.0)
+
+
+def tanh_gaussian_sample(mean, log_std, key):
+    """Reparameterised sample of tanh(N(mean, std)) and its log-density."""
+    std = jnp.exp(log_std)
+    eps = jax.random.normal(key, mean.shape, mean.dtype)
+    u = mean + std * eps
+    gaussian = -0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)
+    # log(1 - tanh(u)^2) written stably.
+    log_det = 2.0 * (np.log(2.0) - u - jax.nn.softplus(-2.0 * u))
+    return jnp.tanh(u), jnp.sum(gaussian - log_det, axis=-1)
+
+
+def count_params(params) -> dict[str, int]:
+    """Exact parameter count per top-level module and in total."""
+    tree = params.get("params", params)
+    counts = {name: int(sum(np.size(x) for x in jax.tree_util.tree_leaves(sub))) for name, sub in tree.items()}
+    counts["total"] = sum(counts.values())
+    return counts
+
+
+def quantum_param_labels(params):
+    """Optimiser group of each quantum-actor leaf: circuit angles, input scales or head."""
+
+    def label(path, _):
+        names = [getattr(k, "key", str(k)) for k in path]
+        if "theta" in names:
+            return "circuit"
+        if "lam" in names:
+            return "input_scale"
+        return "head"
+
+    return jax.tree_util.tree_map_with_path(label, params)

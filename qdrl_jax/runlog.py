@@ -1,0 +1,146 @@
+"""What a run writes between chunks: metrics.jsonl, episodes.csv, TensorBoard, and a progress line."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+EPISODE_FIELDS = ("episode", "env_steps", "return", "length", "forward_velocity")
+
+
+def _clean(value):
+    value = float(value) if isinstance(value, (np.floating, np.integer)) else value
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # JSON has no NaN/inf; "no episode finished in this chunk" reads as null
+    return value
+
+
+def read_jsonl(path: str) -> list[dict]:
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+class RunLog:
+    def __init__(self, run_dir: str, keep_chunks: int | None = None, keep_episodes: int | None = None):
+        """Open the run's logs; on resume keep only rows up to the restored checkpoint."""
+        self.metrics_path = os.path.join(run_dir, "metrics.jsonl")
+        self.episodes_path = os.path.join(run_dir, "episodes.csv")
+        if keep_chunks is not None:
+            rows = [r for r in read_jsonl(self.metrics_path) if r["chunk"] <= keep_chunks]
+            _rewrite(self.metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+            episodes = _read_episodes(self.episodes_path)[:keep_episodes]
+            _rewrite(self.episodes_path, _episodes_text(episodes))
+        new_episode_file = not os.path.exists(self.episodes_path)
+        self._metrics = open(self.metrics_path, "a")
+        self._episodes = open(self.episodes_path, "a", newline="")
+        self._episode_writer = csv.writer(self._episodes)
+        if new_episode_file:
+            self._episode_writer.writerow(EPISODE_FIELDS)
+        try:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(os.path.join(run_dir, "tb"))
+        except ImportError:  # TensorBoard logging is optional; the JSONL log is the record
+            self._tb = None
+
+    def write(self, row: dict, episodes: list[tuple]) -> None:
+        row = {k: _clean(v) for k, v in row.items()}
+        self._metrics.write(json.dumps(row) + "\n")
+        self._metrics.flush()
+        self._episode_writer.writerows(episodes)
+        self._episodes.flush()
+        if self._tb is not None:
+            for key, value in row.items():
+                if isinstance(value, (int, float)) and key != "env_steps":
+                    self._tb.add_scalar(key, value, row["env_steps"])
+            self._tb.flush()
+
+    def close(self) -> None:
+        self._metrics.close()
+        self._episodes.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _read_episodes(path: str) -> list[list[str]]:
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[1:]
+
+
+def _episodes_text(rows) -> str:
+    lines = [",".join(EPISODE_FIELDS)] + [",".join(r) for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _rewrite(path: str, text: str) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def completed_episodes(episodes: dict, env_steps_before: int, first_index: int) -> list[tuple]:
+    """Rows of episodes.csv for one chunk's [steps, envs] arrays of completed-episode values."""
+    done = np.asarray(episodes["done"]) > 0
+    num_envs = done.shape[1]
+    steps, envs = np.nonzero(done)
+    rows = []
+    for i, (k, e) in enumerate(zip(steps, envs)):
+        rows.append((
+            first_index + i, env_steps_before + (int(k) + 1) * num_envs,
+            float(episodes["return"][k, e]), int(episodes["length"][k, e]),
+            float(episodes["forward_velocity"][k, e]),
+        ))
+    return rows
+
+
+class Progress:
+    """One progress line on stderr: steps, SPS, average return, ETA (a new line per update if not a tty)."""
+
+    def __init__(self, total_steps: int, stream=sys.stderr):
+        self.total = total_steps
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.last_line = -float("inf")
+
+    def update(self, env_steps: int, sps: float, avg_return, extra: str = "") -> None:
+        frac = min(env_steps / max(self.total, 1), 1.0)
+        width = 24
+        bar = "#" * int(frac * width) + "." * (width - int(frac * width))
+        eta = (self.total - env_steps) / sps if sps > 0 else float("inf")
+        ret = "   n/a" if avg_return is None or not math.isfinite(avg_return) else f"{avg_return:8.1f}"
+        line = (f"[{bar}] {100 * frac:5.1f}% {env_steps:>10,d}/{self.total:,d} steps | "
+                f"{sps:9,.0f} sps | avg return {ret} | ETA {_duration(eta)}{extra}")
+        now = time.perf_counter()
+        if self.tty:
+            self.stream.write("\r" + line)
+        elif now - self.last_line >= 10.0 or env_steps >= self.total:  # logs get a line per 10 s
+            self.stream.write(line + "\n")
+        else:
+            return
+        self.last_line = now
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _duration(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "--:--"
+    seconds = int(seconds)
+    hours, rem = divmod(seconds, 3600)
+    return f"{hours}:{rem // 60:02d}:{rem % 60:02d}" if hours else f"{rem // 60:02d}:{rem % 60:02d}"

@@ -1,0 +1,171 @@
+"""Functional Soft Actor-Critic: twin Q with min target, entropy-regularised targets, auto-tuned alpha.
+
+All vmappable hyper-parameters live in ``SACState.hparams`` so that a sweep can vmap one
+compiled program over seeds and configurations (learning rates enter optax as arrays).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from qdrl_jax import networks, normalization
+from qdrl_jax.config import VMAPPABLE, Config
+from qdrl_jax.replay import Transition
+
+
+@flax.struct.dataclass
+class SACState:
+    actor_params: Any
+    critic_params: Any
+    target_critic_params: Any
+    log_alpha: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    obs_stats: normalization.RunningStats
+    hparams: dict[str, jax.Array]
+
+
+class SAC(NamedTuple):
+    init: Callable  # (key, hparams) -> SACState
+    policy: Callable  # (state, obs, key) -> stochastic action, for acting in the envs
+    deterministic_policy: Callable  # (state, obs) -> tanh(mean), for evaluation
+    update: Callable  # (state, batch, key) -> (state, metrics)
+    actor: Any
+    critic: Any
+
+
+def default_hparams(config: Config) -> dict[str, jax.Array]:
+    return {name: jnp.float32(getattr(config, name)) for name in VMAPPABLE}
+
+
+def resolve_qubits(config: Config, obs_dim: int) -> tuple[int, bool]:
+    """Number of qubits of the actor's circuit and whether a linear encoder feeds it."""
+    if config.qubits_per_obs:
+        return obs_dim, False
+    if config.n_qubits:
+        return config.n_qubits, config.n_qubits != obs_dim
+    return (obs_dim, False) if obs_dim <= 32 else (17, True)
+
+
+def build_networks(config: Config, obs_dim: int, act_dim: int):
+    if config.quantum:
+        n_qubits, use_encoder = resolve_qubits(config, obs_dim)
+        actor = networks.QuantumActor(act_dim, n_qubits, config.n_layers, use_encoder, config.circuit_method)
+    else:
+        actor = networks.ClassicalActor(act_dim, tuple(config.hidden))
+    if config.quantum_critic:
+        n_qubits = config.n_qubits or min(obs_dim + act_dim, 32)
+        critic = networks.twin(networks.QuantumQ, n_qubits=n_qubits, n_layers=config.n_layers,
+                               method=config.circuit_method)
+    else:
+        critic = networks.twin(networks.ClassicalQ, hidden=tuple(config.hidden))
+    return actor, critic
+
+
+def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
+    actor, critic = build_networks(config, obs_dim, act_dim)
+    target_entropy = -float(act_dim)
+
+    def actor_tx(hp, params):
+        if not config.quantum:
+            return optax.adam(hp["actor_lr"])
+        groups = {
+            "circuit": optax.adam(hp["circuit_lr"]),
+            "input_scale": optax.adam(hp["input_scale_lr"]),
+            "head": optax.adam(hp["head_lr"]),
+        }
+        return optax.multi_transform(groups, networks.quantum_param_labels(params))
+
+    critic_tx = lambda hp: optax.adam(hp["critic_lr"])  # noqa: E731
+    alpha_tx = lambda hp: optax.adam(hp["alpha_lr"])  # noqa: E731
+
+    def distribution(actor_params, obs):
+        mean, raw_log_std = actor.apply(actor_params, obs)
+        return mean, networks.clamp_log_std(raw_log_std, config.log_std_min, config.log_std_max)
+
+    def init(key, hparams=None):
+        hp = default_hparams(config) if hparams is None else hparams
+        k_actor, k_critic = jax.random.split(key)
+        obs = jnp.zeros((1, obs_dim))
+        actor_params = actor.init(k_actor, obs)
+        critic_params = critic.init(k_critic, obs, jnp.zeros((1, act_dim)))
+        log_alpha = jnp.log(hp["init_alpha"]).astype(jnp.float32)
+        return SACState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=critic_params,
+            log_alpha=log_alpha,
+            actor_opt=actor_tx(hp, actor_params).init(actor_params),
+            critic_opt=critic_tx(hp).init(critic_params),
+            alpha_opt=alpha_tx(hp).init(log_alpha),
+            obs_stats=normalization.init(obs_dim),
+            hparams=hp,
+        )
+
+    def normalize(state, obs):
+        return normalization.normalize(state.obs_stats, obs) if config.normalize_observations else obs
+
+    def policy(state, obs, key):
+        mean, log_std = distribution(state.actor_params, normalize(state, obs))
+        return networks.tanh_gaussian_sample(mean, log_std, key)[0]
+
+    def deterministic_policy(state, obs):
+        return jnp.tanh(distribution(state.actor_params, normalize(state, obs))[0])
+
+    def update(state: SACState, batch: Transition, key):
+        hp = state.hparams
+        obs, next_obs = normalize(state, batch.obs), normalize(state, batch.next_obs)
+        weight = batch.valid
+        wmean = lambda x: jnp.sum(weight * x) / jnp.maximum(jnp.sum(weight), 1.0)  # noqa: E731
+        alpha = jnp.exp(state.log_alpha)
+        k_next, k_actor = jax.random.split(key)
+
+        next_action, next_logp = networks.tanh_gaussian_sample(*distribution(state.actor_params, next_obs), k_next)
+        next_q = jnp.min(critic.apply(state.target_critic_params, next_obs, next_action), axis=0)
+        bootstrap = hp["gamma"] * (1.0 - batch.terminated) * (next_q - alpha * next_logp)
+        target = jax.lax.stop_gradient(hp["reward_scale"] * batch.reward + bootstrap)
+
+        def critic_loss(params):
+            q = critic.apply(params, obs, batch.action)
+            return 0.5 * wmean(jnp.sum((q - target) ** 2, axis=0)), jnp.mean(q)
+
+        (c_loss, q_mean), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(state.critic_params)
+        c_updates, critic_opt = critic_tx(hp).update(c_grad, state.critic_opt, state.critic_params)
+        critic_params = optax.apply_updates(state.critic_params, c_updates)
+
+        def actor_loss(params):
+            action, logp = networks.tanh_gaussian_sample(*distribution(params, obs), k_actor)
+            q = jnp.min(critic.apply(critic_params, obs, action), axis=0)
+            return wmean(alpha * logp - q), logp
+
+        (a_loss, logp), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(state.actor_params)
+        tx = actor_tx(hp, state.actor_params)
+        a_updates, actor_opt = tx.update(a_grad, state.actor_opt, state.actor_params)
+        actor_params = optax.apply_updates(state.actor_params, a_updates)
+
+        entropy_gap = jax.lax.stop_gradient(logp + target_entropy)
+        alpha_loss_fn = lambda la: -wmean(la * entropy_gap)  # noqa: E731
+        al_loss, al_grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
+        al_updates, alpha_opt = alpha_tx(hp).update(al_grad, state.alpha_opt)
+        log_alpha = state.log_alpha + al_updates
+
+        target_critic_params = optax.incremental_update(critic_params, state.target_critic_params, hp["tau"])
+        new_state = state.replace(
+            actor_params=actor_params, critic_params=critic_params,
+            target_critic_params=target_critic_params, log_alpha=log_alpha,
+            actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt,
+        )
+        metrics = {
+            "critic_loss": c_loss, "actor_loss": a_loss, "alpha_loss": al_loss,
+            "alpha": jnp.exp(log_alpha), "entropy": -wmean(logp), "q_mean": q_mean,
+        }
+        return new_state, metrics
+
+    return SAC(init=init, policy=policy, deterministic_policy=deterministic_policy,
+               update=update, actor=actor, critic=critic)

@@ -1,0 +1,189 @@
+"""SAC training as one compiled program: act in N envs -> insert -> G updates, scanned into chunks.
+
+``make_train(config)`` returns a ``Trainer`` of pure functions (PureJaxRL style):
+``init(rng)`` builds the state and fills the replay with random-action transitions,
+``chunk(state)`` runs ``steps_per_chunk`` fused steps, ``evaluate(state, rng)`` runs
+deterministic episodes on separate envs and ``train(rng)`` does the whole run, so that
+``jax.vmap(train)`` over seeds is one program. The CLI (``main``) drives ``chunk`` from the
+host, which is touched only between chunks for logging, progress and checkpoints.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from qdrl_jax import envs, normalization, replay
+from qdrl_jax.config import ENV_DEFAULTS, Config
+from qdrl_jax.sac import SACState, make_sac
+
+
+@flax.struct.dataclass
+class TrainState:
+    sac: SACState
+    env_state: Any  # batched envs.EnvState
+    buffer: replay.Buffer
+    rng: jax.Array
+    env_steps: jax.Array  # int32 transitions collected, summed over envs
+    chunk: jax.Array  # int32 chunks completed
+    best_return: jax.Array  # best completed training-episode return so far
+    episodes: jax.Array  # int32 episodes completed after the random prefill (those in episodes.csv)
+
+
+class Trainer(NamedTuple):
+    config: Config
+    init: Callable  # (rng, hparams=None) -> TrainState
+    chunk: Callable  # TrainState -> (TrainState, ChunkOutput dict)
+    evaluate: Callable  # (TrainState, rng) -> dict of [eval_episodes] arrays
+    train: Callable  # (rng, hparams=None) -> (TrainState, stacked chunk outputs, final eval)
+    num_chunks: int
+    prefill_steps: int  # vectorised steps of random actions in init
+    env: Any
+    sac: Any
+
+
+def make_env(config: Config, **options):
+    if config.env == "point":
+        from qdrl_jax.point_env import PointEnv
+
+        return PointEnv(episode_length=config.episode_length)
+    return envs.make(config.env, episode_length=config.episode_length, **options)
+
+
+def with_env_defaults(config: Config, overrides: dict[str, Any] | None = None) -> Config:
+    """Config defaults, then the env's defaults, then explicit overrides."""
+    overrides = dict(overrides or {})
+    values = dict(ENV_DEFAULTS.get(overrides.get("env", config.env), {}))
+    values.update(overrides)
+    return Config(**{**config.__dict__, **values})
+
+
+def schedule(config: Config) -> tuple[int, int]:
+    """(prefill vectorised steps, number of chunks) for the config's env-step budget."""
+    prefill = math.ceil(config.learning_starts / config.num_envs)
+    per_chunk = config.steps_per_chunk * config.num_envs
+    remaining = max(config.total_steps - prefill * config.num_envs, 0)
+    return prefill, max(math.ceil(remaining / per_chunk), 1)
+
+
+def make_train(config: Config) -> Trainer:
+    env = make_env(config)
+    eval_env = make_env(config)
+    obs_dim, act_dim = env.observation_size, env.action_size
+    sac = make_sac(config, obs_dim, act_dim)
+    prefill_steps, num_chunks = schedule(config)
+    n = config.num_envs
+    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+
+    def transition(env_state, action, next_state) -> replay.Transition:
+        return replay.Transition(
+            obs=env_state.obs, action=action, reward=next_state.reward,
+            next_obs=next_state.final_obs, terminated=next_state.terminated, valid=next_state.valid,
+        )
+
+    def collect(state: TrainState, action) -> tuple[TrainState, Any]:
+        next_env = v_step(state.env_state, action)
+        buffer = replay.insert(state.buffer, transition(state.env_state, action, next_env))
+        stats = state.sac.obs_stats
+        if config.normalize_observations:
+            stats = normalization.update(stats, next_env.obs, next_env.valid)
+        state = state.replace(sac=state.sac.replace(obs_stats=stats), env_state=next_env, buffer=buffer,
+                              env_steps=state.env_steps + n)
+        done = next_env.done * next_env.valid
+        m = next_env.metrics
+        episodes = {"done": done, "return": m.completed_return, "length": m.completed_length,
+                    "forward_velocity": m.completed_forward_velocity}
+        return state, episodes
+
+    def prefill_step(state: TrainState, _):
+        rng, key = jax.random.split(state.rng)
+        action = jax.random.uniform(key, (n, act_dim), minval=-1.0, maxval=1.0)
+        state, _ = collect(state.replace(rng=rng), action)
+        return state, None
+
+    def init(rng, hparams=None) -> TrainState:
+        k_sac, k_env, k_run = jax.random.split(rng, 3)
+        env_state = v_reset(jax.random.split(k_env, n))
+        example = transition(jax.tree_util.tree_map(lambda x: x[0], env_state), jnp.zeros(act_dim),
+                             jax.tree_util.tree_map(lambda x: x[0], env_state))
+        sac_state = sac.init(k_sac, hparams)
+        if config.normalize_observations:
+            sac_state = sac_state.replace(
+                obs_stats=normalization.update(sac_state.obs_stats, env_state.obs, jnp.ones(n)))
+        state = TrainState(
+            sac=sac_state, env_state=env_state, buffer=replay.init(config.buffer_size, example),
+            rng=k_run, env_steps=jnp.int32(0), chunk=jnp.int32(0), best_return=jnp.float32(-jnp.inf),
+            episodes=jnp.int32(0),
+        )
+        state, _ = jax.lax.scan(prefill_step, state, None, length=prefill_steps)
+        return state
+
+    def train_step(state: TrainState, _):
+        rng, k_act, k_upd = jax.random.split(state.rng, 3)
+        action = sac.policy(state.sac, state.env_state.obs, k_act)
+        state, episodes = collect(state.replace(rng=rng), action)
+        finished = jnp.where(episodes["done"] > 0, episodes["return"], -jnp.inf)
+        state = state.replace(episodes=state.episodes + jnp.sum(episodes["done"]).astype(jnp.int32),
+                              best_return=jnp.maximum(state.best_return, jnp.max(finished)))
+
+        def update(sac_state, key):
+            k_sample, k_loss = jax.random.split(key)
+            batch = replay.sample(state.buffer, k_sample, config.batch_size)
+            return sac.update(sac_state, batch, k_loss)
+
+        sac_state, losses = jax.lax.scan(update, state.sac, jax.random.split(k_upd, config.updates_per_step))
+        losses = jax.tree_util.tree_map(jnp.mean, losses)
+        return state.replace(sac=sac_state), (episodes, losses)
+
+    def chunk(state: TrainState):
+        state, (episodes, losses) = jax.lax.scan(train_step, state, None, length=config.steps_per_chunk)
+        state = state.replace(chunk=state.chunk + 1)
+        out = {"episodes": episodes, "losses": jax.tree_util.tree_map(jnp.mean, losses),
+               "env_steps": state.env_steps, "best_return": state.best_return,
+               "nonfinite_resets": jnp.sum(state.env_state.metrics.nonfinite_resets)}
+        return state, out
+
+    def evaluate(state: TrainState, rng):
+        """Deterministic (mean-action) returns of eval_episodes fresh episodes on separate envs."""
+        eval_reset, eval_step = jax.vmap(eval_env.reset), jax.vmap(eval_env.step)
+        env_state = eval_reset(jax.random.split(rng, config.eval_episodes))
+        zeros = jnp.zeros(config.eval_episodes)
+
+        def step(carry, _):
+            env_state, alive, ret, vel, length = carry
+            action = sac.deterministic_policy(state.sac, env_state.obs)
+            env_state = eval_step(env_state, action)
+            live = alive * env_state.valid
+            ret = ret + live * env_state.reward
+            # Only forward velocity is tracked per step by the env as a completed-episode mean.
+            vel = jnp.where((alive > 0) & (env_state.done > 0), env_state.metrics.completed_forward_velocity, vel)
+            length = length + live
+            alive = alive * (1.0 - env_state.done)
+            return (env_state, alive, ret, vel, length), None
+
+        carry = (env_state, jnp.ones(config.eval_episodes), zeros, zeros, zeros)
+        (_, _, ret, vel, length), _ = jax.lax.scan(step, carry, None, length=config.episode_length)
+        return {"return": ret, "forward_velocity": vel, "length": length}
+
+    def train(rng, hparams=None):
+        k_train, k_eval = jax.random.split(rng)
+        state = init(k_train, hparams)
+        state, outs = jax.lax.scan(lambda s, _: chunk(s), state, None, length=num_chunks)
+        return state, outs, evaluate(state, k_eval)
+
+    return Trainer(config=config, init=init, chunk=chunk, evaluate=evaluate, train=train,
+                   num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac)
+
+
+def main(argv=None) -> int:
+    from qdrl_jax.cli import run_cli
+
+    return run_cli(argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

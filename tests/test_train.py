@@ -1,0 +1,115 @@
+"""SAC trainer: runs write their files, are deterministic, resume exactly, and learn."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.cli import run, run_cli
+from qdrl_jax.config import Config
+from qdrl_jax.runlog import read_jsonl
+from qdrl_jax.train import make_train, with_env_defaults
+
+TIMING_KEYS = {"sps", "wall_s"}
+EVAL_KEYS = {"eval_return", "eval_forward_velocity"}  # a run evaluates at its own last chunk
+
+TINY_WALKER = dict(
+    env="walker2d", num_envs=4, batch_size=16, updates_per_step=1, learning_starts=16,
+    buffer_size=512, steps_per_chunk=4, total_steps=48, hidden=(32, 32), eval_episodes=2,
+    episode_length=20, checkpoint_every=1,
+)
+
+
+def point(**kw) -> Config:
+    return with_env_defaults(Config(), {"env": "point", **kw})
+
+
+def final_state(run_dir: str, config: Config):
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    like = jax.eval_shape(make_train(config).init, jax.random.PRNGKey(config.seed))
+    state = ckpt.restore(ckpt.latest_step(), like)
+    ckpt.close()
+    return state
+
+
+def deterministic_rows(run_dir: str, drop=()):
+    rows = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS | set(drop)} for r in rows]
+
+
+@pytest.mark.parametrize("quantum", [False, True], ids=["classical", "quantum"])
+def test_walker_run_writes_its_files(tmp_path, quantum):
+    config = with_env_defaults(Config(), {**TINY_WALKER, "quantum": quantum, "out": str(tmp_path / "run")})
+    summary = run(config, log=lambda *_: None)
+    run_dir = tmp_path / "run"
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["quantum"] is quantum and saved["env"] == "walker2d"
+    rows = read_jsonl(str(run_dir / "metrics.jsonl"))
+    trainer = make_train(config)
+    assert [r["chunk"] for r in rows] == list(range(1, trainer.num_chunks + 1))
+    required = {"env_steps", "episodes", "avg_return", "max_return", "sps", "wall_s", "forward_velocity",
+                "critic_loss", "actor_loss", "alpha"}
+    assert required <= set(rows[0])
+    assert rows[-1]["env_steps"] == summary["env_steps"] >= config.total_steps
+    assert np.isfinite(summary["eval_return"])
+    assert (run_dir / "episodes.csv").read_text().startswith("episode,env_steps,return")
+    assert any(name.startswith("events.out.tfevents") for name in os.listdir(run_dir / "tb"))
+    counts = json.loads((run_dir / "params.json").read_text())
+    if quantum:
+        # theta [L+1, n, 3] and lam [L, n] at n=17 (one qubit per walker2d observation), L=2.
+        assert counts["actor"]["circuit"] == 3 * 17 * 3 + 2 * 17
+        assert counts["actor"]["head"] == 17 * 12 + 12
+    steps = Checkpointer(str(run_dir / "checkpoints")).all_steps()
+    assert max(steps) == trainer.num_chunks
+
+
+def test_same_seed_gives_identical_metrics(tmp_path):
+    config = point(total_steps=4000)
+    for name in ("a", "b"):
+        run(dataclasses.replace(config, out=str(tmp_path / name)), log=lambda *_: None)
+    assert deterministic_rows(str(tmp_path / "a")) == deterministic_rows(str(tmp_path / "b"))
+    other = dataclasses.replace(config, seed=1, out=str(tmp_path / "c"))
+    run(other, log=lambda *_: None)
+    assert deterministic_rows(str(tmp_path / "a")) != deterministic_rows(str(tmp_path / "c"))
+
+
+def test_resume_is_bit_identical(tmp_path):
+    full = point(total_steps=4000, checkpoint_every=3, out=str(tmp_path / "full"))
+    run(full, log=lambda *_: None)
+    half = dataclasses.replace(full, total_steps=2000, out=str(tmp_path / "split"))
+    run(half, log=lambda *_: None)
+    assert run_cli(["--resume", "--out", str(tmp_path / "split"), "--total-steps", "4000"]) == 0
+    a, b = final_state(str(tmp_path / "full"), full), final_state(str(tmp_path / "split"), full)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    rows = lambda d: deterministic_rows(str(tmp_path / d), drop=EVAL_KEYS)  # noqa: E731
+    assert rows("full") == rows("split")
+    episodes = lambda d: (tmp_path / d / "episodes.csv").read_text()  # noqa: E731
+    assert episodes("full") == episodes("split")
+
+
+@pytest.mark.parametrize("quantum", [False, True], ids=["classical", "quantum"])
+def test_sac_learns_point_task(tmp_path, quantum):
+    # Random actions score about -55 on this task; a policy that heads for the target about -5.
+    config = point(quantum=quantum, total_steps=12000, out=str(tmp_path / "run"))
+    trainer = make_train(config)
+    untrained = trainer.init(jax.random.PRNGKey(0))
+    before = float(np.mean(jax.jit(trainer.evaluate)(untrained, jax.random.PRNGKey(1))["return"]))
+    summary = run(config, log=lambda *_: None)
+    assert summary["eval_return"] > -15.0, (before, summary["eval_return"])
+    assert summary["eval_return"] > before + 20.0
+
+
+def test_existing_run_dir_is_not_overwritten(tmp_path, capsys):
+    out = str(tmp_path / "run")
+    assert run_cli(["--env", "point", "--total-steps", "1000", "--out", out]) == 0
+    before = (tmp_path / "run" / "metrics.jsonl").read_text()
+    assert run_cli(["--env", "point", "--total-steps", "1000", "--out", out]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert (tmp_path / "run" / "metrics.jsonl").read_text() == before
