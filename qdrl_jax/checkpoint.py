@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 
 import jax
 import orbax.checkpoint as ocp
@@ -24,6 +25,9 @@ class Checkpointer:
         # Orbax copies device arrays to host before returning, then writes in the background
         # into a temporary directory that it renames only once complete.
         self._manager.save(step, args=ocp.args.StandardSave(state))
+        if os.environ.get("QDRL_FAULT_KILL_IN_SAVE") == str(step):
+            # Fault injection for the crash-safety tests: die while the write is in flight.
+            os.kill(os.getpid(), signal.SIGKILL)
 
     def restore(self, step: int, like):
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)

@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import os
+import signal
 import sys
 import time
 
@@ -18,6 +19,7 @@ from qdrl_jax.checkpoint import Checkpointer
 from qdrl_jax.config import ENV_DEFAULTS, Config
 from qdrl_jax.runlog import Progress, RunLog, completed_episodes
 from qdrl_jax.train import make_train, with_env_defaults
+from qdrl_jax.validate import ConfigError, validate
 
 LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
 
@@ -26,11 +28,40 @@ class UsageError(Exception):
     """Bad input: reported as one line on stderr with exit code 2."""
 
 
+class NonFiniteError(FloatingPointError):
+    """Training produced NaN/inf: the run stops, its last good checkpoint stays loadable."""
+
+
+class Interrupted(Exception):
+    """Ctrl-C: the current chunk finished and a checkpoint was written."""
+
+
+class _StopFlag:
+    """First SIGINT asks the loop to stop after the current chunk; a second one interrupts at once."""
+
+    def __init__(self):
+        self.requested = False
+
+    def __enter__(self):
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\ninterrupt: finishing the current chunk and writing a checkpoint (Ctrl-C again to abort)",
+              file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._previous)
+        return False
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m qdrl_jax.train",
         description="Train classical or quantum SAC on an MJX environment.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     for field in dataclasses.fields(Config):
         flag = "--" + field.name.replace("_", "-")
@@ -89,7 +120,12 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
     if resume and checkpoints.latest_step() is not None:
         like = jax.eval_shape(trainer.init, k_train)
         step = checkpoints.latest_step()
-        state = checkpoints.restore(step, like)
+        try:
+            state = checkpoints.restore(step, like)
+        except Exception as err:  # orbax raises many types for unreadable or mismatched data
+            reason = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
+            raise UsageError(f"--resume: checkpoint {step} in {checkpoints.directory} cannot be restored "
+                             f"({type(err).__name__}: {reason})") from None
         log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
     else:
         state = init_fn(k_train)
@@ -111,8 +147,11 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
     chunk_fn = chunk_fn.lower(state).compile()
     log(f"compiled chunk of {config.steps_per_chunk} steps x {config.num_envs} envs in {time.perf_counter() - t0:.1f} s")
 
+    stop = _StopFlag() if _main_thread() else None
     progress = Progress(trainer.num_chunks * config.steps_per_chunk * config.num_envs + trainer.prefill_steps * config.num_envs)
     summary = {}
+    if stop is not None:
+        stop.__enter__()
     try:
         for c in range(start_chunk, trainer.num_chunks):
             steps_before = int(state.env_steps)
@@ -141,23 +180,42 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
                 ev = jax.device_get(eval_fn(state, jax.random.fold_in(k_eval, c + 1)))
                 row["eval_return"] = float(np.mean(ev["return"]))
                 row["eval_forward_velocity"] = float(np.mean(ev["forward_velocity"]))
-            _check_finite(row, state)
+            _check_finite(row, out, checkpoints)
             runlog.write(row, rows)
             progress.update(row["env_steps"], row["sps"], row["avg_return"])
-            if last or (c + 1) % config.checkpoint_every == 0:
+            interrupted = stop is not None and stop.requested
+            if last or interrupted or (c + 1) % config.checkpoint_every == 0:
                 checkpoints.save(c + 1, state)
             summary = row
+            if interrupted and not last:
+                raise Interrupted(f"stopped after chunk {c + 1} ({row['env_steps']:,} env steps); "
+                                  f"continue with --resume --out {run_dir}")
     finally:
+        if stop is not None:
+            stop.__exit__()
         progress.close()
         checkpoints.close()
         runlog.close()
     return summary
 
 
-def _check_finite(row: dict, state) -> None:
-    for key in LOSS_KEYS:
-        if not np.isfinite(row[key]):
-            raise FloatingPointError(f"non-finite {key} at chunk {row['chunk']} (env step {row['env_steps']})")
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _check_finite(row: dict, out: dict, checkpoints: Checkpointer) -> None:
+    """Stop before a NaN reaches the logs or a checkpoint, naming where it appeared."""
+    bad = [key for key in LOSS_KEYS if not np.isfinite(row[key])]
+    if not bool(out["params_finite"]):
+        bad.append("parameters")
+    if bad:
+        checkpoints.wait()
+        last = checkpoints.latest_step()
+        kept = f"last good checkpoint: chunk {last}" if last is not None else "no checkpoint was written yet"
+        raise NonFiniteError(f"non-finite {', '.join(bad)} at chunk {row['chunk']} (env step {row['env_steps']:,}); "
+                             f"training stopped; {kept}")
 
 
 def load_for_resume(run_dir: str, overrides: dict) -> Config:
@@ -165,7 +223,14 @@ def load_for_resume(run_dir: str, overrides: dict) -> Config:
     config_path = os.path.join(run_dir, "config.json")
     if not os.path.exists(config_path):
         raise UsageError(f"--resume: no run to resume in {run_dir} (no config.json)")
-    saved = Config.from_dict(json.load(open(config_path)))
+    try:
+        saved = Config.from_dict(json.load(open(config_path)))
+    except (ValueError, TypeError) as err:
+        raise UsageError(f"--resume: {config_path} is not a qdrl-jax config ({err})") from None
+    for name, value in overrides.items():
+        if name not in ("total_steps", "out") and getattr(saved, name) != value:
+            raise UsageError(f"--resume: the run in {run_dir} has {name}={getattr(saved, name)!r}, "
+                             f"not {value!r}; only --total-steps may change on resume")
     if "total_steps" in overrides:
         saved = dataclasses.replace(saved, total_steps=overrides["total_steps"])
     return saved
@@ -182,10 +247,17 @@ def run_cli(argv=None) -> int:
             config = load_for_resume(overrides["out"], overrides)
         else:
             config = with_env_defaults(Config(), overrides)
+        validate(config)
         summary = run(config, resume=args.resume)
-    except UsageError as err:
+    except (UsageError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except NonFiniteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 3
+    except Interrupted as err:
+        print(f"interrupted: {err}", file=sys.stderr)
+        return 130
     ev = summary.get("eval_return")
     print(f"done: {summary.get('env_steps', 0):,} env steps, {summary.get('episodes', 0)} episodes, "
           f"eval return {ev if ev is None else round(ev, 1)}")

@@ -38,10 +38,9 @@ class Circuit(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        shapes = quantum.param_shapes(self.n_qubits, self.n_layers)
         init = lambda key: quantum.init_params(key, self.n_qubits, self.n_layers)  # noqa: E731
-        theta = self.param("theta", lambda key: init(key)["theta"], shapes["theta"])
-        lam = self.param("lam", lambda key: init(key)["lam"], shapes["lam"])
+        theta = self.param("theta", lambda key: init(key)["theta"])
+        lam = self.param("lam", lambda key: init(key)["lam"])
         return quantum.expvals(jnp.tanh(x), theta, lam, method=self.method)
 
 

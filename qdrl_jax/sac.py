@@ -53,6 +53,11 @@ def resolve_qubits(config: Config, obs_dim: int) -> tuple[int, bool]:
     return (obs_dim, False) if obs_dim <= 32 else (17, True)
 
 
+def critic_qubits(config: Config, obs_dim: int, act_dim: int) -> int:
+    """Qubits of a quantum critic: one per [obs, action] input up to 32, else an encoder to 32."""
+    return config.n_qubits or min(obs_dim + act_dim, 32)
+
+
 def build_networks(config: Config, obs_dim: int, act_dim: int):
     if config.quantum:
         n_qubits, use_encoder = resolve_qubits(config, obs_dim)
@@ -60,8 +65,7 @@ def build_networks(config: Config, obs_dim: int, act_dim: int):
     else:
         actor = networks.ClassicalActor(act_dim, tuple(config.hidden))
     if config.quantum_critic:
-        n_qubits = config.n_qubits or min(obs_dim + act_dim, 32)
-        critic = networks.twin(networks.QuantumQ, n_qubits=n_qubits, n_layers=config.n_layers,
+        critic = networks.twin(networks.QuantumQ, n_qubits=critic_qubits(config, obs_dim, act_dim), n_layers=config.n_layers,
                                method=config.circuit_method)
     else:
         critic = networks.twin(networks.ClassicalQ, hidden=tuple(config.hidden))

@@ -46,6 +46,10 @@ class Trainer(NamedTuple):
     sac: Any
 
 
+def all_finite(tree) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
+
+
 def make_env(config: Config, **options):
     if config.env == "point":
         from qdrl_jax.point_env import PointEnv
@@ -144,7 +148,8 @@ def make_train(config: Config) -> Trainer:
         state = state.replace(chunk=state.chunk + 1)
         out = {"episodes": episodes, "losses": jax.tree_util.tree_map(jnp.mean, losses),
                "env_steps": state.env_steps, "best_return": state.best_return,
-               "nonfinite_resets": jnp.sum(state.env_state.metrics.nonfinite_resets)}
+               "nonfinite_resets": jnp.sum(state.env_state.metrics.nonfinite_resets),
+               "params_finite": all_finite((state.sac.actor_params, state.sac.critic_params, state.sac.log_alpha))}
         return state, out
 
     def evaluate(state: TrainState, rng):

@@ -1,0 +1,209 @@
+"""SAC throughput and learning on the GPU: ours vs brax's own SAC, quantum SAC, and where time goes.
+
+  python experiments/bench_sac.py brax      # classical walker2d, ours vs brax.training sac, same config
+  python experiments/bench_sac.py quantum   # quantum walker2d for --seconds, eval return curve
+  python experiments/bench_sac.py profile   # per-part timings: env, critic update, actor update (both kinds)
+
+Each mode prints a table and writes JSON to --out. SPS counts env transitions (summed over
+envs) per second of training, compile and evaluation time excluded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from qdrl_jax import replay  # noqa: E402
+from qdrl_jax.config import Config  # noqa: E402
+from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
+
+# brax's training-notebook SAC settings (issue 4), shared by both trainers.
+BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
+                   alpha_lr=6e-4, gamma=0.997, reward_scale=5.0, learning_starts=8192, buffer_size=1_000_000)
+
+
+def device_name() -> str:
+    return jax.devices()[0].device_kind
+
+
+def train_ours(config: Config, eval_every_steps: int, seconds: float = float("inf")) -> dict:
+    trainer = make_train(config)
+    key = jax.random.PRNGKey(config.seed)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(jax.jit(trainer.init)(key))
+    prefill_s = time.perf_counter() - t0
+    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+    evaluate = jax.jit(trainer.evaluate)
+    compile_s = time.perf_counter() - t0 - prefill_s
+    curve, train_s, next_eval = [], 0.0, eval_every_steps
+    start_steps = int(state.env_steps)
+    for c in range(trainer.num_chunks):
+        t = time.perf_counter()
+        state, out = chunk(state)
+        jax.block_until_ready(out)
+        train_s += time.perf_counter() - t
+        steps = int(out["env_steps"])
+        if steps >= next_eval or c + 1 == trainer.num_chunks or train_s > seconds:
+            ret = float(np.mean(evaluate(state, jax.random.PRNGKey(c))["return"]))
+            curve.append({"env_steps": steps, "eval_return": ret, "train_s": train_s})
+            print(f"  ours {config.kind}: {steps:>9,d} steps  eval return {ret:8.1f}  "
+                  f"{(steps - start_steps) / train_s:9,.0f} sps", flush=True)
+            next_eval += eval_every_steps
+        if train_s > seconds:
+            break
+    return {"sps": (int(state.env_steps) - start_steps) / train_s, "compile_s": compile_s,
+            "prefill_s": prefill_s, "train_s": train_s, "curve": curve, "env_steps": int(state.env_steps)}
+
+
+def train_brax(total_steps: int, num_evals: int, env_options: dict) -> dict:
+    if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.11; brax 0.14.2 still calls it
+        def device_put_replicated(x, devices):
+            return jax.tree_util.tree_map(lambda a: jax.device_put(jnp.stack([a] * len(devices)), devices[0]), x)
+        jax.device_put_replicated = device_put_replicated
+    from brax.training.agents.sac import train as brax_sac
+
+    from qdrl_jax import envs
+
+    env = envs.make("walker2d", **env_options)._brax  # the same physics and solver settings as ours
+    curve, t0 = [], time.perf_counter()
+
+    def progress(step, metrics):
+        if "eval/episode_reward" in metrics:
+            curve.append({"env_steps": int(step), "eval_return": float(metrics["eval/episode_reward"]),
+                          "wall_s": time.perf_counter() - t0,
+                          "train_sps": float(metrics.get("training/sps", float("nan")))})
+            print(f"  brax: {int(step):>9,d} steps  eval return {curve[-1]['eval_return']:8.1f}  "
+                  f"{curve[-1]['train_sps']:9,.0f} sps", flush=True)
+
+    c = BRAX_CONFIG
+    brax_sac.train(
+        environment=env, num_timesteps=total_steps, episode_length=1000, num_envs=c["num_envs"],
+        num_eval_envs=16, learning_rate=c["actor_lr"], discounting=c["gamma"], seed=0,
+        batch_size=c["batch_size"], num_evals=num_evals, normalize_observations=True,
+        reward_scaling=c["reward_scale"], min_replay_size=c["learning_starts"],
+        max_replay_size=c["buffer_size"], grad_updates_per_step=c["updates_per_step"],
+        deterministic_eval=True, max_devices_per_host=1, progress_fn=progress,
+    )
+    sps = [p["train_sps"] for p in curve[2:]] or [p["train_sps"] for p in curve]
+    return {"sps": float(np.median(sps)), "wall_s": time.perf_counter() - t0, "curve": curve}
+
+
+def mode_brax(args) -> dict:
+    config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "total_steps": args.steps,
+                                          "eval_episodes": 16})
+    ours = train_ours(config, args.steps // args.evals)
+    theirs = train_brax(args.steps, args.evals + 1, {})
+    print(f"\n{'trainer':<10}{'env steps/s':>14}{'final eval return':>20}  ({device_name()})")
+    for name, r in (("qdrl-jax", ours), ("brax sac", theirs)):
+        print(f"{name:<10}{r['sps']:>14,.0f}{r['curve'][-1]['eval_return']:>20.1f}")
+    print(f"speed-up {ours['sps'] / theirs['sps']:.2f}x")
+    return {"ours": ours, "brax": theirs, "config": BRAX_CONFIG}
+
+
+def mode_quantum(args) -> dict:
+    overrides = {"env": "walker2d", "quantum": True, "total_steps": args.steps, "eval_episodes": 16,
+                 **json.loads(args.overrides)}
+    config = with_env_defaults(Config(), overrides)
+    result = train_ours(config, args.steps // args.evals, seconds=args.seconds)
+    print(f"\nquantum SAC walker2d ({device_name()}): {result['sps']:,.0f} env steps/s, "
+          f"final eval return {result['curve'][-1]['eval_return']:.1f} at {result['env_steps']:,} steps")
+    return {"quantum": result, "config": dataclasses.asdict(config)}
+
+
+def time_fn(fn, *args, repeats: int = 5) -> float:
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def profile_kind(quantum: bool, overrides: dict) -> dict:
+    """Seconds per vectorised env step spent in each part of the fused step."""
+    config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "quantum": quantum,
+                                          "total_steps": 10**6, **overrides})
+    trainer = make_train(config)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    sac, g, steps = trainer.sac, config.updates_per_step, config.steps_per_chunk
+    batches = jax.vmap(lambda k: replay.sample(state.buffer, k, config.batch_size))(
+        jax.random.split(jax.random.PRNGKey(1), g))
+    keys = jax.random.split(jax.random.PRNGKey(2), g)
+
+    @jax.jit
+    def updates(sac_state):
+        return jax.lax.scan(lambda s, bk: sac.update(s, *bk), sac_state, (batches, keys))[0]
+
+    def one_loss(loss_of):
+        @jax.jit
+        def run(sac_state):
+            def body(carry, bk):
+                return carry + loss_of(sac_state, *bk), None
+            return jax.lax.scan(body, 0.0, (batches, keys))[0]
+        return time_fn(run, state.sac) / g
+
+    def actor_grad(s, batch, key):
+        obs = batch.obs
+
+        def loss(p):
+            mean, log_std = sac.actor.apply(p, obs)
+            return jnp.sum(mean) + jnp.sum(log_std)
+        return jnp.sum(jax.tree_util.tree_leaves(jax.grad(loss)(s.actor_params))[0])
+
+    def critic_grad(s, batch, key):
+        loss = lambda p: jnp.sum(sac.critic.apply(p, batch.obs, batch.action))  # noqa: E731
+        return jnp.sum(jax.tree_util.tree_leaves(jax.grad(loss)(s.critic_params))[0])
+
+    env_step = jax.jit(lambda es, a: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es, None,
+                                                  length=steps)[0])
+    actions = jnp.zeros((config.num_envs, trainer.env.action_size))
+    chunk = jax.jit(trainer.chunk)
+    return {
+        "kind": config.kind,
+        "full_step_s": time_fn(chunk, state, repeats=3) / steps,
+        "env_step_s": time_fn(env_step, state.env_state, actions) / steps,
+        "sac_updates_per_env_step_s": time_fn(updates, state.sac),
+        "actor_fwd_bwd_per_update_s": one_loss(actor_grad),
+        "critic_fwd_bwd_per_update_s": one_loss(critic_grad),
+    }
+
+
+def mode_profile(args) -> dict:
+    rows = [profile_kind(q, json.loads(args.overrides)) for q in (False, True)]
+    keys = [k for k in rows[0] if k != "kind"]
+    print(f"\nper-part time, walker2d, 128 envs, 32 updates/step, batch 128 ({device_name()}), ms")
+    print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
+    for k in keys:
+        print(f"{k:<30}" + "".join(f"{1e3 * r[k]:>12.3f}" for r in rows))
+    return {"profile": rows}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("mode", choices=["brax", "quantum", "profile"])
+    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--evals", type=int, default=10)
+    parser.add_argument("--seconds", type=float, default=float("inf"), help="training-time budget (quantum)")
+    parser.add_argument("--overrides", default="{}", help="JSON dict of Config overrides")
+    parser.add_argument("--out", default="bench_out/sac.json")
+    args = parser.parse_args()
+    result = {"mode": args.mode, "device": device_name(), "jax": jax.__version__,
+              **{"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile}[args.mode](args)}
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""Config checks that run before anything compiles, so a typo costs a second, not a GPU lease."""
+
+from __future__ import annotations
+
+import os
+
+from qdrl_jax.config import Config
+
+ENVS = {"walker2d": (17, 6), "humanoid": (244, 17), "point": (4, 2)}  # (obs_dim, act_dim)
+METHODS = ("auto", "statevector", "lightcone")
+
+
+class ConfigError(ValueError):
+    """A config that cannot run; its message is one line for the user."""
+
+
+def device_memory_bytes() -> int:
+    import jax
+
+    stats = jax.devices()[0].memory_stats() or {}
+    if "bytes_limit" in stats:
+        return int(stats["bytes_limit"])
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # CPU: the host's memory
+
+
+def validate(config: Config, memory_bytes: int | None = None) -> None:
+    if config.env not in ENVS:
+        raise ConfigError(f"unknown env {config.env!r}; choose one of {', '.join(ENVS)}")
+    for name in ("total_steps", "num_envs", "batch_size", "updates_per_step", "buffer_size", "steps_per_chunk",
+                 "learning_starts", "episode_length", "n_layers", "eval_episodes", "checkpoint_every",
+                 "max_checkpoints"):
+        if getattr(config, name) <= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
+    if config.n_qubits < 0:
+        raise ConfigError(f"--n-qubits must be positive (or 0 for the default), got {config.n_qubits}")
+    for name in ("batch_size", "num_envs", "learning_starts"):
+        if getattr(config, name) > config.buffer_size:
+            raise ConfigError(f"--{name.replace('_', '-')} {getattr(config, name)} is larger than the replay buffer "
+                              f"(--buffer-size {config.buffer_size})")
+    for name in ("actor_lr", "critic_lr", "alpha_lr", "circuit_lr", "input_scale_lr", "head_lr", "init_alpha",
+                 "reward_scale"):
+        if not getattr(config, name) > 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
+    if not 0 < config.gamma <= 1 or not 0 < config.tau <= 1:
+        raise ConfigError(f"--gamma and --tau must lie in (0, 1], got {config.gamma} and {config.tau}")
+    if not config.log_std_min < config.log_std_max:
+        raise ConfigError(f"--log-std-min {config.log_std_min} must be below --log-std-max {config.log_std_max}")
+    if any(w <= 0 for w in config.hidden):
+        raise ConfigError(f"--hidden widths must be positive, got {config.hidden}")
+    if config.circuit_method not in METHODS:
+        raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
+    if config.quantum or config.quantum_critic:
+        _validate_circuits(config, memory_bytes)
+
+
+def circuit_qubits(config: Config) -> list[int]:
+    """Qubit counts of the circuits the config builds (actor and/or critic)."""
+    from qdrl_jax.sac import critic_qubits, resolve_qubits
+
+    obs_dim, act_dim = ENVS[config.env]
+    sizes = []
+    if config.quantum:
+        sizes.append(resolve_qubits(config, obs_dim)[0])
+    if config.quantum_critic:
+        sizes.append(critic_qubits(config, obs_dim, act_dim))
+    return sizes
+
+
+def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
+    from qdrl_jax import quantum
+
+    for n in circuit_qubits(config):
+        if not 1 <= n <= quantum.MAX_QUBITS:
+            raise ConfigError(f"a circuit of {n} qubits is outside what the simulator supports (1..{quantum.MAX_QUBITS})")
+        method = config.circuit_method
+        if method == "auto":
+            method = quantum.select_method(n, config.n_layers, "cz")
+        if method == "lightcone":
+            continue  # n states of 2^(2L+1) amplitudes per sample: never near a device's memory
+        if n > quantum.MAX_STATEVECTOR_QUBITS:
+            raise ConfigError(f"a {n}-qubit statevector exceeds the simulator's limit of "
+                              f"{quantum.MAX_STATEVECTOR_QUBITS} qubits; use --circuit-method lightcone")
+        # The actor update differentiates through a batch of batch_size states (critic targets and
+        # acting use at most max(batch, envs) more, without a backward pass).
+        batch = max(config.batch_size, config.num_envs)
+        need = quantum.statevector_bytes(batch, n, with_backward=True)
+        have = memory_bytes if memory_bytes is not None else device_memory_bytes()
+        if need > have:
+            raise ConfigError(f"a batch of {batch} {n}-qubit statevectors with its backward pass needs about "
+                              f"{need / 2**30:.1f} GiB but the device has {have / 2**30:.1f} GiB; lower "
+                              f"--batch-size/--num-envs or --n-qubits")
