@@ -130,7 +130,7 @@ def time_fn(fn, *args, repeats: int = 5) -> float:
     return float(np.median(times))
 
 
-def profile_kind(quantum: bool, overrides: dict) -> dict:
+def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
     """Seconds per vectorised env step spent in each part of the fused step."""
     config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "quantum": quantum,
                                           "total_steps": 10**6, **overrides})
@@ -168,10 +168,13 @@ def profile_kind(quantum: bool, overrides: dict) -> dict:
     env_step = jax.jit(lambda es, a: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es, None,
                                                   length=steps)[0])
     actions = jnp.zeros((config.num_envs, trainer.env.action_size))
-    chunk = jax.jit(trainer.chunk)
+    chunk_times = {}
+    for unroll in unrolls:
+        variant = make_train(dataclasses.replace(config, update_unroll=unroll))
+        chunk_times[f"full_step_unroll{unroll}_s"] = time_fn(jax.jit(variant.chunk), state, repeats=3) / steps
     return {
         "kind": config.kind,
-        "full_step_s": time_fn(chunk, state, repeats=3) / steps,
+        **chunk_times,
         "env_step_s": time_fn(env_step, state.env_state, actions) / steps,
         "sac_updates_per_env_step_s": time_fn(updates, state.sac),
         "actor_fwd_bwd_per_update_s": one_loss(actor_grad),
@@ -180,12 +183,13 @@ def profile_kind(quantum: bool, overrides: dict) -> dict:
 
 
 def mode_profile(args) -> dict:
-    rows = [profile_kind(q, json.loads(args.overrides)) for q in (False, True)]
+    overrides = json.loads(args.overrides)
+    rows = [profile_kind(False, overrides), profile_kind(True, overrides, unrolls=(1, 8))]
     keys = [k for k in rows[0] if k != "kind"]
     print(f"\nper-part time, walker2d, 128 envs, 32 updates/step, batch 128 ({device_name()}), ms")
     print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
     for k in keys:
-        print(f"{k:<30}" + "".join(f"{1e3 * r[k]:>12.3f}" for r in rows))
+        print(f"{k:<30}" + "".join(f"{1e3 * r[k]:>12.3f}" if k in r else f"{'-':>12}" for r in rows))
     return {"profile": rows}
 
 

@@ -6,7 +6,15 @@ import os
 import signal
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
+
+
+def _placeholders(tree):
+    """Zero-size leaves (e.g. MJX's `act` for models without activation states), which orbax
+    refuses to save, become one-element placeholders; restore() gives back the real shapes."""
+    return jax.tree_util.tree_map(lambda x: np.zeros((1,), x.dtype) if np.prod(x.shape) == 0 else x, tree)
 
 
 class Checkpointer:
@@ -24,14 +32,17 @@ class Checkpointer:
     def save(self, step: int, state) -> None:
         # Orbax copies device arrays to host before returning, then writes in the background
         # into a temporary directory that it renames only once complete.
-        self._manager.save(step, args=ocp.args.StandardSave(state))
+        self._manager.save(step, args=ocp.args.StandardSave(_placeholders(state)))
         if os.environ.get("QDRL_FAULT_KILL_IN_SAVE") == str(step):
             # Fault injection for the crash-safety tests: die while the write is in flight.
             os.kill(os.getpid(), signal.SIGKILL)
 
     def restore(self, step: int, like):
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
-        return self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        """Restore into the structure of `like` (arrays or ShapeDtypeStructs)."""
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _placeholders(like))
+        stored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        return jax.tree_util.tree_map(
+            lambda x, target: jnp.zeros(target.shape, target.dtype) if np.prod(target.shape) == 0 else x, stored, like)
 
     def wait(self) -> None:
         self._manager.wait_until_finished()

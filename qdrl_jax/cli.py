@@ -140,6 +140,12 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             f.write(config.to_json())
         with open(os.path.join(run_dir, "params.json"), "w") as f:
             json.dump(counts, f, indent=2)
+        if config.quantum:
+            from qdrl_jax.circuit_diagram import write_circuit_diagram
+            from qdrl_jax.sac import resolve_qubits
+
+            n_qubits = resolve_qubits(config, trainer.env.observation_size)[0]
+            write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params)
     log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
     log("parameters: " + "; ".join(f"{m} " + ", ".join(f"{k}={v:,}" for k, v in c.items()) for m, c in counts.items()))
 

@@ -139,7 +139,8 @@ def make_train(config: Config) -> Trainer:
             batch = replay.sample(state.buffer, k_sample, config.batch_size)
             return sac.update(sac_state, batch, k_loss)
 
-        sac_state, losses = jax.lax.scan(update, state.sac, jax.random.split(k_upd, config.updates_per_step))
+        sac_state, losses = jax.lax.scan(update, state.sac, jax.random.split(k_upd, config.updates_per_step),
+                                         unroll=min(config.update_unroll, config.updates_per_step))
         losses = jax.tree_util.tree_map(jnp.mean, losses)
         return state.replace(sac=sac_state), (episodes, losses)
 

@@ -27,7 +27,7 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
     if config.env not in ENVS:
         raise ConfigError(f"unknown env {config.env!r}; choose one of {', '.join(ENVS)}")
     for name in ("total_steps", "num_envs", "batch_size", "updates_per_step", "buffer_size", "steps_per_chunk",
-                 "learning_starts", "episode_length", "n_layers", "eval_episodes", "checkpoint_every",
+                 "learning_starts", "update_unroll", "episode_length", "n_layers", "eval_episodes", "checkpoint_every",
                  "max_checkpoints"):
         if getattr(config, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")

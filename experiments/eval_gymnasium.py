@@ -1,0 +1,122 @@
+"""Evaluate a trained walker2d policy in Gymnasium's Walker2d-v4 (CPU MuJoCo), beside its MJX return.
+
+  python experiments/eval_gymnasium.py RUN_DIR [--episodes 10]       # a train run or a sweep member
+  python experiments/eval_gymnasium.py SWEEP_DIR                     # every member of a sweep
+
+Loads the run's latest checkpoint and runs its deterministic policy (tanh of the actor's mean,
+with the run's observation normalisation) for K episodes in Walker2d-v4, whose observation is
+ours (qpos[1:], clip(qvel, -10, 10)), and in our MJX env on separate eval envs. The physics
+differ (brax's walker XML with Euler vs Gymnasium's RK4 model with all geoms colliding), so
+this measures how far the MJX-trained policy transfers. Writes gymnasium_eval.json into the
+run directory, which experiments/report.py picks up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from qdrl_jax.checkpoint import Checkpointer  # noqa: E402
+from qdrl_jax.config import Config  # noqa: E402
+from qdrl_jax.train import make_train  # noqa: E402
+
+
+def restore(run_dir: str):
+    with open(os.path.join(run_dir, "config.json")) as f:
+        config = Config.from_dict(json.load(f))
+    if config.env != "walker2d":
+        raise SystemExit(f"{run_dir}: env {config.env!r}; Gymnasium evaluation is for walker2d runs only")
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    step = ckpt.latest_step()
+    if step is None:
+        raise SystemExit(f"{run_dir}: no checkpoint to evaluate")
+    trainer = make_train(config)
+    state = ckpt.restore(step, jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
+    ckpt.close()
+    return config, trainer, state, step
+
+
+def gymnasium_returns(config, trainer, state, episodes: int, seed: int) -> list[dict]:
+    import gymnasium as gym
+
+    policy = jax.jit(lambda obs: trainer.sac.deterministic_policy(state.sac, obs[None])[0])
+    env = gym.make("Walker2d-v4", max_episode_steps=config.episode_length)
+    out = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        total, length, done = 0.0, 0, False
+        x0 = float(env.unwrapped.data.qpos[0])
+        while not done:
+            action = np.asarray(policy(np.asarray(obs, np.float32)), np.float64)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            length += 1
+            done = terminated or truncated
+        speed = (float(env.unwrapped.data.qpos[0]) - x0) / (length * env.unwrapped.dt)
+        out.append({"return": total, "length": length, "terminated": bool(terminated), "forward_velocity": speed})
+    env.close()
+    return out
+
+
+def mjx_returns(config, trainer, state, episodes: int, seed: int) -> dict:
+    # eval_episodes only sizes the evaluation, not the state, so the restored state fits either trainer.
+    evaluator = trainer if episodes == config.eval_episodes else make_train(dataclasses.replace(config, eval_episodes=episodes))
+    return jax.device_get(jax.jit(evaluator.evaluate)(state, jax.random.PRNGKey(seed)))
+
+
+def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int) -> dict:
+    config, trainer, state, step = restore(run_dir)
+    gym_eps = gymnasium_returns(config, trainer, state, episodes, seed)
+    rets = np.array([e["return"] for e in gym_eps])
+    logged = None
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        for line in f:
+            row = json.loads(line)
+            if row.get("eval_return") is not None and row["chunk"] <= step:
+                logged = row["eval_return"]
+    result = {
+        "run_dir": run_dir, "checkpoint_chunk": step, "env_steps": int(state.env_steps), "episodes": episodes,
+        "gymnasium_return_mean": float(rets.mean()), "gymnasium_return_std": float(rets.std()),
+        "gymnasium_episodes": gym_eps, "logged_eval_return": logged,
+    }
+    if mjx_episodes:
+        mjx = mjx_returns(config, trainer, state, mjx_episodes, seed)
+        result.update(mjx_episodes=mjx_episodes, mjx_return_mean=float(mjx["return"].mean()),
+                      mjx_return_std=float(mjx["return"].std()), mjx_returns=[float(r) for r in mjx["return"]],
+                      mjx_lengths=[int(n) for n in mjx["length"]])
+    with open(os.path.join(run_dir, "gymnasium_eval.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("path", help="run directory, sweep member directory, or sweep directory (all members)")
+    parser.add_argument("--episodes", type=int, default=10, help="Gymnasium episodes (default: 10)")
+    parser.add_argument("--mjx-episodes", type=int, default=None,
+                        help="fresh MJX evaluation episodes (default: --episodes; 0 to skip and use the logged one)")
+    parser.add_argument("--seed", type=int, default=0, help="Gymnasium reset seeds are seed, seed+1, ...")
+    args = parser.parse_args(argv)
+    members = os.path.join(args.path, "members")
+    run_dirs = [os.path.join(members, d) for d in sorted(os.listdir(members))] if os.path.isdir(members) else [args.path]
+    mjx_episodes = args.episodes if args.mjx_episodes is None else args.mjx_episodes
+    print(f"{'run':<48} {'Gymnasium return':>18} {'MJX return':>12} {'logged MJX eval':>16}")
+    for run_dir in run_dirs:
+        r = evaluate_run(run_dir, args.episodes, mjx_episodes, args.seed)
+        mjx = f"{r['mjx_return_mean']:.1f}" if "mjx_return_mean" in r else "n/a"
+        logged = "n/a" if r["logged_eval_return"] is None else f"{r['logged_eval_return']:.1f}"
+        print(f"{run_dir[-48:]:<48} {r['gymnasium_return_mean']:>9.1f} ± {r['gymnasium_return_std']:<6.1f} "
+              f"{mjx:>12} {logged:>16}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,89 @@
+"""The paper's Walker2d experiment, done with seeds: classical vs quantum SAC at equal env steps.
+
+  python experiments/paper_walker2d.py                                 # 1M steps, 5 seeds per method
+  python experiments/paper_walker2d.py --steps 200000 --seeds 3 --name walker2d-short
+  python experiments/paper_walker2d.py --methods quantum -- --circuit-lr 1e-2   # extra sweep flags after --
+  python experiments/paper_walker2d.py --report-only --name walker2d
+
+Each method is one `python -m qdrl_jax.sweep` program (all seeds vmapped), trained for the same
+env-step budget with the same SAC settings; only the actor differs (the paper's 17-qubit,
+2-layer re-uploading circuit vs the (256, 256) MLP). Deterministic evaluation runs on separate
+envs every --eval-every chunks. Raw logs and checkpoints go to experiments/results/<name>/raw/
+<method>/ (git-ignored), the exact commands to commands.txt, and experiments/report.py then writes
+REPORT.md, report.json and the figures into experiments/results/<name>/ (GIFs named
+classical.gif / quantum.gif placed there are embedded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import sys
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path[:0] = [ROOT, HERE]
+
+METHODS = ("classical", "quantum")
+# --quick: a CPU smoke test of the whole pipeline (minutes, mostly compilation), not an experiment.
+QUICK = ["--num-envs", "4", "--batch-size", "16", "--updates-per-step", "1", "--learning-starts", "64",
+         "--buffer-size", "1024", "--steps-per-chunk", "8", "--hidden", "32,32", "--episode-length", "50"]
+
+
+def sweep_argv(env: str, method: str, args, extra: list[str], out: str) -> list[str]:
+    argv = ["--env", env, "--quantum" if method == "quantum" else "--no-quantum", "--seeds", str(args.seeds),
+            "--seed", str(args.first_seed), "--total-steps", str(args.steps), "--eval-every", str(args.eval_every),
+            "--eval-episodes", str(args.eval_episodes), "--out", out]
+    if args.num_envs:
+        argv += ["--num-envs", str(args.num_envs)]
+    return argv + (QUICK if args.quick else []) + extra
+
+
+def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_steps: int = 1_000_000) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("Walker2d", env))
+    parser.add_argument("--name", default=env, help="results/<name> directory (default: the env)")
+    parser.add_argument("--steps", type=int, default=default_steps,
+                        help=f"env steps per seed, summed over envs (default: {default_steps:,})")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds per method (default: 5)")
+    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--eval-every", type=int, default=10, help="chunks between deterministic evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=16)
+    parser.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (default: env's)")
+    parser.add_argument("--methods", default=",".join(METHODS), help="comma list of classical, quantum")
+    parser.add_argument("--report-only", action="store_true", help="only regenerate the report from the logs")
+    parser.add_argument("--quick", action="store_true", help="tiny nets, envs and episodes: a CPU smoke test")
+    args = parser.parse_args(argv)
+    methods = [m for m in args.methods.split(",") if m]
+    if set(methods) - set(METHODS) or args.seeds < 1:
+        parser.error(f"--methods takes {', '.join(METHODS)}; --seeds at least 1")
+    os.chdir(ROOT)  # paths in the logged commands are relative to the repository root
+    rel = os.path.join("experiments", "results", args.name)
+    os.makedirs(rel, exist_ok=True)
+    commands = []
+    if not args.report_only:
+        from qdrl_jax import sweep
+
+        for method in methods:
+            s_argv = sweep_argv(env, method, args, extra, os.path.join(rel, "raw", method))
+            commands.append("python -m qdrl_jax.sweep " + shlex.join(s_argv))
+            print(f"== {method}: {commands[-1]}", flush=True)
+            code = sweep.main(s_argv)
+            if code:
+                return code
+        with open(os.path.join(rel, "commands.txt"), "a") as f:
+            f.write(f"python experiments/{script} " + shlex.join(argv + (["--", *extra] if extra else [])) + "\n")
+            f.writelines(c + "\n" for c in commands)
+    import report
+
+    code = report.main([rel, "--title", f"{args.name}: classical vs quantum SAC"])
+    print("GIFs for the report (needs headless GL), e.g.:\n" + "\n".join(
+        f"  python -m qdrl_jax.render {rel}/raw/{m}/members/c0-s{args.first_seed} --out {rel}/{m}.gif" for m in methods))
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_paper("walker2d"))

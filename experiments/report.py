@@ -1,0 +1,381 @@
+"""The paper's table and figures, regenerated from run logs, with confidence intervals across seeds.
+
+  python experiments/report.py experiments/results/walker2d            # a paper_walker2d.py results dir
+  python experiments/report.py runs/walker2d-*-* --out reports/mine     # plain train run directories
+
+Every directory under the given paths that holds config.json and metrics.jsonl is a run (so sweep
+members and `python -m qdrl_jax.train` runs both count). Runs are grouped by their config minus
+seed and out; groups are labelled by actor kind plus whatever else differs between them. Writes
+into the output directory (default: the first path): the figures as PNG, report.json and REPORT.md.
+
+The paper's metrics are those of training episodes (stochastic policy, one run per method):
+total episodes, average return, max return, steps per second, cumulative steps, running speed.
+We report them per seed and as mean / IQM with 95% percentile-bootstrap intervals across seeds,
+next to the deterministic evaluation on separate envs that training itself never sees.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from qdrl_jax import stats  # noqa: E402
+
+FIGURES = {
+    "return_per_episode.png": "Return per training episode",
+    "average_return.png": "Average return over episodes (moving average)",
+    "sps_vs_average_return.png": "Steps per second over average return",
+    "cumulative_steps.png": "Cumulative env steps over episodes",
+    "eval_return.png": "Deterministic evaluation return over env steps (separate envs)",
+}
+IGNORED_KEYS = ("seed", "out")
+COLUMNS = (  # (key in run summary, header, format)
+    ("episodes", "total episodes", "{:.0f}"),
+    ("avg_return", "average return", "{:.1f}"),
+    ("max_return", "max return", "{:.1f}"),
+    ("final_eval_return", "final eval return", "{:.1f}"),
+    ("sps", "steps/s", "{:,.0f}"),
+    ("forward_velocity", "running speed (m/s)", "{:.2f}"),
+)
+
+
+# ------------------------------------------------------------------ loading
+
+
+def find_runs(paths) -> list[str]:
+    found = []
+    for path in paths:
+        for root, dirs, files in os.walk(path):
+            dirs[:] = sorted(d for d in dirs if d not in ("checkpoints", "tb"))
+            if "config.json" in files and "metrics.jsonl" in files:
+                found.append(root)
+    return sorted(dict.fromkeys(os.path.abspath(p) for p in found))
+
+
+def load_run(run_dir: str) -> dict:
+    with open(os.path.join(run_dir, "config.json")) as f:
+        config = json.load(f)
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    episodes = {"return": [], "env_steps": [], "length": [], "forward_velocity": []}
+    path = os.path.join(run_dir, "episodes.csv")
+    if os.path.exists(path):
+        with open(path, newline="") as f:
+            for rec in csv.DictReader(f):
+                for key in episodes:
+                    episodes[key].append(float(rec[key]))
+    episodes = {k: np.asarray(v, dtype=np.float64) for k, v in episodes.items()}
+    params = _read_json(os.path.join(run_dir, "params.json"))
+    gym_eval = _read_json(os.path.join(run_dir, "gymnasium_eval.json"))
+    return {"dir": run_dir, "config": config, "rows": rows, "episodes": episodes, "params": params,
+            "gymnasium": gym_eval, "summary": summarize_run(rows, episodes)}
+
+
+def _read_json(path):
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def _num(value) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def summarize_run(rows: list[dict], episodes: dict) -> dict:
+    returns = episodes["return"]
+    evals = [r for r in rows if r.get("eval_return") is not None]
+    sps = [_num(r.get("sps")) for r in rows]
+    return {
+        "episodes": float(returns.size),
+        "avg_return": float(returns.mean()) if returns.size else math.nan,
+        "max_return": float(returns.max()) if returns.size else math.nan,
+        "final_eval_return": float(evals[-1]["eval_return"]) if evals else math.nan,
+        "sps": float(np.nanmean(sps)) if sps and np.isfinite(sps).any() else math.nan,
+        "forward_velocity": float(episodes["forward_velocity"].mean()) if returns.size else math.nan,
+        "env_steps": int(rows[-1]["env_steps"]) if rows else 0,
+        "wall_s": _num(rows[-1].get("wall_s")) if rows else math.nan,
+    }
+
+
+def group_runs(runs: list[dict]) -> dict[str, list[dict]]:
+    """Runs of the same config (seed and out aside), labelled by kind and what else differs."""
+    keyed: dict[str, list] = {}
+    for run in runs:
+        key = json.dumps({k: v for k, v in run["config"].items() if k not in IGNORED_KEYS}, sort_keys=True)
+        keyed.setdefault(key, []).append(run)
+    configs = [json.loads(k) for k in keyed]
+    differing = sorted({k for c in configs for k in c if any(c.get(k) != o.get(k) for o in configs)} - {"quantum"})
+    groups = {}
+    for (key, members), cfg in zip(keyed.items(), configs):
+        label = "quantum" if cfg.get("quantum") else "classical"
+        extra = ", ".join(f"{k}={cfg.get(k)}" for k in differing)
+        label = f"{label} ({extra})" if extra else label
+        groups[label] = sorted(members, key=lambda r: r["config"].get("seed", 0))
+    # Classical first: the paper's baseline column.
+    return dict(sorted(groups.items(), key=lambda kv: (kv[0].startswith("quantum"), kv[0])))
+
+
+# ------------------------------------------------------------------ figures
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _band(curves: list[np.ndarray], points: int = 120) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mean of per-seed curves over their common length, with a 95% bootstrap band across seeds."""
+    n = min(len(c) for c in curves)
+    x = np.unique(np.linspace(0, n - 1, min(points, n)).astype(int))
+    stack = np.stack([c[:n] for c in curves])
+    lo, hi = np.array([stats.bootstrap_ci(stack[:, i], n_boot=1000) for i in x]).T
+    return x, stack[:, x].mean(0), lo, hi
+
+
+def plot_all(groups: dict, out_dir: str, window: int) -> list[str]:
+    plt = _plt()
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    figs = {name: plt.subplots(figsize=(7, 4.5)) for name in FIGURES}
+    for g, (label, runs) in enumerate(groups.items()):
+        color = colors[g % len(colors)]
+        rets = [r["episodes"]["return"] for r in runs if r["episodes"]["return"].size]
+        ax = figs["return_per_episode.png"][1]
+        for i, ret in enumerate(rets):
+            ax.plot(np.arange(1, ret.size + 1), ret, color=color, alpha=0.3, lw=0.6,
+                    label=f"{label} (each of {len(rets)} seeds)" if i == 0 else None)
+        if len(rets) > 1:
+            n = min(r.size for r in rets)
+            ax.plot(np.arange(1, n + 1), np.mean([r[:n] for r in rets], 0), color=color, lw=1.4,
+                    label=f"{label} (mean over seeds)")
+        ax = figs["average_return.png"][1]
+        smooth = [stats.moving_average(ret, window) for ret in rets]
+        if smooth:
+            x, mean, lo, hi = _band(smooth)
+            ax.plot(x + 1, mean, color=color, label=f"{label} (mean of {len(smooth)} seeds)")
+            ax.fill_between(x + 1, lo, hi, color=color, alpha=0.2, lw=0)
+        ax = figs["sps_vs_average_return.png"][1]
+        pts = np.array([[_num(r.get("avg_return")), _num(r.get("sps"))] for run in runs for r in run["rows"]])
+        if pts.size:
+            ax.scatter(pts[:, 0], pts[:, 1], s=6, color=color, alpha=0.5, label=label)
+        ax = figs["cumulative_steps.png"][1]
+        for i, run in enumerate(runs):
+            steps = run["episodes"]["env_steps"]
+            ax.plot(np.arange(1, steps.size + 1), steps, color=color, alpha=0.7, lw=0.8,
+                    label=label if i == 0 else None)
+        ax = figs["eval_return.png"][1]
+        curves = [np.array([[r["env_steps"], r["eval_return"]] for r in run["rows"]
+                            if r.get("eval_return") is not None]) for run in runs]
+        curves = [c for c in curves if c.size]
+        if curves:
+            x, mean, lo, hi = _band([c[:, 1] for c in curves], points=10**6)
+            steps = curves[0][x, 0]
+            ax.plot(steps, mean, "o-", ms=3, color=color, label=f"{label} (mean of {len(curves)} seeds)")
+            ax.fill_between(steps, lo, hi, color=color, alpha=0.2, lw=0)
+    axes = {
+        "return_per_episode.png": ("training episode", "return"),
+        "average_return.png": ("training episode", f"return, moving average over {window} episodes"),
+        "sps_vs_average_return.png": ("average return of the chunk's episodes", "env steps per second"),
+        "cumulative_steps.png": ("training episode", "cumulative env steps (all envs)"),
+        "eval_return.png": ("env steps", "deterministic eval return"),
+    }
+    written = []
+    for name, (fig, ax) in figs.items():
+        ax.set_title(FIGURES[name])
+        ax.set_xlabel(axes[name][0])
+        ax.set_ylabel(axes[name][1])
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(os.path.join(out_dir, name), dpi=110)
+        plt.close(fig)
+        written.append(name)
+    return written
+
+
+# ------------------------------------------------------------------ tables
+
+
+def _cell(s: dict, fmt: str, which: str = "mean") -> str:
+    if not s["n"]:
+        return "n/a"
+    value, (lo, hi) = s[which], s[f"{which}_ci"]
+    return fmt.format(value) if s["n"] == 1 else f"{fmt.format(value)} [{fmt.format(lo)}, {fmt.format(hi)}]"
+
+
+def _params(runs: list[dict]) -> tuple[str, str]:
+    p = next((r["params"] for r in runs if r["params"]), None)
+    if not p:
+        return "n/a", "n/a"
+
+    def fmt(counts):
+        parts = ", ".join(f"{k} {v:,}" for k, v in counts.items() if k != "total")
+        return f"{counts['total']:,} ({parts})"
+
+    return fmt(p["actor"]), fmt(p["critic"])
+
+
+def build_tables(groups: dict) -> tuple[list[str], dict]:
+    data = {}
+    for label, runs in groups.items():
+        data[label] = {key: stats.summarize([r["summary"][key] for r in runs]) for key, _, _ in COLUMNS}
+        data[label]["seeds"] = [r["config"].get("seed") for r in runs]
+        data[label]["env_steps"] = [r["summary"]["env_steps"] for r in runs]
+        data[label]["params"] = next((r["params"] for r in runs if r["params"]), None)
+    header = "| method | seeds | env steps / seed | " + " | ".join(h for _, h, _ in COLUMNS) + " | actor params | critic params |"
+    lines = ["### Mean across seeds [95% bootstrap CI]", "", header, "|" + " --- |" * (len(COLUMNS) + 5)]
+    for label, runs in groups.items():
+        actor, critic = _params(runs)
+        steps = sorted(set(data[label]["env_steps"]))
+        lines.append(f"| {label} | {len(runs)} | {', '.join(f'{s:,}' for s in steps)} | "
+                     + " | ".join(_cell(data[label][k], f) for k, _, f in COLUMNS) + f" | {actor} | {critic} |")
+    lines += ["", "### Interquartile mean across seeds [95% bootstrap CI]", "",
+              "| method | " + " | ".join(h for _, h, _ in COLUMNS) + " |", "|" + " --- |" * (len(COLUMNS) + 1)]
+    for label in groups:
+        lines.append(f"| {label} | " + " | ".join(_cell(data[label][k], f, "iqm") for k, _, f in COLUMNS) + " |")
+    lines += ["", "### Per seed", "", "| method | seed | env steps | " + " | ".join(h for _, h, _ in COLUMNS) + " | run |",
+              "|" + " --- |" * (len(COLUMNS) + 4)]
+    for label, runs in groups.items():
+        for r in runs:
+            s = r["summary"]
+            cells = " | ".join("n/a" if not math.isfinite(s[k]) else f.format(s[k]) for k, _, f in COLUMNS)
+            lines.append(f"| {label} | {r['config'].get('seed')} | {s['env_steps']:,} | {cells} | `{r['name']}` |")
+    sweeps = sweep_throughput(groups)
+    if sweeps:
+        lines += ["", "### Sweep programs (all seeds of a method vmapped into one program)", "",
+                  "| method | sweep | members | device | env steps/s, all members | compile s | train s | eval s |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for label, name, sm in sweeps:
+            lines.append(f"| {label} | `{name}` | {len(sm['members'])} | {sm.get('device', '?')} | "
+                         f"{_num(sm.get('sps_total')):,.0f} | {_num(sm.get('compile_s')):.0f} | "
+                         f"{_num(sm.get('train_s')):.0f} | {_num(sm.get('eval_s')):.0f} |")
+    gym = [(label, r) for label, runs in groups.items() for r in runs if r["gymnasium"]]
+    if gym:
+        lines += ["", "### Deterministic policy in Gymnasium Walker2d-v4 (CPU MuJoCo) vs MJX", "",
+                  "| method | seed | Gymnasium return (mean ± sd) | episodes | MJX eval return | logged MJX eval return |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for label, r in gym:
+            g = r["gymnasium"]
+            mjx = g.get("mjx_return_mean")
+            lines.append(f"| {label} | {r['config'].get('seed')} | {g['gymnasium_return_mean']:.1f} ± "
+                         f"{g['gymnasium_return_std']:.1f} | {g['episodes']} | "
+                         f"{'n/a' if mjx is None else f'{mjx:.1f}'} | {_fmt_opt(g.get('logged_eval_return'))} |")
+    return lines, data
+
+
+def sweep_throughput(groups: dict) -> list[tuple]:
+    """(label, sweep dir, summary.json) of each sweep that a group's runs are members of."""
+    found = []
+    for label, runs in groups.items():
+        seen = dict.fromkeys(os.path.dirname(os.path.dirname(r["dir"])) for r in runs
+                             if os.path.basename(os.path.dirname(r["dir"])) == "members")
+        for sweep_dir in seen:
+            sm = _read_json(os.path.join(sweep_dir, "summary.json"))
+            if sm:
+                found.append((label, os.path.basename(sweep_dir), sm))
+    return found
+
+
+def _fmt_opt(value) -> str:
+    return "n/a" if value is None or not math.isfinite(value) else f"{value:.1f}"
+
+
+# ------------------------------------------------------------------ report
+
+
+def commands_text(paths, out_dir: str, argv) -> list[str]:
+    cmds = []
+    for base in dict.fromkeys([out_dir, *paths]):
+        path = os.path.join(base, "commands.txt")
+        if os.path.exists(path):
+            cmds += [c for c in open(path).read().splitlines() if c.strip()]
+        for root, dirs, files in os.walk(base):
+            dirs[:] = [d for d in dirs if d not in ("members", "checkpoints", "tb")]
+            if "sweep.json" in files:
+                cmd = (_read_json(os.path.join(root, "sweep.json")) or {}).get("command")
+                if cmd:
+                    cmds.append(" ".join(cmd))
+    cmds = list(dict.fromkeys(cmds))
+    cmds.append("python experiments/report.py " + " ".join(argv))
+    return cmds
+
+
+def write_report(paths, out_dir: str, window: int, argv, title: str | None = None) -> str:
+    runs = [load_run(d) for d in find_runs(paths)]
+    if not runs:
+        raise SystemExit(f"no runs (directories with config.json and metrics.jsonl) under {', '.join(paths)}")
+    os.makedirs(out_dir, exist_ok=True)
+    for r in runs:
+        r["name"] = os.path.relpath(r["dir"], out_dir)
+    groups = group_runs(runs)
+    figures = plot_all(groups, out_dir, window)
+    table, data = build_tables(groups)
+    env = runs[0]["config"].get("env", "?")
+    rel = lambda p: os.path.relpath(p, out_dir)  # noqa: E731
+    lines = [f"# {title or 'Classical vs quantum SAC'} on {env}", "",
+             "Regenerated from the run logs by `experiments/report.py`. Training-episode metrics (the paper's: "
+             "stochastic policy while training) are per seed, then mean and IQM across seeds with 95% "
+             "percentile-bootstrap intervals (10,000 resamples; with 5 seeds read them as rough). "
+             "`final eval return` is the deterministic (mean-action) policy on separate evaluation envs "
+             "at the end of training; `steps/s` counts env transitions summed over envs per second of "
+             "training (compile and evaluation excluded); `running speed` is the mean forward velocity "
+             "of the training episodes (in a sweep, per member: all members advance together, so the "
+             "program's total is that times the number of members, listed below the tables). Bands in "
+             "the figures are 95% bootstrap intervals of the mean across seeds. Parameter counts are "
+             "exact (`qdrl_jax.networks.count_params`).", "",
+             "## Commands", "", "```", *commands_text(paths, out_dir, argv), "```", "", "## Results", "", *table, ""]
+    lines += ["## Figures", ""]
+    for name in figures:
+        lines += [f"### {FIGURES[name]}", "", f"![{FIGURES[name]}]({name})", ""]
+    gifs = [(label, os.path.join(out_dir, f"{label.split(' ')[0]}.gif")) for label in groups]
+    gifs = [(label, path) for label, path in gifs if os.path.exists(path)]
+    if gifs:
+        lines += ["## Policies", ""]
+        for label, path in gifs:
+            lines += [f"**{label}**", "", f"![{label}]({rel(path)})", ""]
+    lines += ["## Runs", "", *[f"- {label}: " + ", ".join(f"`{r['name']}`" for r in rs) for label, rs in groups.items()], ""]
+    with open(os.path.join(out_dir, "REPORT.md"), "w") as f:
+        f.write("\n".join(lines))
+    with open(os.path.join(out_dir, "report.json"), "w") as f:
+        json.dump(_clean(data), f, indent=2)
+    return os.path.join(out_dir, "REPORT.md")
+
+
+def _clean(obj):
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("paths", nargs="+", help="results, sweep or run directories (searched recursively)")
+    parser.add_argument("--out", default=None, help="where to write REPORT.md and figures (default: first path)")
+    parser.add_argument("--window", type=int, default=100, help="episodes in the moving average (default: 100)")
+    parser.add_argument("--title", default=None, help="report title")
+    args = parser.parse_args(argv)
+    path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,278 @@
+"""`python -m qdrl_jax.circuit_diagram`: text drawing of the actor's circuit, and a PennyLane export.
+
+Both come from one gate list (``gates``), written from the circuit's definition in
+``qdrl_jax.quantum`` and not from its simulator, so that ``to_qnode`` checks the simulator
+against an independent implementation: PennyLane's default.qubit.
+
+    python -m qdrl_jax.circuit_diagram --n-qubits 4 --n-layers 2
+    python -m qdrl_jax.circuit_diagram --run RUN_DIR      # the trained circuit and its angles
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+ENTANGLERS = ("cz", "cnot")
+
+
+class Gate(NamedTuple):
+    name: str  # RX | RY | RZ | CZ | CNOT
+    wires: tuple[int, ...]  # CNOT: (control, target)
+    param: str  # "theta[l,i,k]", "lam[l,i]*x[i]" or "" (entanglers)
+    block: str  # the drawing's column group: "var l", "ring l" or "enc l"
+    index: tuple[int, ...] = ()  # into theta (l, i, k) or lam (l, i)
+
+
+def ring(n: int) -> list[tuple[int, int]]:
+    """(i, i+1 mod n) for i = 0..n-1; n=2 has one edge (both would be the same pair), n=1 none."""
+    return [] if n < 2 else [(0, 1)] if n == 2 else [(i, (i + 1) % n) for i in range(n)]
+
+
+def gates(n: int, L: int, entangler: str = "cz") -> list[Gate]:
+    """The circuit in application order (see qdrl_jax.quantum's docstring)."""
+    if entangler not in ENTANGLERS:
+        raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
+    out = []
+    for l in range(L + 1):
+        for i in range(n):
+            out += [Gate(r, (i,), f"theta[{l},{i},{k}]", f"var {l}", (l, i, k))
+                    for k, r in enumerate(("RX", "RY", "RZ"))]
+        if l == L:
+            break
+        out += [Gate(entangler.upper(), edge, "", f"ring {l}") for edge in ring(n)]
+        out += [Gate("RX", (i,), f"lam[{l},{i}]*x[{i}]", f"enc {l}", (l, i)) for i in range(n)]
+    return out
+
+
+def param_counts(n: int, L: int) -> dict[str, int]:
+    theta, lam = (L + 1) * n * 3, L * n
+    return {"theta": theta, "lam": lam, "total": theta + lam}
+
+
+def _columns(block: list[Gate]) -> list[list[Gate]]:
+    """Packs a block's gates into columns whose vertical spans don't overlap.
+
+    Single-qubit gates of a block act on distinct wires and CZs commute, so any packing is
+    the same circuit; a CNOT may only join the last column (disjoint from all gates there).
+    """
+    commute = all(g.name != "CNOT" for g in block)
+    cols: list[list[Gate]] = []
+    for g in block:
+        lo, hi = min(g.wires), max(g.wires)
+        fits = [c for c, col in enumerate(cols) if all(max(h.wires) < lo or min(h.wires) > hi for h in col)]
+        if not commute:
+            fits = [c for c in fits if c == len(cols) - 1]
+        if fits:
+            cols[fits[0]].append(g)
+        else:
+            cols.append([g])
+    return cols
+
+
+def draw(n: int, L: int, entangler: str = "cz") -> str:
+    """Text drawing: one row per qubit; each single-qubit column is one variational rotation
+    (RX, RY, RZ with angles theta[l, i, 0..2]) or the encoding RX(lam[l, i] * x_i)."""
+    rows = [""] * (2 * n - 1)  # qubit rows interleaved with spacer rows (for vertical lines)
+    head = ""
+    all_gates = gates(n, L, entangler)
+    for label in dict.fromkeys(g.block for g in all_gates):
+        block = [g for g in all_gates if g.block == label]
+        if label.startswith("var"):  # one column per rotation axis
+            cols = [[g for g in block if g.name == r] for r in ("RX", "RY", "RZ")]
+        else:
+            cols = _columns(block)
+        start = len(rows[0])
+        for col in cols:
+            rows = [r + c for r, c in zip(rows, _render_column(col, n))]
+        pad = max(len(label) + 1 - (len(rows[0]) - start), 0)  # room for the header label
+        rows = [r + ("-" if i % 2 == 0 else " ") * pad for i, r in enumerate(rows)]
+        head = head.ljust(start) + label
+    prefix = len(f"q{n - 1}: ")
+    lines = [" " * prefix + head]
+    for i, row in enumerate(rows):
+        lines.append((f"q{i // 2}: " if i % 2 == 0 else "").rjust(prefix) + row + (" <Z>" if i % 2 == 0 else ""))
+    return "\n".join(line.rstrip() for line in lines)
+
+
+def _render_column(col: list[Gate], n: int) -> list[str]:
+    """Cells of one column for all 2n-1 rows; all cells of a column share one width."""
+    sym = {}
+    for g in col:
+        if len(g.wires) == 1:
+            sym[2 * g.wires[0]] = "RX(x)" if g.param.startswith("lam") else g.name
+            continue
+        lo, hi = min(g.wires), max(g.wires)
+        for r in range(2 * lo, 2 * hi + 1):
+            sym[r] = "|"
+        if g.name == "CZ":
+            sym[2 * lo] = sym[2 * hi] = "*"
+        else:
+            sym[2 * g.wires[0]], sym[2 * g.wires[1]] = "@", "X"
+    w = max(len(s) for s in sym.values()) + 2
+    cells = []
+    for r in range(2 * n - 1):
+        fill = "-" if r % 2 == 0 else " "
+        s = sym.get(r)
+        cells.append(fill * w if s is None else s.center(w, fill))
+    return cells
+
+
+def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None) -> str:
+    """Drawing, gate order, parameter counts and (when given) the parameter values."""
+    counts = param_counts(n, L)
+    ent = entangler.upper()
+    pairs = ", ".join(f"{ent}({a},{b})" for a, b in ring(n)) or "none (1 qubit)"
+    text = [
+        f"Actor circuit: {n} qubit(s), {L} re-uploading layer(s), {ent} ring entangler",
+        "",
+        draw(n, L, entangler),
+        "",
+        "Gate order (|0...0> first):",
+        f"  for l in 0..{L - 1}: RX(theta[l,i,0]) RY(theta[l,i,1]) RZ(theta[l,i,2]) on every qubit i;",
+        f"                  ring {pairs};",
+        "                  RX(lam[l,i] * x_i) on every qubit i",
+        f"  then RX RY RZ(theta[{L},i,:]) on every qubit; read out <Z_i> on every qubit.",
+        "  x = tanh(normalised observation) (or tanh(encoder(observation)) with an encoder).",
+        "  RX(a) = exp(-i a X / 2) (PennyLane's convention); *-* is CZ, @-X is CNOT (control @).",
+        "",
+        f"Parameters: theta [{L + 1}, {n}, 3] = {counts['theta']}, lam [{L}, {n}] = {counts['lam']}, "
+        f"total {counts['total']}",
+    ]
+    if params is not None:
+        theta, lam = (np.asarray(params[k], np.float64) for k in ("theta", "lam"))
+        text += ["", f"Values (radians): per qubit, theta[l, i, :] (RX RY RZ) for l = 0..{L}, then lam[l, i]:"]
+        for i in range(n):
+            angles = "  ".join(" ".join(f"{a:+.3f}" for a in theta[l, i]) for l in range(L + 1))
+            scales = " ".join(f"{lam[l, i]:+.3f}" for l in range(L))
+            text.append(f"  q{i}: {angles}   lam {scales}")
+    return "\n".join(text) + "\n"
+
+
+def find_circuit_params(tree) -> dict | None:
+    """{"theta", "lam"} of the first circuit in a nested params dict (e.g. actor params)."""
+    if isinstance(tree, dict) or hasattr(tree, "items"):
+        if "theta" in tree and "lam" in tree:
+            return {"theta": np.asarray(tree["theta"]), "lam": np.asarray(tree["lam"])}
+        for value in tree.values():
+            found = find_circuit_params(value)
+            if found is not None:
+                return found
+    return None
+
+
+def write_circuit_diagram(run_dir: str, n_qubits: int, n_layers: int, params=None,
+                          entangler: str = "cz") -> str:
+    """Writes RUN_DIR/circuit.txt; `params` may be {"theta", "lam"} or a whole params tree."""
+    if params is not None:
+        params = find_circuit_params(params)
+    path = os.path.join(run_dir, "circuit.txt")
+    os.makedirs(run_dir, exist_ok=True)
+    with open(path, "w") as f:
+        f.write(describe(n_qubits, n_layers, entangler, params))
+    return path
+
+
+def to_qnode(theta, lam, entangler: str = "cz"):
+    """The circuit with these parameters as a PennyLane QNode x -> tuple of <Z_i>.
+
+    default.qubit with the numpy/autograd interface (its jax interface breaks on jax>=0.11);
+    x is [n] or [batch, n] (PennyLane parameter broadcasting).
+    """
+    import pennylane as qml
+
+    theta, lam = np.asarray(theta, np.float64), np.asarray(lam, np.float64)
+    L, n = lam.shape
+    ops = {"RX": qml.RX, "RY": qml.RY, "RZ": qml.RZ, "CZ": qml.CZ, "CNOT": qml.CNOT}
+    circuit_gates = gates(n, L, entangler)
+
+    def angle(g: Gate, x):
+        return theta[g.index] if len(g.index) == 3 else lam[g.index] * x[..., g.index[1]]
+
+    @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
+    def circuit(x):
+        for g in circuit_gates:
+            if g.param:
+                ops[g.name](angle(g, x), wires=g.wires[0])
+            else:
+                ops[g.name](wires=list(g.wires))
+        return tuple(qml.expval(qml.PauliZ(i)) for i in range(n))
+
+    return circuit
+
+
+def _run_params(run_dir: str):
+    """(n, L, entangler, {"theta", "lam"} or None) of a run: from its latest checkpoint if any."""
+    from qdrl_jax.config import Config
+
+    config = Config.from_dict(json.loads(Path(run_dir, "config.json").read_text()))
+    entangler = getattr(config, "entangler", "cz")
+    if not config.quantum:
+        raise ValueError(f"{run_dir} trained a classical actor (no circuit)")
+    params = _checkpoint_circuit(os.path.join(run_dir, "checkpoints"))
+    if params is not None:
+        L, n = params["lam"].shape
+        return n, L, entangler, params
+    from qdrl_jax.sac import resolve_qubits
+    from qdrl_jax.train import make_env
+
+    n, _ = resolve_qubits(config, make_env(config).observation_size)
+    return n, config.n_layers, entangler, None
+
+
+def _checkpoint_circuit(directory: str):
+    """theta/lam of the latest checkpoint's actor, read alone (the checkpoint's metadata gives
+    their shapes, so neither the env nor the replay buffer is needed)."""
+    if not os.path.isdir(directory):
+        return None
+    import jax
+    import orbax.checkpoint as ocp
+
+    # The PyTree handler (what StandardSave writes through) is named so that metadata loads.
+    manager = ocp.CheckpointManager(os.path.abspath(directory), item_handlers=ocp.PyTreeCheckpointHandler())
+    try:
+        step = manager.latest_step()
+        if step is None:
+            return None
+        meta = manager.item_metadata(step)
+        meta = getattr(meta, "tree", meta)
+        circuit = meta["sac"]["actor_params"]["params"]["circuit"]
+        cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])  # not the trainer's device
+        item = {"sac": {"actor_params": {"params": {"circuit": {
+            k: jax.ShapeDtypeStruct(tuple(circuit[k].shape), circuit[k].dtype, sharding=cpu)
+            for k in ("theta", "lam")}}}}}
+        restored = manager.restore(step, args=ocp.args.PyTreeRestore(
+            item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
+        return {k: np.asarray(v) for k, v in restored["sac"]["actor_params"]["params"]["circuit"].items()}
+    finally:
+        manager.close()
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m qdrl_jax.circuit_diagram",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--n-qubits", type=int, default=4)
+    parser.add_argument("--n-layers", type=int, default=2)
+    parser.add_argument("--entangler", choices=ENTANGLERS, default="cz")
+    parser.add_argument("--run", default=None, help="run directory: draw its circuit and trained angles")
+    args = parser.parse_args(argv)
+    if args.run:
+        try:
+            n, L, entangler, params = _run_params(args.run)
+        except (FileNotFoundError, ValueError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+    else:
+        n, L, entangler, params = args.n_qubits, args.n_layers, args.entangler, None
+    print(describe(n, L, entangler, params), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,67 @@
+"""Circuit drawing and PennyLane export: every gate drawn, and PennyLane agrees with our simulator."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qdrl_jax import circuit_diagram as cd
+from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.config import Config
+
+
+def random_params(n, L, seed=0):
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(0, 2 * np.pi, (L + 1, n, 3)).astype(np.float32)
+    return theta, rng.normal(size=(L, n)).astype(np.float32)
+
+
+# (4, 2) runs the state vector, (6, 1) the light cone (2L+1 < n), (3, 2, cnot) the CNOT ring.
+@pytest.mark.parametrize("n,L,entangler", [(4, 2, "cz"), (6, 1, "cz"), (3, 2, "cnot"), (2, 1, "cz")])
+def test_qnode_matches_simulator(n, L, entangler):
+    pytest.importorskip("pennylane")
+    from qdrl_jax import quantum
+
+    theta, lam = random_params(n, L)
+    x = np.random.default_rng(1).uniform(-1, 1, (5, n)).astype(np.float32)
+    ours = np.asarray(quantum.expvals(x, theta, lam, entangler=entangler))
+    qnode = cd.to_qnode(theta, lam, entangler)
+    np.testing.assert_allclose(np.stack(qnode(x), -1), ours, atol=1e-5)
+    np.testing.assert_allclose(np.stack(qnode(x[0]), -1), ours[0], atol=1e-5)  # unbatched input
+
+
+def test_drawing_lists_every_gate(tmp_path):
+    n, L = 3, 2
+    rows = cd.draw(n, L).splitlines()
+    qubit_rows = [r for r in rows if r.lstrip().startswith("q")]
+    assert len(qubit_rows) == n
+    for row in qubit_rows:  # L+1 variational layers; L encodings; each qubit is in 2 ring CZs per layer
+        assert row.count("RY") == row.count("RZ") == L + 1
+        assert row.count("RX(x)") == L and row.count("RX") == 2 * L + 1
+        assert row.count("*") == 2 * L and row.endswith("<Z>")
+    assert all(f"ring {l}" in rows[0] and f"enc {l}" in rows[0] for l in range(L))
+    assert len(cd.gates(n, L)) == (L + 1) * n * 3 + L * (n + n)
+    assert len(cd.gates(2, 1)) == 2 * 3 * 2 + 1 + 2  # n=2: a single CZ
+    cnot = [r for r in cd.draw(n, L, "cnot").splitlines() if r.lstrip().startswith("q")]
+    assert sum(r.count("@") for r in cnot) == sum(r.count("-X-") for r in cnot) == n * L
+
+    theta, lam = random_params(n, L)
+    path = cd.write_circuit_diagram(str(tmp_path), n, L, params={"params": {"circuit": {"theta": theta, "lam": lam}}})
+    text = Path(path).read_text()
+    assert "theta [3, 3, 3] = 27, lam [2, 3] = 6, total 33" in text
+    assert f"{theta[2, 1, 2]:+.3f}" in text and f"{lam[1, 2]:+.3f}" in text
+
+
+def test_cli_reads_trained_circuit_from_checkpoint(tmp_path, capsys):
+    # The actor-params path of a real run's checkpoint; other TrainState fields are not read.
+    theta, lam = random_params(5, 2)
+    (tmp_path / "config.json").write_text(Config(quantum=True, n_layers=2).to_json())
+    ckpt = Checkpointer(str(tmp_path / "checkpoints"))
+    ckpt.save(3, {"sac": {"actor_params": {"params": {"circuit": {"theta": theta, "lam": lam},
+                                                      "head": {"kernel": np.zeros((5, 4), np.float32)}}}}})
+    ckpt.close()
+    assert cd.main(["--run", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "5 qubit(s), 2 re-uploading layer(s)" in out and f"{theta[0, 4, 1]:+.3f}" in out

@@ -1,0 +1,70 @@
+"""Policy videos: an untrained walker renders headless to decodable MP4/GIF of the right shape."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from qdrl_jax import render
+from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.config import Config
+from qdrl_jax.sac import make_sac
+from qdrl_jax.train import make_env, with_env_defaults
+
+TINY = {"env": "walker2d", "num_envs": 2, "batch_size": 8, "updates_per_step": 1, "learning_starts": 8,
+        "buffer_size": 64, "steps_per_chunk": 2, "total_steps": 8, "hidden": (8, 8), "eval_episodes": 1,
+        "episode_length": 10}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    reason = render.gl_unavailable_reason()
+    if reason:
+        pytest.skip(f"no headless OpenGL: {reason}")
+    out = tmp_path_factory.mktemp("run")
+    config = with_env_defaults(Config(), {**TINY, "out": str(out)})
+    (out / "config.json").write_text(config.to_json())
+    # render reads only the TrainState fields `sac` and `env_steps`, so a checkpoint of just those
+    # stands in for a training run's (building a TrainState means tracing the trainer's init: ~10 s).
+    env = make_env(config)
+    sac = make_sac(config, env.observation_size, env.action_size)
+    ckpt = Checkpointer(str(out / "checkpoints"))
+    ckpt.save(1, {"sac": jax.jit(sac.init)(jax.random.PRNGKey(0)), "env_steps": np.int32(8)})
+    ckpt.close()
+    return str(out)
+
+
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # ffmpeg's subprocess, exec'd at once
+def test_render_writes_decodable_videos(run_dir):
+    import imageio.v2 as imageio
+    import imageio.v3 as iio
+
+    paths = render.render_run(run_dir, episodes=2, max_steps=5, width=64, height=48, stride=1,
+                              gif_downsample=2, log=lambda *_: None)
+    summary = json.loads(Path(paths[-1]).read_text())
+    lengths = [e["length"] for e in summary["episodes"]]
+    assert len(lengths) == 2 and all(1 <= n <= 5 for n in lengths)
+    frames = sum(n + 1 for n in lengths)  # stride 1: every state from the reset to the episode's end
+    assert summary["frames"] == frames
+    gif = iio.imread(next(p for p in paths if p.endswith(".gif")), index=None)
+    assert gif.shape[:3] == (frames, 24, 32)
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        assert not any(p.endswith(".mp4") for p in paths)
+        return
+    with imageio.get_reader(next(p for p in paths if p.endswith(".mp4"))) as reader:
+        mp4 = np.stack([frame for frame in reader])  # not list(): its len() is inf
+    assert mp4.shape == (frames, 48, 64, 3)
+    assert mp4.std() > 10  # a scene, not a blank frame
+    assert all(os.path.getsize(p) > 0 for p in paths)
+
+
+def test_cli_rejects_a_directory_without_a_run(tmp_path, capsys):
+    assert render.main([str(tmp_path)]) == 2
+    assert "no config.json" in capsys.readouterr().err

@@ -1,0 +1,149 @@
+"""Across-seed statistics against direct numpy calculations, and the report built from small logs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from qdrl_jax import stats
+from qdrl_jax.config import Config
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load_report():
+    spec = importlib.util.spec_from_file_location("report", os.path.join(ROOT, "experiments", "report.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("n", range(1, 14))
+def test_iqm_is_the_mean_of_the_middle_half(n):
+    x = np.random.default_rng(n).normal(size=n) * 10
+    assert stats.iqm(x) == pytest.approx(scipy.stats.trim_mean(x, 0.25))
+    ranks = np.argsort(np.argsort(x))  # rank of each value; keep ranks in [n//4, n - n//4)
+    keep = (ranks >= n // 4) & (ranks < n - n // 4)
+    assert stats.iqm(x) == pytest.approx(x[keep].mean())
+
+
+def test_iqm_ignores_outliers_the_mean_does_not():
+    x = np.arange(8.0)
+    spoiled = x.copy()
+    spoiled[-1] = 1e9  # one diverged seed
+    assert stats.iqm(spoiled) == stats.iqm(x) == np.mean([2, 3, 4, 5])
+    assert np.mean(spoiled) > 1e8
+
+
+def hand_bootstrap(x, stat, n_boot, confidence, seed):
+    rng = np.random.default_rng(seed)
+    values = [stat(x[rng.integers(0, len(x), size=len(x))]) for _ in range(n_boot)]
+    tail = 100 * (1 - confidence) / 2
+    return np.percentile(values, tail), np.percentile(values, 100 - tail)
+
+
+@pytest.mark.parametrize("stat", [np.mean, stats.iqm, lambda v: float(np.max(v) - np.min(v))],
+                         ids=["mean", "iqm", "range_without_axis"])
+def test_bootstrap_matches_a_hand_written_loop(stat):
+    x = np.random.default_rng(7).gamma(2.0, 3.0, size=9)
+    got = stats.bootstrap_ci(x, stat, n_boot=2000, confidence=0.9, seed=11)
+    want = hand_bootstrap(x, stat, 2000, 0.9, 11)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+def test_bootstrap_interval_properties():
+    x = np.random.default_rng(0).normal(5.0, 2.0, size=20)
+    lo, hi = stats.bootstrap_ci(x, seed=1)
+    lo50, hi50 = stats.bootstrap_ci(x, seed=1, confidence=0.5)
+    assert x.min() <= lo < lo50 < x.mean() < hi50 < hi <= x.max()
+    assert stats.bootstrap_ci([3.0]) == (3.0, 3.0)
+    assert all(np.isnan(stats.bootstrap_ci([])))
+    s = stats.summarize([1.0, 2.0, float("nan"), 4.0])
+    assert s["n"] == 3 and s["mean"] == pytest.approx(7 / 3) and len(s["values"]) == 4
+
+
+def test_moving_average_is_the_trailing_mean():
+    x = np.random.default_rng(2).normal(size=30)
+    want = [x[max(0, i - 4):i + 1].mean() for i in range(30)]
+    np.testing.assert_allclose(stats.moving_average(x, 5), want)
+
+
+# ------------------------------------------------------------------ report from a small fixture
+
+GIF_1X1 = (b"GIF89a\x01\x00\x01\x00\x80\x00\x00\x00\x00\x00\xff\xff\xff!\xf9\x04\x01\x00\x00\x00\x00,"
+           b"\x00\x00\x00\x00\x01\x00\x01\x00\x00\x02\x02D\x01\x00;")
+PARAMS = {"classical": {"actor": {"mlp": 73484, "total": 73484}, "critic": {"mlp": 140290, "total": 140290}},
+          "quantum": {"actor": {"circuit": 187, "head": 216, "total": 403}, "critic": {"mlp": 140290, "total": 140290}}}
+
+
+def write_run(run_dir, quantum: bool, seed: int, rng) -> dict:
+    """A run directory as cli.run or a sweep member writes it, with random but known contents."""
+    os.makedirs(run_dir)
+    config = Config(env="walker2d", quantum=quantum, seed=seed, out=str(run_dir), total_steps=4000)
+    (run_dir / "config.json").write_text(config.to_json())
+    (run_dir / "params.json").write_text(json.dumps(PARAMS["quantum" if quantum else "classical"]))
+    n = int(rng.integers(20, 40))
+    returns = rng.normal(300 if quantum else 200, 50, size=n)
+    steps = np.sort(rng.choice(np.arange(100, 4000), size=n, replace=False))
+    lines = ["episode,env_steps,return,length,forward_velocity"]
+    lines += [f"{i},{s},{r},{int(rng.integers(10, 1000))},{rng.normal(1.0, 0.2)}" for i, (s, r) in enumerate(zip(steps, returns))]
+    (run_dir / "episodes.csv").write_text("\n".join(lines) + "\n")
+    rows = []
+    for c in range(1, 5):
+        row = {"chunk": c, "env_steps": 1000 * c, "episodes": c * n // 4, "avg_return": float(rng.normal(250, 30)),
+               "sps": float(rng.uniform(1e4, 2e4)), "wall_s": 10.0 * c}
+        if c % 2 == 0:
+            row["eval_return"] = float(rng.normal(280, 20))
+        rows.append(row)
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return {"episodes": n, "avg_return": returns.mean(), "max_return": returns.max(), "eval": rows[-1]["eval_return"]}
+
+
+def test_report_regenerates_table_and_figures(tmp_path):
+    rng = np.random.default_rng(0)
+    results = tmp_path / "results"
+    truth = {"classical": [], "quantum": []}
+    # Classical as a sweep's members, quantum as plain train run directories.
+    for seed in range(3):
+        truth["classical"].append(write_run(results / "classical" / "members" / f"c0-s{seed}", False, seed, rng))
+        truth["quantum"].append(write_run(results / "runs" / f"walker2d-quantum-{seed}", True, seed, rng))
+    (results / "classical" / "sweep.json").write_text(json.dumps({"command": ["python", "-m", "qdrl_jax.sweep", "--seeds", "3"]}))
+    (results / "quantum.gif").write_bytes(GIF_1X1)
+
+    report = load_report()
+    assert report.main([str(results), "--window", "5"]) == 0
+    text = (results / "REPORT.md").read_text()
+    import matplotlib.image
+
+    for name in report.FIGURES:
+        path = results / name
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 1000
+        image = matplotlib.image.imread(str(path))
+        assert image.shape[0] > 100 and image.shape[1] > 100 and image.std() > 0  # not blank
+        assert f"]({name})" in text
+
+    data = json.loads((results / "report.json").read_text())
+    assert list(data) == ["classical", "quantum"]
+    for label, runs in truth.items():
+        row = next(line for line in text.splitlines() if line.startswith(f"| {label} | 3 |"))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        episodes = np.mean([r["episodes"] for r in runs])
+        avg = np.mean([r["avg_return"] for r in runs])
+        best = np.mean([r["max_return"] for r in runs])
+        assert cells[3].startswith(f"{episodes:.0f} [") and cells[4].startswith(f"{avg:.1f} [")
+        assert cells[5].startswith(f"{best:.1f} [")
+        assert cells[6].startswith(f"{np.mean([r['eval'] for r in runs]):.1f} [")
+        assert cells[-2].startswith(f"{PARAMS[label]['actor']['total']:,} (")
+        s = data[label]["avg_return"]
+        per_seed = [r["avg_return"] for r in runs]
+        assert s["values"] == pytest.approx(per_seed)
+        assert min(per_seed) <= s["mean_ci"][0] <= s["mean"] <= s["mean_ci"][1] <= max(per_seed)
+        for r in runs:  # the per-seed table
+            assert f"{r['avg_return']:.1f} | {r['max_return']:.1f}" in text
+    assert "python -m qdrl_jax.sweep --seeds 3" in text
+    assert "quantum.gif" in text and "classical.gif" not in text

@@ -1,0 +1,148 @@
+"""Sweeps: every member of one vmapped program is the run that its seed and config give alone.
+
+What holds exactly and what only closely (XLA:CPU, jax 0.10): the random prefill (env, RNG
+streams, replay ring, observation statistics) is bit-identical under vmap, as are every
+integer count. The SAC updates are not: XLA compiles the batched program with other fusions
+(the gradient reductions fused with Adam's update into different YNNPACK/loop kernels, scalar
+factors folded in another order), which moves some parameters by a float32 ulp from the first
+update on (checked op by op: every forward pass and plain gradient still matches), and
+the closed RL loop then amplifies that chaotically (about 1e-2 relative after a few hundred
+updates). So the comparison runs few updates and uses a tolerance far below the effect of the
+swept hyper-parameter, which the test also checks.
+"""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from qdrl_jax import sweep
+from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.config import Config
+from qdrl_jax.runlog import read_jsonl
+from qdrl_jax.sac import default_hparams
+from qdrl_jax.train import with_env_defaults
+
+LRS = (3e-3, 3e-4)
+SEEDS = (0, 1)
+CHUNKS, EVAL_EVERY = 3, 2  # segments of 2 chunks: the second one is the masked short tail
+# LLVM's optimisation level changes how fast the code runs, not what the HLO computes; level 0
+# halves XLA:CPU compile times, which dominate these tests.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
+def point(**kw) -> Config:
+    # 10 steps x 4 updates per chunk keep the run short enough that roundoff stays small.
+    return with_env_defaults(Config(), {"env": "point", "steps_per_chunk": 10, "total_steps": 512 + 16 * 10 * CHUNKS,
+                                        "eval_every": EVAL_EVERY, "eval_episodes": 4, **kw})
+
+
+def alone(trainer, config: Config):
+    """The single run as cli.run drives it: PRNGKey(seed) split, one jitted chunk at a time."""
+    k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
+    fns = _jitted(trainer)
+    state = fns["init"](k_train, default_hparams(config))
+    prefill = state
+    evals = {}
+    for c in range(1, trainer.num_chunks + 1):
+        state, _ = fns["chunk"](state)
+        if c % config.eval_every == 0 or c == trainer.num_chunks:
+            evals[c] = np.asarray(fns["evaluate"](state, jax.random.fold_in(k_eval, c))["return"])
+    return prefill, state, evals
+
+
+_CACHE: dict = {}
+
+
+def _jitted(trainer):
+    # One compile per function shared by all members: hparams enter as arguments, not constants.
+    if id(trainer) not in _CACHE:
+        _CACHE[id(trainer)] = {name: jax.jit(getattr(trainer, name), compiler_options=FAST_COMPILE)
+                               for name in ("init", "chunk", "evaluate")}
+    return _CACHE[id(trainer)]
+
+
+def leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_members_equal_their_runs_alone(tmp_path):
+    config = point(out=str(tmp_path / "sweep"))
+    sw = sweep.make_sweep(config, {"actor_lr": list(LRS)}, SEEDS, compiler_options=FAST_COMPILE)
+    assert [(m.config.actor_lr, m.seed) for m in sw.members] == [(lr, s) for lr in LRS for s in SEEDS]
+    assert sw.num_segments == 2 and sw.trainer.num_chunks == CHUNKS
+    batched_prefill = sw.init(sw.train_keys, sw.hparams)
+    lines = []
+    summary = sweep.run_sweep(config, sweep=sw, log=lambda *_: None, progress=lines.append)
+    assert len(lines) == sw.num_segments and "segment 2/2" in lines[-1]
+
+    out = tmp_path / "sweep"
+    finals = {}
+    for m in sw.members:
+        run_dir = out / "members" / m.name
+        saved = json.loads((run_dir / "config.json").read_text())
+        assert saved["seed"] == m.seed and saved["actor_lr"] == m.config.actor_lr
+        prefill, state, evals = alone(sw.trainer, m.config)
+        # Exact: everything before the first SAC update.
+        for a, b in zip(leaves(prefill), leaves(sweep.member_slice(batched_prefill, m.index))):
+            np.testing.assert_array_equal(a, b)
+        rows = read_jsonl(str(run_dir / "metrics.jsonl"))
+        assert [r["chunk"] for r in rows] == list(range(1, CHUNKS + 1))
+        assert [r["env_steps"] for r in rows] == [512 + 160 * c for c in range(1, CHUNKS + 1)]
+        assert rows[-1]["episodes"] == int(state.episodes)
+        logged = {r["chunk"]: r["eval_return"] for r in rows if "eval_return" in r}
+        assert sorted(logged) == sorted(evals) == [EVAL_EVERY, CHUNKS]
+        for c, ret in evals.items():
+            np.testing.assert_allclose(logged[c], ret.mean(), rtol=1e-4)
+        # Close: the member's final checkpoint against the state of the run alone.
+        ckpt = Checkpointer(str(run_dir / "checkpoints"))
+        restored = ckpt.restore(ckpt.latest_step(), jax.eval_shape(sw.trainer.init, jax.random.PRNGKey(0)))
+        ckpt.close()
+        assert int(restored.chunk) == CHUNKS and int(restored.env_steps) == int(state.env_steps)
+        for a, b in zip(leaves(state.sac.actor_params) + leaves(state.sac.critic_params),
+                        leaves(restored.sac.actor_params) + leaves(restored.sac.critic_params)):
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
+        assert float(restored.sac.hparams["actor_lr"]) == np.float32(m.config.actor_lr)
+        finals[m.name] = np.concatenate([x.ravel() for x in leaves(state.sac.actor_params)])
+
+    # The tolerance is far below what the swept learning rate changes.
+    for seed in SEEDS:
+        gap = np.max(np.abs(finals[f"c0-s{seed}"] - finals[f"c1-s{seed}"]))
+        assert gap > 1e-3, gap
+
+    written = json.loads((out / "summary.json").read_text())
+    assert [c["label"] for c in written["configs"]] == [f"actor_lr={lr:g}" for lr in LRS]
+    for c in summary["configs"]:
+        finals_c = [m["final_eval_return"] for m in summary["members"] if m["config_index"] == c["config_index"]]
+        assert c["final_eval_return"]["mean"] == pytest.approx(np.mean(finals_c))
+        lo, hi = c["final_eval_return"]["mean_ci"]
+        assert min(finals_c) <= lo <= hi <= max(finals_c)
+    meta = json.loads((out / "sweep.json").read_text())
+    assert meta["grid"] == {"actor_lr": list(LRS)} and meta["seeds"] == list(SEEDS)
+
+
+def test_cli_parses_grids_and_rejects_static_sweeps(capsys):
+    config, grid, seeds, _ = sweep.parse_args(
+        ["--env", "point", "--seeds", "3", "--seed", "4", "--actor-lr", "3e-4,1e-3", "--tau", "0.01,0.02",
+         "--num-envs", "8", "--quantum"])
+    assert grid == {"actor_lr": [3e-4, 1e-3], "tau": [0.01, 0.02]} and seeds == [4, 5, 6]
+    assert config.quantum and config.num_envs == 8 and config.actor_lr == 3e-4 and config.gamma == 0.95
+    members = sweep.plan(config, grid, seeds)
+    assert len(members) == 12 and len({(m.config.actor_lr, m.config.tau, m.seed) for m in members}) == 12
+    assert sweep.parse_args(["--seeds", "2,7"])[2] == [2, 7]
+    assert sweep.main(["--env", "point", "--num-envs", "8,16"]) == 2
+    assert "num_envs is static" in capsys.readouterr().err
+    with pytest.raises(sweep.SweepError, match="cannot sweep batch_size"):
+        sweep.plan(config, {"batch_size": [32, 64]}, [0])
+    with pytest.raises(sweep.SweepError, match="distinct"):
+        sweep.plan(config, {}, [1, 1])
+
+
+def test_segments_must_line_up_with_evaluations():
+    config = point(eval_every=2, total_steps=512 + 160 * 6)  # 6 chunks: evaluations after 2, 4 and 6
+    with pytest.raises(sweep.SweepError, match="must divide"):
+        sweep.make_sweep(config, {}, [0], segment_chunks=4)
+    assert sweep.make_sweep(config, {}, [0]).segment_chunks == 2
