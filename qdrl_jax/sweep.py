@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qdrl_jax import networks, stats
+from qdrl_jax import networks, sharding, stats
 from qdrl_jax.config import ENV_DEFAULTS, VMAPPABLE, Config
 from qdrl_jax.runlog import RunLog, completed_episodes
 from qdrl_jax.sac import default_hparams
@@ -218,11 +218,12 @@ class _MemberLog:
 
 def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,
               checkpoints: bool = True, command: list | None = None, log=print, progress=None,
-              sweep: Sweep | None = None) -> dict:
+              sweep: Sweep | None = None, devices=None) -> dict:
     """Train the whole grid into config.out; returns the summary also written to summary.json.
 
     ``sweep``: a ``make_sweep`` result to use (and reuse the compiled init of) instead of building one
-    from config, grid, seeds and segment_chunks.
+    from config, grid, seeds and segment_chunks. ``devices``: where the members run, sharded along
+    the member axis (default: every local device that divides the member count evenly).
     """
     progress = progress or (lambda line: print(line, file=sys.stderr, flush=True))
     out_dir = config.out or os.path.join("runs", f"sweep-{config.env}-{config.kind}-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -241,8 +242,11 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
             f.write(dataclasses.replace(m.config, out=run_dir).to_json())
         logs.append(_MemberLog(m, run_dir))
 
+    mesh = sharding.mesh_for(m_count, devices)
+    eval_keys = sharding.shard_leading(sweep.eval_keys, mesh)
     t_start = time.perf_counter()
-    state = jax.block_until_ready(sweep.init(sweep.train_keys, sweep.hparams))
+    state = sweep.init(*sharding.shard_leading((sweep.train_keys, sweep.hparams), mesh))
+    state = jax.block_until_ready(sharding.shard_leading(state, mesh))
     init_s = time.perf_counter() - t_start
     counts = {"actor": networks.count_params(member_slice(state.sac.actor_params, 0)),
               "critic": networks.count_params(member_slice(state.sac.critic_params, 0))}
@@ -255,16 +259,18 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         "members": [{"name": m.name, "seed": m.seed, "config_index": m.config_index, "label": m.label,
                      "hparams": m.swept} for m in members],
         "params": counts, "command": command, "device": jax.devices()[0].device_kind,
+        "num_devices": int(mesh.devices.size),
     }
     with open(os.path.join(out_dir, "sweep.json"), "w") as f:
         json.dump(meta, f, indent=2)
     log(f"sweep {out_dir}: {config.env} {config.kind}, {m_count} members "
         f"({len(members) // len(seeds)} configs x {len(seeds)} seeds), {trainer.num_chunks} chunks in "
-        f"{sweep.num_segments} segments of {sweep.segment_chunks}; init+prefill {init_s:.1f} s")
+        f"{sweep.num_segments} segments of {sweep.segment_chunks} on {mesh.devices.size} device(s); "
+        f"init+prefill {init_s:.1f} s")
 
     t0 = time.perf_counter()
     segment = sweep.segment.lower(state, jnp.int32(sweep.segment_chunks)).compile()
-    evaluate = sweep.evaluate.lower(state, sweep.eval_keys, jnp.int32(0)).compile()
+    evaluate = sweep.evaluate.lower(state, eval_keys, jnp.int32(0)).compile()
     compile_s = time.perf_counter() - t0
     log(f"compiled segment ({sweep.segment_chunks} chunks x {config.steps_per_chunk} steps x "
         f"{config.num_envs} envs x {m_count} members) and evaluation in {compile_s:.1f} s")
@@ -285,7 +291,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
             evals = None
             if end == trainer.num_chunks or (config.eval_every and end % config.eval_every == 0):
                 t0 = time.perf_counter()
-                evals = jax.device_get(evaluate(state, sweep.eval_keys, jnp.int32(end)))
+                evals = jax.device_get(evaluate(state, eval_keys, jnp.int32(end)))
                 eval_s += time.perf_counter() - t0
             sps = n_active * per_chunk / dt
             for i, ml in enumerate(logs):
@@ -431,6 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--segment-chunks", type=int, default=None,
                         help="chunks per compiled call; the host logs between calls (default: --eval-every, "
                              "else about 20 segments per run)")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="use the first N local devices, members sharded over them (default: all that "
+                             "divide the member count)")
     parser.add_argument("--checkpoints", action=argparse.BooleanOptionalAction, default=True,
                         help="save each member's final training state (default: True)")
     return parser
@@ -475,8 +484,9 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         config, grid, seeds, args = parse_args(argv)
+        devices = jax.devices()[:args.devices] if args.devices else None
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
-                  command=["python", "-m", "qdrl_jax.sweep", *argv])
+                  command=["python", "-m", "qdrl_jax.sweep", *argv], devices=devices)
     except SweepError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
