@@ -184,9 +184,10 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
 
 def mode_profile(args) -> dict:
     overrides = json.loads(args.overrides)
-    rows = [profile_kind(False, overrides), profile_kind(True, overrides, unrolls=(1, 8))]
+    unrolls = tuple(int(u) for u in args.unrolls.split(","))
+    rows = [profile_kind(False, overrides, unrolls), profile_kind(True, overrides, unrolls)]
     keys = [k for k in rows[0] if k != "kind"]
-    print(f"\nper-part time, walker2d, 128 envs, 32 updates/step, batch 128 ({device_name()}), ms")
+    print(f"\nper-part time per env step, walker2d, brax config {overrides or ''} ({device_name()}), ms")
     print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
     for k in keys:
         print(f"{k:<30}" + "".join(f"{1e3 * r[k]:>12.3f}" if k in r else f"{'-':>12}" for r in rows))
@@ -200,6 +201,7 @@ def main() -> None:
     parser.add_argument("--evals", type=int, default=10)
     parser.add_argument("--seconds", type=float, default=float("inf"), help="training-time budget (quantum)")
     parser.add_argument("--overrides", default="{}", help="JSON dict of Config overrides")
+    parser.add_argument("--unrolls", default="1,8", help="update_unroll values timed by profile")
     parser.add_argument("--out", default="bench_out/sac.json")
     args = parser.parse_args()
     result = {"mode": args.mode, "device": device_name(), "jax": jax.__version__,

@@ -1,0 +1,239 @@
+"""Benchmark the re-uploading circuit simulators (see experiments/NOTES_circuit.md).
+
+Times forward and forward+backward (grad of the output sum w.r.t. x, theta, lam) of
+  (a) n=17, L=2, B in {1, 32, 256, 1024}: statevector, gate_by_gate, pennylane, lightcone
+  (b) n=17, L=2, B=4096: lightcone, statevector (pennylane if it ran at B=1024)
+  (c) lightcone at n in {17, 64, 244}, B in {256, 4096}
+  (sweep) n=17, L=2, B=256: statevector chunk sizes, lightcone group sizes
+and prints each median time beside its bandwidth floor (NOTES_circuit.md counts the passes)
+measured against this device's copy bandwidth.
+
+    python experiments/bench_circuit.py [--quick] [--out PATH.json] [--no-pennylane] [--sections a,b,c,sweep]
+"""
+
+import argparse
+import functools
+import json
+import math
+import platform
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from qdrl_jax import quantum as Q  # noqa: E402
+from qdrl_jax.quantum import lightcone as lc  # noqa: E402
+from qdrl_jax.quantum import statevector as sv  # noqa: E402
+from qdrl_jax.quantum.gates import ring_edges  # noqa: E402
+
+warnings.filterwarnings("ignore", message="Explicitly requested dtype")  # PennyLane's complex128 casts
+ROTATE = 4  # distinct input batches cycled through, so no call sees the previous inputs
+
+
+def block(tree):
+    return jax.block_until_ready(tree)
+
+
+def time_calls(fn, inputs, min_repeats=5, max_repeats=50, budget_s=1.0):
+    """(median seconds, compile+first-run seconds); inputs are rotated between calls."""
+    t0 = time.perf_counter()
+    block(fn(*inputs[0]))
+    compile_s = time.perf_counter() - t0
+    block(fn(*inputs[1 % len(inputs)]))  # warm-up apart from the measurement
+    times, start = [], time.perf_counter()
+    while len(times) < max_repeats and (len(times) < min_repeats or time.perf_counter() - start < budget_s):
+        args = inputs[len(times) % len(inputs)]
+        t = time.perf_counter()
+        block(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), compile_s
+
+
+def copy_bandwidth(nbytes):
+    """Bytes read + written per second by a large elementwise device-to-device pass."""
+    bufs = [jnp.full((nbytes // 4,), float(i + 1), jnp.float32) for i in range(2)]
+    f = jax.jit(lambda a: a * 1.0001)  # a scale, so the copy cannot be elided
+    t, _ = time_calls(f, [(b,) for b in bufs], min_repeats=10, budget_s=0.5)
+    return 2 * nbytes / t
+
+
+def device_memory():
+    try:
+        return jax.devices()[0].memory_stats().get("bytes_limit")
+    except Exception:  # CPU backends may not report it
+        return None
+
+
+# ----------------------------------------------------------------------------- methods
+def pennylane_fn(n, L):
+    import pennylane as qml
+
+    @qml.qnode(qml.device("default.qubit", wires=n), interface="jax")
+    def circuit(theta, lam, x):
+        for layer in range(L + 1):
+            for q in range(n):
+                qml.RX(theta[layer, q, 0], wires=q), qml.RY(theta[layer, q, 1], wires=q)
+                qml.RZ(theta[layer, q, 2], wires=q)
+            if layer < L:
+                for a, b in ring_edges(n):
+                    qml.CZ(wires=[a, b])
+                for q in range(n):
+                    qml.RX(lam[layer, q] * x[q], wires=q)
+        return [qml.expval(qml.PauliZ(q)) for q in range(n)]
+
+    return jax.vmap(lambda x, t, l: jnp.stack(circuit(t, l, x)), in_axes=(0, None, None))
+
+
+def method_fn(name, n, L, **kw):
+    if name == "statevector":
+        return functools.partial(sv.expvals, **kw)
+    if name == "gate_by_gate":
+        return sv.expvals_gate_by_gate
+    if name == "lightcone":
+        return functools.partial(lc.expvals, **kw)
+    if name == "pennylane":
+        return pennylane_fn(n, L)
+    raise KeyError(name)
+
+
+def saved_states(name, n, L):
+    """Rough count of full states autodiff keeps (for skipping runs that cannot fit)."""
+    gates = (L + 1) * 3 * n + L * n  # parametrised gates, each saves its input state
+    return {"gate_by_gate": gates, "pennylane": gates}.get(name, 0)
+
+
+# ----------------------------------------------------------------------------- floors
+def floor_bytes(name, n, L, B, backward):
+    """Minimum bytes moved (NOTES_circuit.md): state passes for state-vector methods,
+    input/output traffic for the light cone (its cone states can live on chip)."""
+    if name.startswith("lightcone"):
+        return (16 if backward else 8) * B * n
+    passes = 5 * L if backward else 2 * L
+    return passes * B * 2**n * 8
+
+
+def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
+    label = label or name
+    rng = np.random.default_rng(B + n)
+    theta = jnp.asarray(rng.uniform(0, 2 * math.pi, (L + 1, n, 3)), jnp.float32)
+    lam = jnp.ones((L, n), jnp.float32)
+    xs = [jnp.asarray(rng.uniform(-2, 2, (B, n)), jnp.float32) for _ in range(ROTATE)]
+    inputs = [(x, theta, lam) for x in xs]
+    mem = device_memory() or args.mem_budget
+    for backward in (False, True):
+        row = dict(section=section, method=label, n=n, L=L, B=B, pass_="fwd+bwd" if backward else "fwd")
+        need = saved_states(name, n, L) * B * 2**n * 8 if backward else 3 * B * 2**n * 8 * (name != "lightcone")
+        try:
+            if backward and args.quick and name == "pennylane":
+                raise MemoryError("skipped in --quick: its gradient takes ~20 s to compile on CPU")
+            if need > 0.8 * mem:
+                raise MemoryError(f"skipped: needs ~{need / 2**30:.0f} GiB")
+            f = method_fn(name, n, L, **kw)
+            if backward:
+                f = jax.grad(lambda x, t, l, f=f: f(x, t, l).sum(), argnums=(0, 1, 2))
+            t, c = time_calls(jax.jit(f), inputs, budget_s=0.1 if args.quick else 1.0)
+            fl = floor_bytes(name, n, L, B, backward) / bw
+            row.update(time_ms=1e3 * t, compile_s=c, floor_ms=1e3 * fl, x_floor=t / fl, note="")
+        except MemoryError as e:
+            row.update(note=str(e))
+        except Exception as e:  # e.g. PennyLane's jax interface on jax >= 0.11
+            row.update(note=f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}")
+        rows.append(row)
+        print_row(row)
+        if args.out:
+            write_json(args, rows, bw)
+        if row.get("note"):
+            break  # no backward if the forward could not run
+
+
+def print_row(r):
+    if "time_ms" in r:
+        cols = f"{r['time_ms']:11.3f} {r['floor_ms']:10.4f} {r['x_floor']:9.1f} {r['compile_s']:8.1f}"
+    else:
+        cols = f"{'':11} {'':10} {'':9} {'':8}  {r['note']}"
+    print(f"{r['section']:6} {r['method']:18} {r['n']:4d} {r['L']:2d} {r['B']:5d} {r['pass_']:8} {cols}", flush=True)
+
+
+def write_json(args, rows, bw):
+    meta = dict(device=jax.devices()[0].device_kind, platform=jax.devices()[0].platform, jax=jax.__version__,
+                python=platform.python_version(), copy_bandwidth_GBps=bw / 1e9, quick=args.quick)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(dict(meta=meta, results=rows), indent=1))
+
+
+def summary(rows, n):
+    t = {(r["method"], r["B"], r["pass_"]): r.get("time_ms") for r in rows if r["section"] == "a" and r["n"] == n}
+    for B in sorted({r["B"] for r in rows if r["section"] == "a"}):
+        for p in ("fwd", "fwd+bwd"):
+            s, pl, lcn = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone"))
+            parts = [f"pennylane/statevector = {pl / s:7.1f}x"] if s and pl else []
+            parts += [f"statevector/lightcone = {s / lcn:7.1f}x"] if s and lcn else []
+            if parts:
+                print(f"  B={B:5d} {p:8}: " + ",  ".join(parts))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
+    ap.add_argument("--out", help="write results as JSON here")
+    ap.add_argument("--no-pennylane", action="store_true")
+    ap.add_argument("--sections", default="a,b,c,sweep")
+    ap.add_argument("--mem-budget", type=float, default=64 * 2**30, help="bytes, if the device does not report it")
+    args = ap.parse_args()
+    quick = args.quick
+    sections = set(args.sections.split(","))
+    have_pl = False
+    if not args.no_pennylane:
+        try:
+            import pennylane  # noqa: F401
+
+            have_pl = True
+        except Exception as e:  # missing, or broken against this jax
+            print(f"pennylane not importable ({type(e).__name__}: {e}): skipped")
+
+    n, L = (6, 2) if quick else (17, 2)
+    batches_a = [1, 8] if quick else [1, 32, 256, 1024]
+    big_b = 32 if quick else 4096
+    cone_ns, cone_bs = ([8, 32], [8, 64]) if quick else ([17, 64, 244], [256, 4096])
+    sweep_b = 8 if quick else 256
+
+    dev = jax.devices()[0]
+    bw = copy_bandwidth((64 if quick else 1024) << 20)
+    print(f"device {dev.device_kind} ({dev.platform}), jax {jax.__version__}, copy bandwidth {bw / 1e9:.1f} GB/s")
+    print(f"{'sect':6} {'method':18} {'n':>4} {'L':>2} {'B':>5} {'pass':8} {'time_ms':>11} {'floor_ms':>10} "
+          f"{'x_floor':>9} {'compile':>8}")
+    rows = []
+    if "a" in sections:
+        for B in batches_a:
+            pl = have_pl and not (quick and B > 1)  # compiles are slow on CPU
+            for name in ["statevector", "gate_by_gate"] + (["pennylane"] if pl else []) + ["lightcone"]:
+                run_case(rows, "a", name, n, L, B, bw, args)
+    if "b" in sections:
+        pl_ok = not quick and any(r["method"] == "pennylane" and r["B"] == batches_a[-1] and "time_ms" in r
+                                  for r in rows)
+        for name in ["lightcone", "statevector"] + (["pennylane"] if pl_ok else []):
+            run_case(rows, "b", name, n, L, big_b, bw, args)
+    if "c" in sections:
+        for cn in cone_ns:
+            for B in cone_bs:
+                run_case(rows, "c", "lightcone", cn, L, B, bw, args)
+    if "sweep" in sections:
+        for k in ([3, 5] if quick else [3, 4, 5, 6, 7]):
+            run_case(rows, "sweep", "statevector", n, L, sweep_b, bw, args, label=f"statevector/k={k}", chunk=k)
+        for g in ([1, 3] if quick else [1, 2, 3]):
+            run_case(rows, "sweep", "lightcone", n, L, sweep_b, bw, args, label=f"lightcone/g={g}", group=g)
+    print("speedups (section a):")
+    summary(rows, n)
+    if args.out:
+        write_json(args, rows, bw)
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

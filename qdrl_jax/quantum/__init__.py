@@ -1,0 +1,78 @@
+"""Data re-uploading PQC (Jerbi et al. 2021, Skolik et al. 2022) simulated in pure JAX.
+
+Circuit on n qubits, L layers, input x in R^n: for l = 0..L-1: RX, RY, RZ(theta[l, i]) on
+every qubit; CZ(i, i+1 mod n) ring (n=2: one CZ, n=1: none); RX(lam[l, i] * x_i). Then a
+final RX, RY, RZ(theta[L]) layer and readout <Z_i> for all i. theta: [L+1, n, 3], lam: [L, n].
+
+    expvals(x, theta, lam, *, method="auto", entangler="cz") -> [..., n]
+
+x may have any leading batch shape (or none). float32 in -> float32 out (complex64 inside);
+with jax x64 enabled, float64 inputs compute in complex128. jit/vmap/grad-able in all args.
+method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS), "lightcone" (exact
+per-qubit backward light cone, CZ only, n <= MAX_QUBITS) or "auto" (see select_method).
+entangler: "cz" or "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)).
+"""
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+
+from . import lightcone, statevector
+from .statevector import MAX_STATEVECTOR_QUBITS, expvals_gate_by_gate, statevector_bytes
+
+# The light cone's cost is n * 2^(2L+1) per sample, linear in n: 1024 qubits at L=2 is ~33k
+# amplitudes per sample; the bound only guards against absurd configs.
+MAX_QUBITS = 1024
+METHODS = ("auto", "statevector", "lightcone")
+ENTANGLERS = ("cz", "cnot")
+
+__all__ = ["expvals", "expvals_gate_by_gate", "select_method", "param_shapes", "init_params",
+           "statevector_bytes", "MAX_STATEVECTOR_QUBITS", "MAX_QUBITS"]
+
+
+def select_method(n, L, entangler="cz"):
+    """What method "auto" resolves to: "lightcone" when exact and cheaper (CZ ring and
+    2L+1 < n, so every cone is a strict sub-window of the ring), else "statevector". It does
+    not check size limits (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals raises on those."""
+    if entangler not in ENTANGLERS:
+        raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
+    return "lightcone" if entangler == "cz" and 2 * L + 1 < n else "statevector"
+
+
+def param_shapes(n, L):
+    return dict(theta=(L + 1, n, 3), lam=(L, n))
+
+
+def init_params(rng, n, L):
+    """theta ~ U(0, 2pi): no preferred rotation axis, and with local <Z_i> readout on shallow
+    circuits random angles do not cause barren plateaus; lam = 1 so inputs enter at unit scale
+    (the re-uploading papers' choice; lam is trainable)."""
+    theta = jax.random.uniform(rng, param_shapes(n, L)["theta"], jnp.float32, 0.0, 2 * math.pi)
+    return dict(theta=theta, lam=jnp.ones(param_shapes(n, L)["lam"], jnp.float32))
+
+
+# jitted so that direct (eager) calls run as one compiled program instead of ~100 dispatches;
+# under an outer jit/vmap/grad it is simply inlined.
+@functools.partial(jax.jit, static_argnames=("method", "entangler"))
+def expvals(x, theta, lam, *, method="auto", entangler="cz"):
+    """<Z_i> [..., n] of the re-uploading circuit; see the module docstring."""
+    x, theta, lam = jnp.asarray(x), jnp.asarray(theta), jnp.asarray(lam)
+    if theta.ndim != 3 or theta.shape[-1] != 3 or lam.ndim != 2:
+        raise ValueError(f"expected theta [L+1, n, 3] and lam [L, n], got {theta.shape} and {lam.shape}")
+    L, n = lam.shape
+    if theta.shape[:2] != (L + 1, n) or x.ndim < 1 or x.shape[-1] != n:
+        raise ValueError(f"shape mismatch: x {x.shape}, theta {theta.shape}, lam {lam.shape} "
+                         f"(want x [..., {n}], theta [{L + 1}, {n}, 3])")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if n > MAX_QUBITS:
+        raise ValueError(f"n={n} exceeds MAX_QUBITS={MAX_QUBITS}")
+    if method == "auto":
+        method = select_method(n, L, entangler)
+    elif entangler not in ENTANGLERS:
+        raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
+    impl = lightcone.expvals if method == "lightcone" else statevector.expvals
+    out = impl(x.reshape(-1, n), theta, lam, entangler=entangler)
+    return out.reshape(x.shape[:-1] + (n,))

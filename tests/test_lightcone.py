@@ -1,0 +1,156 @@
+"""Light-cone simulator == full state vector == PennyLane default.qubit (float64).
+
+Covers windows strictly inside the ring (cones wrap around qubit 0), n = 2L+1 (the window is
+every qubit but the wrap edge cancels), n < 2L+1 (cone = whole ring), and 244 qubits, where
+no full state vector exists: there each <Z_i> is checked against a 12-qubit ring that carries
+a copy of i's window, and the gradient support is checked to be exactly the window.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qdrl_jax import quantum as Q
+from qdrl_jax.quantum import lightcone as lc
+from qdrl_jax.quantum.gates import ring_edges
+
+qml = pytest.importorskip("pennylane")
+pnp = pytest.importorskip("pennylane.numpy")
+_enable_x64 = getattr(jax, "enable_x64", None)  # older jax: jax.experimental.enable_x64
+x64 = functools.partial(jax.experimental.enable_x64 if _enable_x64 is None else _enable_x64, True)
+
+
+@functools.lru_cache(maxsize=None)
+def pl_circuit(n, L):
+    @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
+    def circuit(theta, lam, x):  # one sample (default.qubit's broadcasting breaks at 12 wires)
+        for layer in range(L + 1):
+            for q in range(n):
+                qml.RX(theta[layer, q, 0], wires=q), qml.RY(theta[layer, q, 1], wires=q)
+                qml.RZ(theta[layer, q, 2], wires=q)
+            if layer < L:
+                for a, b in ring_edges(n):
+                    qml.CZ(wires=[a, b])
+                for q in range(n):
+                    qml.RX(lam[layer, q] * x[q], wires=q)
+        return [qml.expval(qml.PauliZ(q)) for q in range(n)]
+
+    return circuit
+
+
+def random_inputs(n, L, batch=3, seed=0):
+    rng = np.random.default_rng(7000 + 100 * n + L + seed)
+    return (rng.uniform(0, 2 * np.pi, (L + 1, n, 3)), rng.uniform(-1.5, 1.5, (L, n)),
+            rng.uniform(-2, 2, (batch, n)), rng.normal(size=n))
+
+
+def values(method, theta, lam, x):
+    if method == "pennylane":
+        circ = pl_circuit(x.shape[-1], lam.shape[0])
+        return np.array([np.stack(circ(pnp.array(theta), pnp.array(lam), pnp.array(xb))) for xb in x])
+    with x64():
+        return np.asarray(jax.jit(lambda t, l, xx: Q.expvals(xx, t, l, method=method))(theta, lam, x))
+
+
+def grads(method, theta, lam, x, c):
+    """Gradients of sum_{b,i} c_i <Z_i>(x_b) w.r.t. (theta, lam, x)."""
+    if method == "pennylane":
+        circ = pl_circuit(x.shape[-1], lam.shape[0])
+        cost = lambda t, l, xx: sum(pnp.sum(pnp.stack(circ(t, l, xx[b])) * c) for b in range(len(x)))
+        args = [pnp.array(a, requires_grad=True) for a in (theta, lam, x)]
+        return [np.asarray(g) for g in qml.grad(cost, argnums=[0, 1, 2])(*args)]
+    with x64():
+        f = lambda t, l, xx: jnp.sum(Q.expvals(xx, t, l, method=method) * c)
+        return [np.asarray(g) for g in jax.jit(jax.grad(f, argnums=(0, 1, 2)))(theta, lam, x)]
+
+
+@pytest.mark.parametrize("L", [1, 2, 3, 4])
+@pytest.mark.parametrize("n", [5, 7, 9, 12, 17])
+def test_values_match_reference(n, L):
+    # PennyLane at 17 qubits is slow; the state vector is itself checked against it up to 12
+    ref = "statevector" if n > 12 else "pennylane"
+    theta, lam, x, _ = random_inputs(n, L)
+    np.testing.assert_allclose(values("lightcone", theta, lam, x), values(ref, theta, lam, x), atol=1e-5)
+
+
+@pytest.mark.parametrize("n,L", [(5, 2), (7, 3), (9, 4), (12, 1), (17, 2)])
+def test_grads_match_reference(n, L):
+    ref = "statevector" if n > 12 else "pennylane"
+    theta, lam, x, c = random_inputs(n, L, batch=1 if n > 12 else 2)
+    for g, r in zip(grads("lightcone", theta, lam, x, c), grads(ref, theta, lam, x, c)):
+        np.testing.assert_allclose(g, r, atol=1e-4)
+
+
+def test_float32_and_vmap():
+    n, L = 17, 2
+    theta, lam, x, _ = random_inputs(n, L, batch=4)
+    ref = values("statevector", theta, lam, x)
+    t32, l32, x32 = (jnp.asarray(np.float32(a)) for a in (theta, lam, x))
+    out = jax.jit(functools.partial(Q.expvals, method="lightcone"))(x32, t32, l32)
+    assert out.dtype == jnp.float32
+    np.testing.assert_allclose(out, ref, atol=1e-5)
+    vm = jax.jit(jax.vmap(functools.partial(Q.expvals, method="lightcone"), in_axes=(0, None, None)))(x32, t32, l32)
+    np.testing.assert_allclose(vm, out, atol=1e-6)
+
+
+def test_group_sizes_agree():
+    theta, lam, x, _ = random_inputs(11, 3)
+    with x64():
+        outs = [jax.jit(functools.partial(lc.expvals, group=g))(x, theta, lam) for g in (1, 2, 3)]
+    for o in outs[1:]:
+        np.testing.assert_allclose(o, outs[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("L", [2, 3])
+def test_244_qubits_match_window_copy_on_small_ring(L):
+    # Z_i of the 244-ring depends only on qubits i-L..i+L; a 12-ring holding the same window
+    # around its qubit 5 (other qubits random) must give the same value via the full state.
+    n, m, j0 = 244, 12, 5
+    theta, lam, x, _ = random_inputs(n, L, batch=2)
+    with x64():
+        big = np.asarray(jax.jit(Q.expvals)(x, theta, lam))  # auto -> light cone
+    cones = [0, 1, 2, 120, 242, 243]
+    ts, ls, xs = [], [], []
+    for i in cones:
+        win = (i + np.arange(-L, L + 1)) % n
+        t, lm, xx = random_inputs(m, L, batch=2, seed=i + 1)[:3]
+        t[:, j0 - L: j0 + L + 1], lm[:, j0 - L: j0 + L + 1] = theta[:, win], lam[:, win]
+        xx[:, j0 - L: j0 + L + 1] = x[:, win]
+        ts.append(t), ls.append(lm), xs.append(xx)
+    with x64():
+        small = jax.jit(jax.vmap(functools.partial(Q.expvals, method="statevector")))(
+            np.stack(xs), np.stack(ts), np.stack(ls))
+    np.testing.assert_allclose(big[:, cones], np.asarray(small)[:, :, j0].T, atol=1e-10)
+
+
+def test_244_qubits_gradient_support_is_the_window():
+    n, L = 244, 2
+    theta, lam, x, _ = (jnp.asarray(a, jnp.float32) for a in random_inputs(n, L, batch=1))
+    jx, jt = jax.jit(jax.jacrev(lambda xx, t: Q.expvals(xx, t, lam)[0], argnums=(0, 1)))(x, theta)
+    jx, jt = np.asarray(jx)[:, 0, :], np.abs(np.asarray(jt)).sum((1, 3))  # [i, qubit]
+    dist = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :])
+    dist = np.minimum(dist, n - dist)
+    # theta reaches Z_i from distance <= L (U_0 spans the window); x only from distance <= L-1,
+    # since its encodings sit in U_j (j >= 1), which the cone drops at distance L
+    assert np.all(jt[dist > L] == 0) and np.all(jt[dist <= L] > 0)
+    assert np.all(jx[dist >= L] == 0) and np.all(jx[dist < L] != 0)
+
+
+def test_cnot_is_rejected_and_auto_selection():
+    t, l, x = jnp.zeros((3, 9, 3)), jnp.zeros((2, 9)), jnp.zeros((1, 9))
+    with pytest.raises(ValueError, match="CZ"):
+        Q.expvals(x, t, l, method="lightcone", entangler="cnot")
+    assert Q.select_method(17, 2, "cz") == "lightcone"
+    assert Q.select_method(6, 2, "cz") == "lightcone"
+    assert Q.select_method(5, 2, "cz") == "statevector"  # 2L+1 = n: one full state is cheaper
+    assert Q.select_method(17, 2, "cnot") == "statevector"
+    assert Q.select_method(244, 2, "cz") == "lightcone"
+    assert Q.select_method(30, 15, "cz") == "statevector"  # too big: expvals raises, not select
+    with pytest.raises(ValueError, match="entangler"):
+        Q.select_method(9, 2, "iswap")
+    n = Q.MAX_STATEVECTOR_QUBITS + 1
+    with pytest.raises(ValueError, match="qubits"):
+        Q.expvals(jnp.zeros((1, n)), jnp.zeros((12, n, 3)), jnp.zeros((11, n)))
