@@ -11,7 +11,6 @@ import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from qdrl_jax import networks
@@ -94,7 +93,7 @@ def default_run_dir(config: Config) -> str:
     return os.path.join("runs", f"{config.env}-{config.kind}-{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
-def param_counts(trainer, state) -> dict:
+def param_counts(state) -> dict:
     return {"actor": networks.count_params(state.sac.actor_params),
             "critic": networks.count_params(state.sac.critic_params)}
 
@@ -134,7 +133,7 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
     runlog = RunLog(run_dir, keep_chunks=start_chunk if resume else None,
                     keep_episodes=episodes_so_far if resume else None)
 
-    counts = param_counts(trainer, state)
+    counts = param_counts(state)
     if not resume:
         with open(config_path, "w") as f:
             f.write(config.to_json())
