@@ -5,14 +5,35 @@ from __future__ import annotations
 import json
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from qdrl_jax import train
 from qdrl_jax.checkpoint import Checkpointer
 from qdrl_jax.cli import run
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
 from qdrl_jax.train import make_train, with_env_defaults
+
+POISON_AT_STEP = 6  # of each env's first episode: after the 4-step random prefill, inside chunk 2
+
+
+class PhysicsPoisonedOnce:
+    """The training env, with each env's velocities turned to NaN once, mid-training."""
+
+    def __init__(self, env):
+        self._env = env
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def step(self, state, action):
+        ps = state.pipeline_state
+        hit = (state.step_count == POISON_AT_STEP) & (state.metrics.nonfinite_resets == 0)
+        qvel = jnp.where(hit, ps.qvel.at[0].set(jnp.nan), ps.qvel)
+        return self._env.step(state.replace(pipeline_state=ps.replace(qvel=qvel, qd=qvel)), action)
 
 TINY_WALKER = dict(
     env="walker2d", num_envs=4, batch_size=16, updates_per_step=1, learning_starts=16,
@@ -21,9 +42,19 @@ TINY_WALKER = dict(
 )
 
 
-@pytest.mark.parametrize("quantum", [False, True], ids=["classical", "quantum"])
-def test_walker_run_writes_its_files(tmp_path, quantum):
+@pytest.mark.parametrize("quantum", [False, True], ids=["classical-physics-nan", "quantum"])
+def test_walker_run_writes_its_files(tmp_path, monkeypatch, quantum):
     config = with_env_defaults(Config(), {**TINY_WALKER, "quantum": quantum, "out": str(tmp_path / "run")})
+    if not quantum:  # the classical run also proves a physics NaN never reaches the learner
+        built = []
+        real_make_env = train.make_env
+
+        def make_env(cfg, **options):
+            env = real_make_env(cfg, **options)
+            built.append(env)
+            return PhysicsPoisonedOnce(env) if len(built) == 1 else env  # training env only
+
+        monkeypatch.setattr(train, "make_env", make_env)
     summary = run(config, log=lambda *_: None)
     run_dir = tmp_path / "run"
     saved = json.loads((run_dir / "config.json").read_text())
@@ -43,5 +74,17 @@ def test_walker_run_writes_its_files(tmp_path, quantum):
         # theta [L+1, n, 3] and lam [L, n] at n=17 (one qubit per walker2d observation), L=2.
         assert counts["actor"]["circuit"] == 3 * 17 * 3 + 2 * 17
         assert counts["actor"]["head"] == 17 * 12 + 12
-    steps = Checkpointer(str(run_dir / "checkpoints")).all_steps()
-    assert max(steps) == trainer.num_chunks
+    ckpt = Checkpointer(str(run_dir / "checkpoints"))
+    assert max(ckpt.all_steps()) == trainer.num_chunks
+    for key in ("critic_loss", "actor_loss", "alpha"):
+        assert all(np.isfinite(r[key]) for r in rows)
+    if not quantum:
+        assert rows[-1]["nonfinite_resets"] == config.num_envs  # each env poisoned once, each reset
+        state = ckpt.restore(ckpt.latest_step(), jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
+        data = jax.tree_util.tree_map(np.asarray, state.buffer.data)
+        for leaf in jax.tree_util.tree_leaves(data):
+            assert np.all(np.isfinite(leaf))
+        written = data.valid[: int(state.buffer.size)]
+        assert int(np.sum(written == 0)) == config.num_envs  # the quarantined transitions, weight 0
+        for leaf in jax.tree_util.tree_leaves((state.sac.actor_params, state.sac.critic_params)):
+            assert np.all(np.isfinite(np.asarray(leaf)))
