@@ -17,6 +17,7 @@ classical.gif / quantum.gif placed there are embedded).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shlex
 import sys
@@ -77,12 +78,28 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
         with open(os.path.join(rel, "commands.txt"), "a") as f:
             f.write(f"python experiments/{script} " + shlex.join(argv + (["--", *extra] if extra else [])) + "\n")
             f.writelines(c + "\n" for c in commands)
+        for method in methods:
+            render_best_seed(rel, method)
     import report
 
-    code = report.main([rel, "--title", f"{args.name}: classical vs quantum SAC"])
-    print("GIFs for the report (needs headless GL), e.g.:\n" + "\n".join(
-        f"  python -m qdrl_jax.render {rel}/raw/{m}/members/c0-s{args.first_seed} --out {rel}/{m}.gif" for m in methods))
-    return code
+    return report.main([rel, "--title", f"{args.name}: classical vs quantum SAC"])
+
+
+def render_best_seed(rel: str, method: str) -> None:
+    """<method>.gif of the member with the best final evaluation, for REPORT.md to embed."""
+    summary_path = os.path.join(rel, "raw", method, "summary.json")
+    members = json.load(open(summary_path))["members"] if os.path.exists(summary_path) else []
+    scored = [m for m in members if isinstance(m.get("final_eval_return"), (int, float))]
+    if not scored:
+        return
+    best = max(scored, key=lambda m: m["final_eval_return"])
+    try:
+        from qdrl_jax.render import render_run
+
+        render_run(best["dir"], episodes=1, out=os.path.join(rel, f"{method}.gif"), gif_downsample=3)
+    except Exception as err:  # rendering needs headless GL; the report stands without the GIF
+        print(f"warning: no {method}.gif ({type(err).__name__}: {err}); render later with "
+              f"python -m qdrl_jax.render {best['dir']} --out {rel}/{method}.gif", flush=True)
 
 
 if __name__ == "__main__":
