@@ -16,7 +16,7 @@ import numpy as np
 from qdrl_jax import networks
 from qdrl_jax.checkpoint import Checkpointer
 from qdrl_jax.config import ENV_DEFAULTS, Config
-from qdrl_jax.runlog import Progress, RunLog, completed_episodes
+from qdrl_jax.runlog import Progress, RunLog, completed_episodes, read_jsonl
 from qdrl_jax.train import make_train, with_env_defaults
 from qdrl_jax.validate import ConfigError, validate
 
@@ -41,9 +41,8 @@ class _StopFlag:
     def __init__(self):
         self.requested = False
 
-    def __enter__(self):
+    def install(self) -> None:
         self._previous = signal.signal(signal.SIGINT, self._handle)
-        return self
 
     def _handle(self, signum, frame):
         if self.requested:
@@ -52,9 +51,8 @@ class _StopFlag:
         print("\ninterrupt: finishing the current chunk and writing a checkpoint (Ctrl-C again to abort)",
               file=sys.stderr, flush=True)
 
-    def __exit__(self, *exc):
+    def uninstall(self) -> None:
         signal.signal(signal.SIGINT, self._previous)
-        return False
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,11 +150,15 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
     chunk_fn = chunk_fn.lower(state).compile()
     log(f"compiled chunk of {config.steps_per_chunk} steps x {config.num_envs} envs in {time.perf_counter() - t0:.1f} s")
 
+    # Signal handlers can only be installed from the main thread (tests may call run() elsewhere).
     stop = _StopFlag() if _main_thread() else None
     progress = Progress(trainer.num_chunks * config.steps_per_chunk * config.num_envs + trainer.prefill_steps * config.num_envs)
-    summary = {}
+    logged = read_jsonl(runlog.metrics_path)
+    summary = logged[-1] if logged else {}
+    if start_chunk >= trainer.num_chunks:
+        log(f"{run_dir} already holds all {trainer.num_chunks} chunks; pass a larger --total-steps to train on")
     if stop is not None:
-        stop.__enter__()
+        stop.install()
     try:
         for c in range(start_chunk, trainer.num_chunks):
             steps_before = int(state.env_steps)
@@ -197,7 +199,7 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
                                   f"continue with --resume --out {run_dir}")
     finally:
         if stop is not None:
-            stop.__exit__()
+            stop.uninstall()
         progress.close()
         checkpoints.close()
         runlog.close()
