@@ -183,6 +183,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
     ap.add_argument("--out", help="write results as JSON here")
     ap.add_argument("--no-pennylane", action="store_true")
+    ap.add_argument("--no-gate-by-gate", action="store_true", help="skip the slow gate-by-gate reference")
     ap.add_argument("--sections", default="a,b,c,sweep")
     ap.add_argument("--mem-budget", type=float, default=64 * 2**30, help="bytes, if the device does not report it")
     args = ap.parse_args()
@@ -212,7 +213,8 @@ def main():
     if "a" in sections:
         for B in batches_a:
             pl = have_pl and not (quick and B > 1)  # compiles are slow on CPU
-            for name in ["statevector", "gate_by_gate"] + (["pennylane"] if pl else []) + ["lightcone"]:
+            plain = [] if args.no_gate_by_gate else ["gate_by_gate"]
+            for name in ["statevector"] + plain + (["pennylane"] if pl else []) + ["lightcone"]:
                 run_case(rows, "a", name, n, L, B, bw, args)
     if "b" in sections:
         pl_ok = not quick and any(r["method"] == "pennylane" and r["B"] == batches_a[-1] and "time_ms" in r
