@@ -15,56 +15,22 @@ import pytest
 
 from qdrl_jax import quantum as Q
 from qdrl_jax.quantum import lightcone as lc
-from qdrl_jax.quantum.gates import ring_edges
 
-qml = pytest.importorskip("pennylane")
-pnp = pytest.importorskip("pennylane.numpy")
-_enable_x64 = getattr(jax, "enable_x64", None)  # older jax: jax.experimental.enable_x64
-x64 = functools.partial(jax.experimental.enable_x64 if _enable_x64 is None else _enable_x64, True)
-
-
-@functools.lru_cache(maxsize=None)
-def pl_circuit(n, L):
-    @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
-    def circuit(theta, lam, x):  # one sample (default.qubit's broadcasting breaks at 12 wires)
-        for layer in range(L + 1):
-            for q in range(n):
-                qml.RX(theta[layer, q, 0], wires=q), qml.RY(theta[layer, q, 1], wires=q)
-                qml.RZ(theta[layer, q, 2], wires=q)
-            if layer < L:
-                for a, b in ring_edges(n):
-                    qml.CZ(wires=[a, b])
-                for q in range(n):
-                    qml.RX(lam[layer, q] * x[q], wires=q)
-        return [qml.expval(qml.PauliZ(q)) for q in range(n)]
-
-    return circuit
+from pennylane_reference import our_grads, ours, pl_grads, pl_values, x64
+from pennylane_reference import random_inputs as _random_inputs
 
 
 def random_inputs(n, L, batch=3, seed=0):
-    rng = np.random.default_rng(7000 + 100 * n + L + seed)
-    return (rng.uniform(0, 2 * np.pi, (L + 1, n, 3)), rng.uniform(-1.5, 1.5, (L, n)),
-            rng.uniform(-2, 2, (batch, n)), rng.normal(size=n))
+    return _random_inputs(np.random.default_rng(7000 + 100 * n + L + seed), n, L, batch)
 
 
 def values(method, theta, lam, x):
-    if method == "pennylane":
-        circ = pl_circuit(x.shape[-1], lam.shape[0])
-        return np.array([np.stack(circ(pnp.array(theta), pnp.array(lam), pnp.array(xb))) for xb in x])
-    with x64():
-        return np.asarray(jax.jit(lambda t, l, xx: Q.expvals(xx, t, l, method=method))(theta, lam, x))
+    return pl_values(theta, lam, x) if method == "pennylane" else ours(theta, lam, x, method=method)
 
 
 def grads(method, theta, lam, x, c):
     """Gradients of sum_{b,i} c_i <Z_i>(x_b) w.r.t. (theta, lam, x)."""
-    if method == "pennylane":
-        circ = pl_circuit(x.shape[-1], lam.shape[0])
-        cost = lambda t, l, xx: sum(pnp.sum(pnp.stack(circ(t, l, xx[b])) * c) for b in range(len(x)))
-        args = [pnp.array(a, requires_grad=True) for a in (theta, lam, x)]
-        return [np.asarray(g) for g in qml.grad(cost, argnums=[0, 1, 2])(*args)]
-    with x64():
-        f = lambda t, l, xx: jnp.sum(Q.expvals(xx, t, l, method=method) * c)
-        return [np.asarray(g) for g in jax.jit(jax.grad(f, argnums=(0, 1, 2)))(theta, lam, x)]
+    return pl_grads(theta, lam, x, c) if method == "pennylane" else our_grads(theta, lam, x, c, method=method)
 
 
 @pytest.mark.parametrize("L", [1, 2, 3, 4])

@@ -1,0 +1,73 @@
+"""The circuit in PennyLane default.qubit (float64, autograd interface) as the reference for
+the simulator tests, and float64 runs of ours to compare with it.
+
+float64 runs use the jax.enable_x64 context manager only around the computation, so other
+test modules in the same process keep float32 defaults.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qdrl_jax import quantum as Q
+from qdrl_jax.quantum.gates import ring_edges
+
+qml = pytest.importorskip("pennylane")
+pnp = pytest.importorskip("pennylane.numpy")
+_enable_x64 = getattr(jax, "enable_x64", None)  # older jax: jax.experimental.enable_x64
+x64 = functools.partial(jax.experimental.enable_x64 if _enable_x64 is None else _enable_x64, True)
+
+
+@functools.lru_cache(maxsize=None)
+def pl_circuit(n, L, entangler="cz"):
+    gate = {"cz": qml.CZ, "cnot": qml.CNOT}[entangler]
+
+    @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
+    def circuit(theta, lam, x):  # one sample: default.qubit's broadcasting breaks at 12 wires
+        def variational(t):
+            for q in range(n):
+                qml.RX(t[q, 0], wires=q), qml.RY(t[q, 1], wires=q), qml.RZ(t[q, 2], wires=q)
+
+        for layer in range(L):
+            variational(theta[layer])
+            for a, b in ring_edges(n):
+                gate(wires=[a, b])
+            for q in range(n):
+                qml.RX(lam[layer, q] * x[q], wires=q)
+        variational(theta[L])
+        return [qml.expval(qml.PauliZ(q)) for q in range(n)]
+
+    return circuit
+
+
+def pl_values(theta, lam, x, entangler="cz"):
+    circ = pl_circuit(x.shape[-1], lam.shape[0], entangler)
+    return np.array([np.stack(circ(pnp.array(theta), pnp.array(lam), pnp.array(xb))) for xb in x])
+
+
+def pl_grads(theta, lam, x, c, entangler="cz"):
+    """Gradients of sum_{b,i} c_i <Z_i>(x_b) w.r.t. (theta, lam, x)."""
+    circ = pl_circuit(x.shape[-1], lam.shape[0], entangler)
+    cost = lambda t, l, xx: sum(pnp.sum(pnp.stack(circ(t, l, xx[b])) * c) for b in range(len(x)))
+    args = [pnp.array(a, requires_grad=True) for a in (theta, lam, x)]
+    return [np.asarray(g) for g in qml.grad(cost, argnums=[0, 1, 2])(*args)]
+
+
+def random_inputs(rng, n, L, batch):
+    """theta, lam, x and readout weights c for a cost sum_i c_i <Z_i>."""
+    return (rng.uniform(0, 2 * np.pi, (L + 1, n, 3)), rng.uniform(-1.5, 1.5, (L, n)),
+            rng.uniform(-2, 2, (batch, n)), rng.normal(size=n))
+
+
+def ours(theta, lam, x, **kw):
+    with x64():
+        return np.asarray(jax.jit(lambda t, l, xx: Q.expvals(xx, t, l, **kw))(theta, lam, x))
+
+
+def our_grads(theta, lam, x, c, **kw):
+    with x64():
+        f = lambda t, l, xx: jnp.sum(Q.expvals(xx, t, l, **kw) * c)
+        return [np.asarray(g) for g in jax.jit(jax.grad(f, argnums=(0, 1, 2)))(theta, lam, x)]
