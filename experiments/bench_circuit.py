@@ -90,6 +90,37 @@ def pennylane_fn(n, L):
     return jax.vmap(lambda x, t, l: jnp.stack(circuit(t, l, x)), in_axes=(0, None, None))
 
 
+def pennylane_autograd_fn(n, L, backward):
+    """PennyLane default.qubit through its numpy/autograd interface (runs on the host CPU),
+    batched by parameter broadcasting: the fallback where its jax interface fails."""
+    import pennylane as qml
+    from pennylane import numpy as pnp
+
+    @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
+    def circuit(theta, lam, x):
+        for layer in range(L + 1):
+            for q in range(n):
+                qml.RX(theta[layer, q, 0], wires=q), qml.RY(theta[layer, q, 1], wires=q)
+                qml.RZ(theta[layer, q, 2], wires=q)
+            if layer < L:
+                for a, b in ring_edges(n):
+                    qml.CZ(wires=[a, b])
+                for q in range(n):
+                    qml.RX(lam[layer, q] * x[:, q], wires=q)
+        return [qml.expval(qml.PauliZ(q)) for q in range(n)]
+
+    def total(theta, lam, x):
+        return pnp.sum(pnp.stack(circuit(theta, lam, x)))
+
+    def run(x, theta, lam):
+        args = [pnp.array(np.asarray(a, np.float64), requires_grad=True) for a in (theta, lam, x)]
+        if backward:
+            return qml.grad(total, argnums=[0, 1, 2])(*args)
+        return np.stack(circuit(*args), -1)
+
+    return run
+
+
 def method_fn(name, n, L, **kw):
     if name == "statevector":
         return functools.partial(sv.expvals, **kw)
@@ -134,6 +165,15 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
                 raise MemoryError("skipped in --quick: its gradient takes ~20 s to compile on CPU")
             if need > 0.8 * mem:
                 raise MemoryError(f"skipped: needs ~{need / 2**30:.0f} GiB")
+            if name == "pennylane_autograd":
+                t, c = time_calls(pennylane_autograd_fn(n, L, backward), inputs, min_repeats=2, max_repeats=3,
+                                  budget_s=0.0)
+                fl = floor_bytes(name, n, L, B, backward) / bw
+                row.update(time_ms=1e3 * t, compile_s=c, floor_ms=1e3 * fl, x_floor=t / fl,
+                           note="host CPU, not the device")
+                rows.append(row)
+                print_row(row)
+                continue
             f = method_fn(name, n, L, **kw)
             if backward:
                 f = jax.grad(lambda x, t, l, f=f: f(x, t, l).sum(), argnums=(0, 1, 2))
@@ -185,6 +225,8 @@ def main():
     ap.add_argument("--no-pennylane", action="store_true")
     ap.add_argument("--no-gate-by-gate", action="store_true", help="skip the slow gate-by-gate reference")
     ap.add_argument("--sections", default="a,b,c,sweep")
+    ap.add_argument("--pennylane-batches", default=None,
+                    help="comma list of section-a batch sizes that also time PennyLane (default: all)")
     ap.add_argument("--mem-budget", type=float, default=64 * 2**30, help="bytes, if the device does not report it")
     args = ap.parse_args()
     quick = args.quick
@@ -213,9 +255,14 @@ def main():
     if "a" in sections:
         for B in batches_a:
             pl = have_pl and not (quick and B > 1)  # compiles are slow on CPU
+            if args.pennylane_batches:
+                pl = pl and B in {int(b) for b in args.pennylane_batches.split(",")}
             plain = [] if args.no_gate_by_gate else ["gate_by_gate"]
             for name in ["statevector"] + plain + (["pennylane"] if pl else []) + ["lightcone"]:
                 run_case(rows, "a", name, n, L, B, bw, args)
+            jax_pl_failed = any(r["method"] == "pennylane" and "time_ms" not in r for r in rows)
+            if pl and jax_pl_failed and B <= (8 if quick else 256):
+                run_case(rows, "a", "pennylane_autograd", n, L, B, bw, args)
     if "b" in sections:
         pl_ok = not quick and any(r["method"] == "pennylane" and r["B"] == batches_a[-1] and "time_ms" in r
                                   for r in rows)

@@ -99,15 +99,16 @@ def train_brax(total_steps: int, num_evals: int, env_options: dict) -> dict:
 
 
 def mode_brax(args) -> dict:
+    # --overrides reach ours only, for implementation knobs such as update_unroll.
     config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "total_steps": args.steps,
-                                          "eval_episodes": 16})
+                                          "eval_episodes": 16, **json.loads(args.overrides)})
     ours = train_ours(config, args.steps // args.evals)
     theirs = train_brax(args.steps, args.evals + 1, {})
     print(f"\n{'trainer':<10}{'env steps/s':>14}{'final eval return':>20}  ({device_name()})")
     for name, r in (("qdrl-jax", ours), ("brax sac", theirs)):
         print(f"{name:<10}{r['sps']:>14,.0f}{r['curve'][-1]['eval_return']:>20.1f}")
     print(f"speed-up {ours['sps'] / theirs['sps']:.2f}x")
-    return {"ours": ours, "brax": theirs, "config": BRAX_CONFIG}
+    return {"ours": ours, "brax": theirs, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config)}
 
 
 def mode_quantum(args) -> dict:
@@ -130,6 +131,15 @@ def time_fn(fn, *args, repeats: int = 5) -> float:
     return float(np.median(times))
 
 
+def kernel_count(compiled) -> int:
+    """Instructions of the compiled entry computation that launch work (fusions, gemms, copies...)."""
+    text = compiled.as_text()
+    entry = text[text.index("ENTRY"):]
+    entry = entry[:entry.index("\n}")]
+    inert = ("parameter(", "constant(", "get-tuple-element(", "tuple(", "bitcast(", "ROOT")
+    return sum(1 for line in entry.splitlines()[1:] if "=" in line and not any(k in line for k in inert))
+
+
 def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
     """Seconds per vectorised env step spent in each part of the fused step."""
     config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "quantum": quantum,
@@ -137,13 +147,14 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
     trainer = make_train(config)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     sac, g, steps = trainer.sac, config.updates_per_step, config.steps_per_chunk
-    batches = jax.vmap(lambda k: replay.sample(state.buffer, k, config.batch_size))(
-        jax.random.split(jax.random.PRNGKey(1), g))
+    batches = replay.sample(state.buffer, jax.random.PRNGKey(1), (g, config.batch_size))
     keys = jax.random.split(jax.random.PRNGKey(2), g)
 
     @jax.jit
     def updates(sac_state):
-        return jax.lax.scan(lambda s, bk: sac.update(s, *bk), sac_state, (batches, keys))[0]
+        return sac.update_many(sac_state, batches, keys[0])[0]
+
+    one_update = jax.jit(sac.update).lower(state.sac, jax.tree_util.tree_map(lambda x: x[0], batches), keys[0])
 
     def one_loss(loss_of):
         @jax.jit
@@ -177,6 +188,7 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
         **chunk_times,
         "env_step_s": time_fn(env_step, state.env_state, actions) / steps,
         "sac_updates_per_env_step_s": time_fn(updates, state.sac),
+        "kernels_per_update": kernel_count(one_update.compile()),
         "actor_fwd_bwd_per_update_s": one_loss(actor_grad),
         "critic_fwd_bwd_per_update_s": one_loss(critic_grad),
     }
@@ -190,7 +202,8 @@ def mode_profile(args) -> dict:
     print(f"\nper-part time per env step, walker2d, brax config {overrides or ''} ({device_name()}), ms")
     print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
     for k in keys:
-        print(f"{k:<30}" + "".join(f"{1e3 * r[k]:>12.3f}" if k in r else f"{'-':>12}" for r in rows))
+        scale, fmt = (1, ">12d") if k == "kernels_per_update" else (1e3, ">12.3f")
+        print(f"{k:<30}" + "".join(format(scale * r[k], fmt) if k in r else f"{'-':>12}" for r in rows))
     return {"profile": rows}
 
 

@@ -3,6 +3,6 @@
 # required pennylane_lightning: mujoco imports without mujoco-studio (checked with mujoco 4.0.1),
 # so its two studio wheels (11 MiB) make room. Run from the repository root.
 set -euo pipefail
-bash ../shared/device/wheels.sh pennylane_lightning==0.45.0
+bash ../shared/device/wheels.sh pennylane_lightning==0.45.0 imageio  # imageio: GIFs of rollouts (render)
 rm -f .whl/mujoco_studio-*.whl .whl/mujoco_studio_wasm-*.whl .whl/scipy_openblas32-*.whl
 du -sh .whl

@@ -112,9 +112,12 @@ def clamp_log_std(raw, log_std_min: float, log_std_max: float):
 
 def tanh_gaussian_sample(mean, log_std, key):
     """Reparameterised sample of tanh(N(mean, std)) and its log-density."""
-    std = jnp.exp(log_std)
-    eps = jax.random.normal(key, mean.shape, mean.dtype)
-    u = mean + std * eps
+    return tanh_gaussian(mean, log_std, jax.random.normal(key, mean.shape, mean.dtype))
+
+
+def tanh_gaussian(mean, log_std, eps):
+    """tanh(mean + std * eps) and its log-density, for standard-normal noise eps drawn by the caller."""
+    u = mean + jnp.exp(log_std) * eps
     gaussian = -0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)
     # log(1 - tanh(u)^2) written stably.
     log_det = 2.0 * (np.log(2.0) - u - jax.nn.softplus(-2.0 * u))

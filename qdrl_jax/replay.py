@@ -48,7 +48,8 @@ def insert(buffer: Buffer, batch: Transition) -> Buffer:
     )
 
 
-def sample(buffer: Buffer, key: jax.Array, batch_size: int) -> Transition:
-    """Uniform sample with replacement from the rows written so far."""
-    rows = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
+def sample(buffer: Buffer, key: jax.Array, batch_shape: int | tuple[int, ...]) -> Transition:
+    """Uniform sample with replacement from the rows written so far; leaves [*batch_shape, ...]."""
+    shape = (batch_shape,) if isinstance(batch_shape, int) else tuple(batch_shape)
+    rows = jax.random.randint(key, shape, 0, jnp.maximum(buffer.size, 1))
     return jax.tree_util.tree_map(lambda d: d[rows], buffer.data)

@@ -36,8 +36,12 @@ class SAC(NamedTuple):
     policy: Callable  # (state, obs, key) -> stochastic action, for acting in the envs
     deterministic_policy: Callable  # (state, obs) -> tanh(mean), for evaluation
     update: Callable  # (state, batch, key) -> (state, metrics)
+    update_many: Callable  # (state, batches [G, B, ...], key, unroll) -> (state, mean metrics)
     actor: Any
     critic: Any
+
+
+METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
 
 
 def default_hparams(config: Config) -> dict[str, jax.Array]:
@@ -122,15 +126,26 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
     def deterministic_policy(state, obs):
         return jnp.tanh(distribution(state.actor_params, normalize(state, obs))[0])
 
-    def update(state: SACState, batch: Transition, key):
+    def normalize_batch(state, batch: Transition) -> Transition:
+        return batch.replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
+
+    def update_normalized(state: SACState, batch: Transition, eps_next, eps_actor):
+        """One SAC update on an already normalised batch, with the policy noise given."""
         hp = state.hparams
-        obs, next_obs = normalize(state, batch.obs), normalize(state, batch.next_obs)
+        obs, next_obs = batch.obs, batch.next_obs
         weight = batch.valid
         wmean = lambda x: jnp.sum(weight * x) / jnp.maximum(jnp.sum(weight), 1.0)  # noqa: E731
         alpha = jnp.exp(state.log_alpha)
-        k_next, k_actor = jax.random.split(key)
 
-        next_action, next_logp = networks.tanh_gaussian_sample(*distribution(state.actor_params, next_obs), k_next)
+        # One actor pass over [obs; next_obs] serves both the target (next half, no gradient) and
+        # the actor loss (obs half, pulled back through the vjp): actor params do not change
+        # between the two, and one pass of 2B rows costs about what one of B rows does on a GPU.
+        b = obs.shape[0]
+        (both_action, both_logp), policy_vjp = jax.vjp(
+            lambda p: networks.tanh_gaussian(*distribution(p, jnp.concatenate([obs, next_obs])),
+                                             jnp.concatenate([eps_actor, eps_next])),
+            state.actor_params)
+        action, logp, next_action, next_logp = both_action[:b], both_logp[:b], both_action[b:], both_logp[b:]
         next_q = jnp.min(critic.apply(state.target_critic_params, next_obs, next_action), axis=0)
         bootstrap = hp["gamma"] * (1.0 - batch.terminated) * (next_q - alpha * next_logp)
         target = jax.lax.stop_gradient(hp["reward_scale"] * batch.reward + bootstrap)
@@ -143,12 +158,13 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         c_updates, critic_opt = critic_tx(hp).update(c_grad, state.critic_opt, state.critic_params)
         critic_params = optax.apply_updates(state.critic_params, c_updates)
 
-        def actor_loss(params):
-            action, logp = networks.tanh_gaussian_sample(*distribution(params, obs), k_actor)
-            q = jnp.min(critic.apply(critic_params, obs, action), axis=0)
-            return wmean(alpha * logp - q), logp
+        # The actor loss sees the updated critics (as in CleanRL and SB3).
+        def actor_loss(action, logp):
+            return wmean(alpha * logp - jnp.min(critic.apply(critic_params, obs, action), axis=0))
 
-        (a_loss, logp), a_grad = jax.value_and_grad(actor_loss, has_aux=True)(state.actor_params)
+        a_loss, (d_action, d_logp) = jax.value_and_grad(actor_loss, argnums=(0, 1))(action, logp)
+        (a_grad,) = policy_vjp((jnp.concatenate([d_action, jnp.zeros_like(next_action)]),
+                                jnp.concatenate([d_logp, jnp.zeros_like(next_logp)])))
         tx = actor_tx(hp, state.actor_params)
         a_updates, actor_opt = tx.update(a_grad, state.actor_opt, state.actor_params)
         actor_params = optax.apply_updates(state.actor_params, a_updates)
@@ -171,5 +187,31 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         }
         return new_state, metrics
 
+    def update_many(state: SACState, batches: Transition, key, unroll: int = 1):
+        """len(batches) sequential updates (leaves [G, B, ...]); metrics are their means.
+
+        The observation statistics do not change between these updates, so every batch is
+        normalised, and all the policy noise drawn, once up front: on a GPU, where these small
+        updates are bound by kernel launches, that removes several kernels from each update.
+        """
+        batches = normalize_batch(state, batches)
+        num = jax.tree_util.tree_leaves(batches)[0].shape[0]
+        noise = jax.random.normal(key, (2,) + batches.action.shape, batches.action.dtype)
+
+        def body(carry, xs):
+            sac_state, total = carry
+            sac_state, metrics = update_normalized(sac_state, *xs)
+            return (sac_state, jax.tree_util.tree_map(jnp.add, total, metrics)), None
+
+        zeros = {name: jnp.float32(0) for name in METRICS}
+        (state, total), _ = jax.lax.scan(body, (state, zeros), (batches, noise[0], noise[1]),
+                                         unroll=max(1, min(unroll, num)))
+        return state, jax.tree_util.tree_map(lambda x: x / num, total)
+
+    def update(state: SACState, batch: Transition, key):
+        """One SAC update on a raw replay batch [B, ...]."""
+        one = jax.tree_util.tree_map(lambda x: x[None], batch)
+        return update_many(state, one, key)
+
     return SAC(init=init, policy=policy, deterministic_policy=deterministic_policy,
-               update=update, actor=actor, critic=critic)
+               update=update, update_many=update_many, actor=actor, critic=critic)

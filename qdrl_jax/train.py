@@ -134,14 +134,9 @@ def make_train(config: Config) -> Trainer:
         state = state.replace(episodes=state.episodes + jnp.sum(episodes["done"]).astype(jnp.int32),
                               best_return=jnp.maximum(state.best_return, jnp.max(finished)))
 
-        def update(sac_state, key):
-            k_sample, k_loss = jax.random.split(key)
-            batch = replay.sample(state.buffer, k_sample, config.batch_size)
-            return sac.update(sac_state, batch, k_loss)
-
-        sac_state, losses = jax.lax.scan(update, state.sac, jax.random.split(k_upd, config.updates_per_step),
-                                         unroll=min(config.update_unroll, config.updates_per_step))
-        losses = jax.tree_util.tree_map(jnp.mean, losses)
+        k_sample, k_loss = jax.random.split(k_upd)
+        batches = replay.sample(state.buffer, k_sample, (config.updates_per_step, config.batch_size))
+        sac_state, losses = sac.update_many(state.sac, batches, k_loss, config.update_unroll)
         return state.replace(sac=sac_state), (episodes, losses)
 
     def chunk(state: TrainState):

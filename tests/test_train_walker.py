@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 
@@ -71,6 +72,19 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch, quantum):
     assert any(name.startswith("events.out.tfevents") for name in os.listdir(run_dir / "tb"))
     counts = json.loads((run_dir / "params.json").read_text())
     if quantum:
+        # The run's checkpoint, evaluated in Gymnasium's Walker2d-v4 (CPU MuJoCo) beside MJX.
+        spec = importlib.util.spec_from_file_location(
+            "eval_gymnasium", os.path.join(os.path.dirname(__file__), "..", "experiments", "eval_gymnasium.py"))
+        eval_gymnasium = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(eval_gymnasium)
+        result = eval_gymnasium.evaluate_run(str(run_dir), episodes=2, mjx_episodes=2, seed=0)
+        assert json.loads((run_dir / "gymnasium_eval.json").read_text()) == result
+        assert result["checkpoint_chunk"] == trainer.num_chunks
+        assert result["logged_eval_return"] == pytest.approx(summary["eval_return"], rel=1e-6)
+        for episode in result["gymnasium_episodes"]:
+            assert 1 <= episode["length"] <= config.episode_length and np.isfinite(episode["return"])
+            assert episode["terminated"] or episode["length"] == config.episode_length
+        assert len(result["mjx_returns"]) == 2 and all(1 <= n <= config.episode_length for n in result["mjx_lengths"])
         # theta [L+1, n, 3] and lam [L, n] at n=17 (one qubit per walker2d observation), L=2.
         assert counts["actor"]["circuit"] == 3 * 17 * 3 + 2 * 17
         assert counts["actor"]["head"] == 17 * 12 + 12

@@ -1,0 +1,79 @@
+"""The SAC update against a direct transcription of its equations.
+
+``sac.update_many`` restructures the update for GPU speed (one actor pass over obs and
+next_obs, pulled back with a vjp; noise and normalisation hoisted out of the loop). This
+checks that the restructuring changes no number beyond float32 rounding: a plain
+value_and_grad SAC step, written here from the equations, must give the same params.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from qdrl_jax import networks, replay
+from qdrl_jax.config import Config
+from qdrl_jax.sac import make_sac
+from qdrl_jax.train import with_env_defaults
+
+OBS, ACT, B = 5, 2, 16
+
+
+def reference_update(sac, config, state, batch, eps_next, eps_actor):
+    """CleanRL-style SAC step: critic on the min target, then actor on the updated critic, then alpha."""
+    hp = state.hparams
+    lo, hi = config.log_std_min, config.log_std_max
+
+    def dist(params, obs):
+        mean, raw = sac.actor.apply(params, obs)
+        return mean, networks.clamp_log_std(raw, lo, hi)
+
+    obs, next_obs = batch.obs, batch.next_obs  # normalize_observations is off below
+    alpha = jnp.exp(state.log_alpha)
+    next_a, next_logp = networks.tanh_gaussian(*dist(state.actor_params, next_obs), eps_next)
+    next_q = jnp.min(sac.critic.apply(state.target_critic_params, next_obs, next_a), axis=0)
+    target = hp["reward_scale"] * batch.reward + hp["gamma"] * (1 - batch.terminated) * (next_q - alpha * next_logp)
+
+    def critic_loss(p):
+        return 0.5 * jnp.mean(jnp.sum((sac.critic.apply(p, obs, batch.action) - target) ** 2, axis=0))
+
+    c_grad = jax.grad(critic_loss)(state.critic_params)
+    c_upd, _ = optax.adam(hp["critic_lr"]).update(c_grad, state.critic_opt, state.critic_params)
+    critic_params = optax.apply_updates(state.critic_params, c_upd)
+
+    def actor_loss(p):
+        a, logp = networks.tanh_gaussian(*dist(p, obs), eps_actor)
+        return jnp.mean(alpha * logp - jnp.min(sac.critic.apply(critic_params, obs, a), axis=0)), logp
+
+    a_grad, logp = jax.grad(actor_loss, has_aux=True)(state.actor_params)
+    a_upd, _ = optax.adam(hp["actor_lr"]).update(a_grad, state.actor_opt, state.actor_params)
+    actor_params = optax.apply_updates(state.actor_params, a_upd)
+    al_grad = -jnp.mean(logp - ACT)  # d/d(log alpha) of -mean(log_alpha * (logp + target_entropy))
+    al_upd, _ = optax.adam(hp["alpha_lr"]).update(al_grad, state.alpha_opt)
+    return actor_params, critic_params, state.log_alpha + al_upd
+
+
+def test_update_matches_direct_equations():
+    config = dataclasses.replace(with_env_defaults(Config(), {"env": "point"}), normalize_observations=False,
+                                 hidden=(32, 32))
+    sac = make_sac(config, OBS, ACT)
+    state = sac.init(jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(1), 6)
+    batch = replay.Transition(
+        obs=jax.random.normal(keys[0], (1, B, OBS)), action=jax.random.uniform(keys[1], (1, B, ACT), minval=-1),
+        reward=jax.random.normal(keys[2], (1, B)), next_obs=jax.random.normal(keys[3], (1, B, OBS)),
+        terminated=(jax.random.uniform(keys[4], (1, B)) < 0.3).astype(jnp.float32), valid=jnp.ones((1, B)))
+    new_state, _ = sac.update_many(state, batch, keys[5])
+    # update_many draws its noise as normal(key, (2, G, B, A)): [0] for the target, [1] for the actor.
+    noise = jax.random.normal(keys[5], (2, 1, B, ACT))
+    one = jax.tree_util.tree_map(lambda x: x[0], batch)
+    actor_ref, critic_ref, log_alpha_ref = reference_update(sac, config, state, one, noise[0, 0], noise[1, 0])
+    for got, want in ((new_state.actor_params, actor_ref), (new_state.critic_params, critic_ref)):
+        for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(new_state.log_alpha, log_alpha_ref, rtol=1e-6, atol=1e-7)
+    moved = sum(float(jnp.abs(a - b).sum()) for a, b in zip(jax.tree_util.tree_leaves(new_state.actor_params),
+                                                           jax.tree_util.tree_leaves(state.actor_params)))
+    assert moved > 1e-4  # the comparison is not vacuous
