@@ -5,13 +5,15 @@
 # parts: parity circuit_a profile brax quantum circuit_bc paper sweep
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
-# (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 4) for the
+# (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
 # paper's sweeps, whose vmapped programs take longer to compile; STEPS the paper's steps per seed.
 set -u
 out=${OUT:-bench_out}
-unroll=${UNROLL:-16}
-mkdir -p "$out"
-export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1 MUJOCO_GL=egl
+unroll=${UNROLL:-1}  # 16 bought nothing on an H100 (BENCHMARKS.md) and compiles far slower
+mkdir -p "$out" && out=$(cd "$out" && pwd)
+# No global MUJOCO_GL=egl: on the GPU machine PyOpenGL finds no libEGL and `import mujoco` then
+# fails; qdrl_jax.render picks a working backend itself.
+export JAX_DEFAULT_MATMUL_PRECISION=highest PYTHONUNBUFFERED=1
 quiet() { grep -vi -e warn -e "failed to import"; }
 
 parity() {
@@ -31,21 +33,22 @@ profile() {
     --overrides '{"buffer_size": 20000, "learning_starts": 1024}' --out "$out/profile.json" 2>&1 | tail -10
 }
 brax() {
-  timeout 230 python3 experiments/bench_sac.py brax --steps 1000000 --evals 10 \
+  # Ours took ~190 s of this for 1M steps (init, compile, 10 evals included); brax needs ~190 s more.
+  timeout 420 python3 experiments/bench_sac.py brax --steps 1000000 --evals 10 \
     --overrides "{\"update_unroll\": $unroll}" --out "$out/brax.json" 2>&1 | quiet | tail -26
 }
 quantum() {
-  timeout 75 python3 experiments/bench_sac.py quantum --seconds 25 --evals 4 --steps 2000000 \
+  timeout 110 python3 experiments/bench_sac.py quantum --seconds 25 --evals 4 --steps 2000000 \
     --overrides "{\"update_unroll\": $unroll}" --out "$out/quantum.json" 2>&1 | quiet | tail -7
 }
 paper() {  # classical vs quantum, 5 seeds each, with the best seed's GIFs rendered through EGL
-  python3 -c "import mujoco; c = mujoco.GLContext(64, 64); c.make_current(); print('EGL context ok'); c.free()" 2>&1 | tail -1
+  python3 -c "from qdrl_jax import render; print('GL backend', render.gl_backend())" 2>&1 | tail -1
   local name=walker2d-gpu
   timeout ${PAPER_S:-220} python3 experiments/paper_walker2d.py --name $name --steps ${STEPS:-150000} --seeds 5 \
-    --eval-every ${EVAL_EVERY:-5} -- --update-unroll ${PAPER_UNROLL:-4} 2>&1 | quiet | tail -30
-  # What the report is built from: everything but the checkpoints (git-ignored raw/ stays small).
-  mkdir -p "$out/results"
-  (cd experiments/results && tar cf - --exclude checkpoints $name | tar xf - -C "$out/results")
+    --eval-every ${EVAL_EVERY:-5} --eval-episodes ${EVAL_EPISODES:-16} -- --update-unroll ${PAPER_UNROLL:-1} \
+    2>&1 | quiet | tail -30
+  # What the report is built from, as one file ($OUT returns no deep folders): all but checkpoints.
+  (cd experiments/results && tar czf "$out/results-$name.tgz" --exclude checkpoints $name)
 }
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
   timeout ${SWEEP_S:-90} python3 experiments/bench_sweep.py --quantum --seeds 8 --chunks 2 --reps 2 \

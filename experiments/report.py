@@ -253,6 +253,7 @@ def build_tables(groups: dict) -> tuple[list[str], dict]:
             s = r["summary"]
             cells = " | ".join("n/a" if not math.isfinite(s[k]) else f.format(s[k]) for k, _, f in COLUMNS)
             lines.append(f"| {label} | {r['config'].get('seed')} | {s['env_steps']:,} | {cells} | `{r['name']}` |")
+    lines += comparison(groups)
     sweeps = sweep_throughput(groups)
     if sweeps:
         lines += ["", "### Sweep programs (all seeds of a method vmapped into one program)", "",
@@ -274,6 +275,29 @@ def build_tables(groups: dict) -> tuple[list[str], dict]:
                          f"{g['gymnasium_return_std']:.1f} | {g['episodes']} | "
                          f"{'n/a' if mjx is None else f'{mjx:.1f}'} | {_fmt_opt(g.get('logged_eval_return'))} |")
     return lines, data
+
+
+def comparison(groups: dict) -> list[str]:
+    """Quantum minus classical, per metric, with a two-sample bootstrap interval, said in words."""
+    labels = {label.split(" ")[0]: label for label in groups}
+    if not {"classical", "quantum"} <= set(labels):
+        return []
+    c, q = groups[labels["classical"]], groups[labels["quantum"]]
+    lines = ["", "### Quantum minus classical (difference of seed means, 95% two-sample bootstrap CI)", "",
+             "| metric | classical | quantum | quantum - classical | reading |", "| --- | --- | --- | --- | --- |"]
+    for key, header, fmt in COLUMNS:
+        if key not in ("final_eval_return", "avg_return", "max_return"):
+            continue
+        a = np.array([_num(r["summary"][key]) for r in c])
+        b = np.array([_num(r["summary"][key]) for r in q])
+        a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+        if not (a.size and b.size):
+            continue
+        lo, hi = stats.bootstrap_diff_ci(a, b)
+        reading = "quantum higher" if lo > 0 else "classical higher" if hi < 0 else "no clear difference (CI holds 0)"
+        lines.append(f"| {header} | {fmt.format(a.mean())} | {fmt.format(b.mean())} | "
+                     f"{fmt.format(b.mean() - a.mean())} [{fmt.format(lo)}, {fmt.format(hi)}] | {reading} |")
+    return lines
 
 
 def sweep_throughput(groups: dict) -> list[tuple]:

@@ -54,6 +54,26 @@ def bootstrap_ci(x, stat: Callable = np.mean, n_boot: int = 10_000, confidence: 
     return (float(lo), float(hi))
 
 
+def bootstrap_diff_ci(a, b, n_boot: int = 10_000, confidence: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap interval of mean(b) - mean(a), resampling each group on its own.
+
+    Indices come from one ``np.random.default_rng(seed)``: first ``integers(0, len(a), (n_boot,
+    len(a)))``, then the same for b. Non-finite values are dropped; an empty group gives (nan, nan).
+    """
+    a = np.asarray(a, dtype=np.float64).ravel()
+    b = np.asarray(b, dtype=np.float64).ravel()
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    if a.size == 0 or b.size == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    ia = rng.integers(0, a.size, size=(n_boot, a.size))
+    ib = rng.integers(0, b.size, size=(n_boot, b.size))
+    diffs = b[ib].mean(axis=1) - a[ia].mean(axis=1)
+    alpha = 100.0 * (1.0 - confidence) / 2.0
+    lo, hi = np.percentile(diffs, [alpha, 100.0 - alpha])
+    return (float(lo), float(hi))
+
+
 def summarize(x, n_boot: int = 10_000, confidence: float = 0.95, seed: int = 0) -> dict:
     """mean, IQM, their bootstrap intervals, min/max and the values themselves (non-finite dropped)."""
     values = [float(v) for v in np.asarray(x, dtype=np.float64).ravel()]

@@ -67,6 +67,17 @@ def test_bootstrap_interval_properties():
     assert s["n"] == 3 and s["mean"] == pytest.approx(7 / 3) and len(s["values"]) == 4
 
 
+def test_bootstrap_difference_matches_a_hand_written_loop():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(0.0, 1.0, size=5), rng.normal(1.5, 2.0, size=7)
+    got = stats.bootstrap_diff_ci(a, np.append(b, np.nan), n_boot=3000, confidence=0.9, seed=4)
+    draw = np.random.default_rng(4)
+    ia, ib = draw.integers(0, 5, size=(3000, 5)), draw.integers(0, 7, size=(3000, 7))
+    diffs = [b[ib[k]].mean() - a[ia[k]].mean() for k in range(3000)]
+    np.testing.assert_allclose(got, np.percentile(diffs, [5.0, 95.0]), rtol=1e-12)
+    assert all(np.isnan(stats.bootstrap_diff_ci([], b)))
+
+
 def test_moving_average_is_the_trailing_mean():
     x = np.random.default_rng(2).normal(size=30)
     want = [x[max(0, i - 4):i + 1].mean() for i in range(30)]
@@ -145,5 +156,8 @@ def test_report_regenerates_table_and_figures(tmp_path):
         assert min(per_seed) <= s["mean_ci"][0] <= s["mean"] <= s["mean_ci"][1] <= max(per_seed)
         for r in runs:  # the per-seed table
             assert f"{r['avg_return']:.1f} | {r['max_return']:.1f}" in text
+    diff = np.mean([r["avg_return"] for r in truth["quantum"]]) - np.mean([r["avg_return"] for r in truth["classical"]])
+    row = next(line for line in text.splitlines() if line.startswith("| average return |"))
+    assert f"| {diff:.1f} [" in row and row.endswith("| quantum higher |")  # fixture: ~300 vs ~200 per episode
     assert "python -m qdrl_jax.sweep --seeds 3" in text
     assert "quantum.gif" in text and "classical.gif" not in text
