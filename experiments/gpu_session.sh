@@ -2,7 +2,7 @@
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: all parts, in the order below)
-# parts: parity circuit_a profile brax quantum circuit_bc paper sweep
+# parts: parity circuit_a profile brax quantum circuit_bc paper sweep graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -50,12 +50,20 @@ paper() {  # classical vs quantum, 5 seeds each, with the best seed's GIFs rende
   # What the report is built from, as one file ($OUT returns no deep folders): all but checkpoints.
   (cd experiments/results && tar czf "$out/results-$name.tgz" --exclude checkpoints $name)
 }
+graphs() {  # does running loops inside CUDA graphs cut the 128-env walker step? (MJX's solver is a
+  # while loop of unknown trip count: one device-to-host sync per iteration, 4 frames per step)
+  for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do
+    echo "XLA_FLAGS=$flags"
+    XLA_FLAGS="$flags" timeout 90 python3 experiments/bench_envs.py --parts throughput --envs walker2d \
+      --num-envs 128,1024 --out "$out/envs_graphs${flags:+_on}.json" 2>&1 | quiet | tail -4
+  done
+}
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
   timeout ${SWEEP_S:-90} python3 experiments/bench_sweep.py --quantum --seeds 8 --chunks 2 --reps 2 \
     --out "$out/sweep_quantum.json" 2>&1 | quiet | tail -8
 }
 
 nvidia-smi --query-gpu=name --format=csv,noheader
-for part in "${@:-parity circuit_a profile brax quantum circuit_bc paper sweep}"; do
+for part in "${@:-parity circuit_a profile brax quantum circuit_bc paper sweep graphs}"; do
   for p in $part; do echo "== $p ($(date +%T))"; $p; done
 done
