@@ -39,7 +39,7 @@ class Config:
     # tau and the initial alpha of 1 follow brax's sac.train and CleanRL's sac_continuous_action.
     batch_size: int = _f(128, "replay minibatch size per gradient update")
     updates_per_step: int = _f(32, "gradient updates per vectorised env step")
-    update_unroll: int = _f(1, "gradient updates unrolled per loop iteration (fewer GPU loop round trips)")
+    update_unroll: int = _f(1, "gradient updates unrolled per loop iteration (16: no faster on an H100, BENCHMARKS.md)")
     buffer_size: int = _f(1_000_000, "replay capacity in transitions")
     learning_starts: int = _f(8192, "random-action transitions collected before the first update")
     gamma: float = _f(0.997, "discount")

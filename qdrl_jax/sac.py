@@ -139,7 +139,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
 
         # One actor pass over [obs; next_obs] serves both the target (next half, no gradient) and
         # the actor loss (obs half, pulled back through the vjp): actor params do not change
-        # between the two, and one pass of 2B rows costs about what one of B rows does on a GPU.
+        # between the two, and at these batch sizes a pass costs its kernel launches, not its rows.
         b = obs.shape[0]
         (both_action, both_logp), policy_vjp = jax.vjp(
             lambda p: networks.tanh_gaussian(*distribution(p, jnp.concatenate([obs, next_obs])),
@@ -191,8 +191,8 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         """len(batches) sequential updates (leaves [G, B, ...]); metrics are their means.
 
         The observation statistics do not change between these updates, so every batch is
-        normalised, and all the policy noise drawn, once up front: on a GPU, where these small
-        updates are bound by kernel launches, that removes several kernels from each update.
+        normalised, and all the policy noise drawn, once up front rather than in each update:
+        these small updates are bound by the number of kernels they launch, not by arithmetic.
         """
         batches = normalize_batch(state, batches)
         num = jax.tree_util.tree_leaves(batches)[0].shape[0]
