@@ -6,7 +6,8 @@
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
-# paper's sweeps, whose vmapped programs take longer to compile; STEPS the paper's steps per seed.
+# paper's sweeps, whose vmapped programs take longer to compile; STEPS the paper's steps per seed,
+# METHODS its methods (1M steps per seed needs one call per method).
 set -u
 out=${OUT:-bench_out}
 unroll=${UNROLL:-1}  # 16 bought nothing on an H100 (BENCHMARKS.md) and compiles far slower
@@ -43,11 +44,14 @@ quantum() {
 }
 paper() {  # classical vs quantum, 5 seeds each, with the best seed's GIFs rendered through EGL
   python3 -c "from qdrl_jax import render; print('GL backend', render.gl_backend())" 2>&1 | tail -1
-  local name=walker2d-gpu
+  local name=${NAME:-walker2d-gpu}
   timeout ${PAPER_S:-220} python3 experiments/paper_walker2d.py --name $name --steps ${STEPS:-150000} --seeds 5 \
+    --methods ${METHODS:-classical,quantum} \
     --eval-every ${EVAL_EVERY:-5} --eval-episodes ${EVAL_EPISODES:-16} -- --update-unroll ${PAPER_UNROLL:-1} \
     2>&1 | quiet | tail -30
-  # What the report is built from, as one file ($OUT returns no deep folders): all but checkpoints.
+  # What the report is built from, as one file ($OUT returns no deep folders): all but the
+  # checkpoints. Each member's policy.msgpack comes along, so that `paper_walker2d.py
+  # --report-only --gifs` renders the GIFs on a machine with OpenGL (this one has none).
   (cd experiments/results && tar czf "$out/results-$name.tgz" --exclude checkpoints $name)
 }
 graphs() {  # does running loops inside CUDA graphs cut the 128-env walker step? (MJX's solver is a

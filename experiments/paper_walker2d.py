@@ -4,6 +4,7 @@
   python experiments/paper_walker2d.py --steps 200000 --seeds 3 --name walker2d-short
   python experiments/paper_walker2d.py --methods quantum -- --circuit-lr 1e-2   # extra sweep flags after --
   python experiments/paper_walker2d.py --report-only --name walker2d
+  python experiments/paper_walker2d.py --report-only --gifs --name walker2d    # render the GIFs here
 
 Each method is one `python -m qdrl_jax.sweep` program (all seeds vmapped), trained for the same
 env-step budget with the same SAC settings; only the actor differs (the paper's 17-qubit,
@@ -56,6 +57,9 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
     parser.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (default: env's)")
     parser.add_argument("--methods", default=",".join(METHODS), help="comma list of classical, quantum")
     parser.add_argument("--report-only", action="store_true", help="only regenerate the report from the logs")
+    parser.add_argument("--gifs", action="store_true",
+                        help="with --report-only: first render each method's best seed (from its checkpoint or "
+                             "policy.msgpack, e.g. on a machine with OpenGL after training on one without)")
     parser.add_argument("--quick", action="store_true", help="tiny nets, envs and episodes: a CPU smoke test")
     args = parser.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
@@ -78,6 +82,7 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
         with open(os.path.join(rel, "commands.txt"), "a") as f:
             f.write(f"python experiments/{script} " + shlex.join(argv + (["--", *extra] if extra else [])) + "\n")
             f.writelines(c + "\n" for c in commands)
+    if not args.report_only or args.gifs:
         for method in methods:
             render_best_seed(rel, method)
     import report

@@ -50,3 +50,37 @@ class Checkpointer:
     def close(self) -> None:
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+POLICY_FILE = "policy.msgpack"
+
+
+def save_policy(run_dir: str, sac_state, env_steps: int, chunk: int) -> str:
+    """The policy alone -- actor params and observation statistics, kB where a checkpoint with its
+    replay buffer is GB -- beside the run's logs, so that a run trained on one machine can be
+    rendered or evaluated on another. Written to a temporary name and renamed, so a reader never
+    sees half a file."""
+    import flax.serialization
+
+    policy = {"actor_params": sac_state.actor_params, "obs_stats": sac_state.obs_stats}
+    blob = flax.serialization.to_bytes({"policy": jax.device_get(policy), "env_steps": np.int32(env_steps),
+                                        "chunk": np.int32(chunk)})
+    path = os.path.join(run_dir, POLICY_FILE)
+    with open(path + ".tmp", "wb") as f:
+        f.write(blob)
+    os.replace(path + ".tmp", path)
+    return path
+
+
+def load_policy(run_dir: str, sac_like) -> tuple:
+    """(SACState, env steps, chunk): `sac_like` (e.g. a fresh init) with save_policy's actor params
+    and observation statistics put in; its critics, optimisers and alpha are not in the file."""
+    import flax.serialization
+
+    with open(os.path.join(run_dir, POLICY_FILE), "rb") as f:
+        blob = f.read()
+    like = {"policy": {"actor_params": sac_like.actor_params, "obs_stats": sac_like.obs_stats},
+            "env_steps": np.int32(0), "chunk": np.int32(0)}
+    restored = flax.serialization.from_bytes(like, blob)
+    sac_state = sac_like.replace(**restored["policy"])
+    return sac_state, int(restored["env_steps"]), int(restored["chunk"])

@@ -14,7 +14,7 @@ import jax
 import numpy as np
 
 from qdrl_jax import networks
-from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.checkpoint import Checkpointer, save_policy
 from qdrl_jax.config import ENV_DEFAULTS, Config
 from qdrl_jax.runlog import Progress, RunLog, completed_episodes, read_jsonl
 from qdrl_jax.train import make_train, with_env_defaults
@@ -193,6 +193,7 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             interrupted = stop is not None and stop.requested
             if last or interrupted or (c + 1) % config.checkpoint_every == 0:
                 checkpoints.save(c + 1, state)
+                save_policy(run_dir, state.sac, row["env_steps"], c + 1)
             summary = row
             if interrupted and not last:
                 raise Interrupted(f"stopped after chunk {c + 1} ({row['env_steps']:,} env steps); "

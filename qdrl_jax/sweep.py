@@ -9,7 +9,8 @@ member, prints a progress line and runs the vmapped deterministic evaluation.
 Each member is keyed exactly like ``python -m qdrl_jax.train --seed S`` (``PRNGKey(S)`` split
 into train and eval keys, evaluation key folded with the chunk number), and its directory
 ``members/<name>/`` is a regular run directory (config.json, params.json, metrics.jsonl,
-episodes.csv, tb/, checkpoints/), so a member can be reported, evaluated or resumed like any run.
+episodes.csv, tb/, checkpoints/, policy.msgpack), so a member can be reported, evaluated or
+resumed like any run.
 """
 
 from __future__ import annotations
@@ -326,9 +327,23 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         if ml.diverged_at is not None:
             log(f"warning: member {ml.member.name} had non-finite losses or parameters from chunk {ml.diverged_at}")
     log(format_table(summary))
+    save_policies(state, logs, trainer.num_chunks, log)
     if checkpoints:
         save_checkpoints(state, logs, trainer.num_chunks, config.max_checkpoints, log)
     return summary
+
+
+def save_policies(state, logs, chunk: int, log) -> None:
+    """Each member's policy.msgpack (its SACState, kB), even without checkpoints: enough to render
+    or evaluate the member on another machine than the one that trained it."""
+    from qdrl_jax.checkpoint import save_policy
+
+    for i, ml in enumerate(logs):
+        try:
+            member = member_slice(state, i)
+            save_policy(ml.dir, member.sac, int(member.env_steps), chunk)
+        except Exception as err:  # noqa: BLE001 - the training results are already on disk
+            log(f"warning: no policy file for member {ml.member.name}: {type(err).__name__}: {err}")
 
 
 def save_checkpoints(state, logs, step: int, max_to_keep: int, log) -> None:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from qdrl_jax import render
-from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.checkpoint import POLICY_FILE, Checkpointer, save_policy
 from qdrl_jax.config import Config
 from qdrl_jax.sac import make_sac
 from qdrl_jax.train import make_env, with_env_defaults
@@ -33,9 +33,11 @@ def run_dir(tmp_path_factory):
     # stands in for a training run's (building a TrainState means tracing the trainer's init: ~10 s).
     env = make_env(config)
     sac = make_sac(config, env.observation_size, env.action_size)
+    sac_state = jax.jit(sac.init)(jax.random.PRNGKey(0))
     ckpt = Checkpointer(str(out / "checkpoints"))
-    ckpt.save(1, {"sac": jax.jit(sac.init)(jax.random.PRNGKey(0)), "env_steps": np.int32(8)})
+    ckpt.save(1, {"sac": sac_state, "env_steps": np.int32(8)})
     ckpt.close()
+    save_policy(str(out), sac_state, 8, 1)
     return str(out)
 
 
@@ -68,3 +70,24 @@ def test_render_writes_decodable_videos(run_dir):
 def test_cli_rejects_a_directory_without_a_run(tmp_path, capsys):
     assert render.main([str(tmp_path)]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
+def test_render_from_the_policy_file_alone_matches_the_checkpoint(run_dir, tmp_path):
+    """A run copied without its checkpoints (as from the GPU machine) renders the same episodes."""
+    import shutil
+
+    import imageio.v3 as iio
+
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for name in ("config.json", POLICY_FILE):
+        shutil.copy(os.path.join(run_dir, name), bare / name)
+    kwargs = dict(episodes=1, max_steps=4, width=32, height=24, stride=1, gif_downsample=1, log=lambda *_: None)
+    full = render.render_run(run_dir, out=str(tmp_path / "full.gif"), **kwargs)
+    alone = render.render_run(str(bare), out=str(tmp_path / "alone.gif"), **kwargs)
+    assert json.loads(Path(full[-1]).read_text())["episodes"] == json.loads(Path(alone[-1]).read_text())["episodes"]
+    np.testing.assert_array_equal(iio.imread(full[0], index=None), iio.imread(alone[0], index=None))
+    (bare / POLICY_FILE).unlink()
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        render.render_run(str(bare), **kwargs)

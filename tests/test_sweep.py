@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from qdrl_jax import sweep
-from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.checkpoint import Checkpointer, load_policy
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
 from qdrl_jax.sac import default_hparams
@@ -106,6 +106,11 @@ def test_members_equal_their_runs_alone(tmp_path):
                         leaves(restored.sac.actor_params) + leaves(restored.sac.critic_params)):
             np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
         assert float(restored.sac.hparams["actor_lr"]) == np.float32(m.config.actor_lr)
+        policy, env_steps, chunk = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, restored.sac))
+        assert (env_steps, chunk) == (int(restored.env_steps), CHUNKS)
+        for got, want in zip(leaves((policy.actor_params, policy.obs_stats)),
+                             leaves((restored.sac.actor_params, restored.sac.obs_stats))):
+            np.testing.assert_array_equal(got, want)
         finals[m.name] = np.concatenate([x.ravel() for x in leaves(state.sac.actor_params)])
 
     # The tolerance is far below what the swept learning rate changes.

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from qdrl_jax import train
-from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.checkpoint import Checkpointer, load_policy
 from qdrl_jax.cli import run
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
@@ -95,6 +95,12 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch, quantum):
     if not quantum:
         assert rows[-1]["nonfinite_resets"] == config.num_envs  # each env poisoned once, each reset
         state = ckpt.restore(ckpt.latest_step(), jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
+        # policy.msgpack, the kB-sized export beside the logs, holds exactly the checkpoint's policy.
+        policy, env_steps, chunk = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, state.sac))
+        assert (env_steps, chunk) == (int(state.env_steps), trainer.num_chunks)
+        for got, want in zip(jax.tree_util.tree_leaves((policy.actor_params, policy.obs_stats)),
+                             jax.tree_util.tree_leaves((state.sac.actor_params, state.sac.obs_stats))):
+            np.testing.assert_array_equal(got, want)
         data = jax.tree_util.tree_map(np.asarray, state.buffer.data)
         for leaf in jax.tree_util.tree_leaves(data):
             assert np.all(np.isfinite(leaf))
