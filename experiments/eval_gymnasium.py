@@ -3,7 +3,7 @@
   python experiments/eval_gymnasium.py RUN_DIR [--episodes 10]       # a train run or a sweep member
   python experiments/eval_gymnasium.py SWEEP_DIR                     # every member of a sweep
 
-Loads the run's latest checkpoint and runs its deterministic policy (tanh of the actor's mean,
+Loads the run's latest checkpoint (or, without one, its policy.msgpack) and runs its deterministic policy (tanh of the actor's mean,
 with the run's observation normalisation) for K episodes in Walker2d-v4, whose observation is
 ours (qpos[1:], clip(qvel, -10, 10)), and in our MJX env on separate eval envs. The physics
 differ (brax's walker XML with Euler vs Gymnasium's RK4 model with all geoms colliding), so
@@ -24,30 +24,41 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from qdrl_jax.checkpoint import Checkpointer  # noqa: E402
+from qdrl_jax.checkpoint import POLICY_FILE, Checkpointer, load_policy  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 
 
 def restore(run_dir: str):
+    """(config, trainer, SACState, checkpoint chunk, env steps) of the run's latest checkpoint, or
+    of its policy.msgpack where it has none (a run trained elsewhere, copied without checkpoints)."""
     with open(os.path.join(run_dir, "config.json")) as f:
         config = Config.from_dict(json.load(f))
     if config.env != "walker2d":
         raise SystemExit(f"{run_dir}: env {config.env!r}; Gymnasium evaluation is for walker2d runs only")
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
-    step = ckpt.latest_step()
-    if step is None:
-        raise SystemExit(f"{run_dir}: no checkpoint to evaluate")
     trainer = make_train(config)
-    state = ckpt.restore(step, jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
-    ckpt.close()
-    return config, trainer, state, step
+    ckpt_dir = os.path.join(run_dir, "checkpoints")
+    step = None
+    if os.path.isdir(ckpt_dir):
+        ckpt = Checkpointer(ckpt_dir)
+        step = ckpt.latest_step()
+        if step is not None:
+            state = ckpt.restore(step, jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
+        ckpt.close()
+        if step is not None:
+            return config, trainer, state.sac, step, int(state.env_steps)
+    if os.path.exists(os.path.join(run_dir, POLICY_FILE)):
+        like = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype),
+                                      jax.eval_shape(trainer.sac.init, jax.random.PRNGKey(config.seed)))
+        sac_state, env_steps, step = load_policy(run_dir, like)
+        return config, trainer, sac_state, step, env_steps
+    raise SystemExit(f"{run_dir}: no checkpoint and no {POLICY_FILE} to evaluate")
 
 
-def gymnasium_returns(config, trainer, state, episodes: int, seed: int) -> list[dict]:
+def gymnasium_returns(config, trainer, sac_state, episodes: int, seed: int) -> list[dict]:
     import gymnasium as gym
 
-    policy = jax.jit(lambda obs: trainer.sac.deterministic_policy(state.sac, obs[None])[0])
+    policy = jax.jit(lambda obs: trainer.sac.deterministic_policy(sac_state, obs[None])[0])
     env = gym.make("Walker2d-v4", max_episode_steps=config.episode_length)
     out = []
     for k in range(episodes):
@@ -66,15 +77,15 @@ def gymnasium_returns(config, trainer, state, episodes: int, seed: int) -> list[
     return out
 
 
-def mjx_returns(config, trainer, state, episodes: int, seed: int) -> dict:
+def mjx_returns(config, trainer, sac_state, episodes: int, seed: int) -> dict:
     # eval_episodes only sizes the evaluation, not the state, so the restored state fits either trainer.
     evaluator = trainer if episodes == config.eval_episodes else make_train(dataclasses.replace(config, eval_episodes=episodes))
-    return jax.device_get(jax.jit(evaluator.evaluate)(state, jax.random.PRNGKey(seed)))
+    return jax.device_get(jax.jit(evaluator.evaluate_policy)(sac_state, jax.random.PRNGKey(seed)))
 
 
 def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int) -> dict:
-    config, trainer, state, step = restore(run_dir)
-    gym_eps = gymnasium_returns(config, trainer, state, episodes, seed)
+    config, trainer, sac_state, step, env_steps = restore(run_dir)
+    gym_eps = gymnasium_returns(config, trainer, sac_state, episodes, seed)
     rets = np.array([e["return"] for e in gym_eps])
     logged = None
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
@@ -83,12 +94,12 @@ def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int) -> d
             if row.get("eval_return") is not None and row["chunk"] <= step:
                 logged = row["eval_return"]
     result = {
-        "run_dir": run_dir, "checkpoint_chunk": step, "env_steps": int(state.env_steps), "episodes": episodes,
+        "run_dir": run_dir, "checkpoint_chunk": step, "env_steps": env_steps, "episodes": episodes,
         "gymnasium_return_mean": float(rets.mean()), "gymnasium_return_std": float(rets.std()),
         "gymnasium_episodes": gym_eps, "logged_eval_return": logged,
     }
     if mjx_episodes:
-        mjx = mjx_returns(config, trainer, state, mjx_episodes, seed)
+        mjx = mjx_returns(config, trainer, sac_state, mjx_episodes, seed)
         result.update(mjx_episodes=mjx_episodes, mjx_return_mean=float(mjx["return"].mean()),
                       mjx_return_std=float(mjx["return"].std()), mjx_returns=[float(r) for r in mjx["return"]],
                       mjx_lengths=[int(n) for n in mjx["length"]])

@@ -39,6 +39,7 @@ class Trainer(NamedTuple):
     init: Callable  # (rng, hparams=None) -> TrainState
     chunk: Callable  # TrainState -> (TrainState, ChunkOutput dict)
     evaluate: Callable  # (TrainState, rng) -> dict of [eval_episodes] arrays
+    evaluate_policy: Callable  # (SACState, rng) -> the same; evaluate reads nothing else
     train: Callable  # (rng, hparams=None) -> (TrainState, stacked chunk outputs, final eval)
     num_chunks: int
     prefill_steps: int  # vectorised steps of random actions in init
@@ -150,13 +151,16 @@ def make_train(config: Config) -> Trainer:
 
     def evaluate(state: TrainState, rng):
         """Deterministic (mean-action) returns of eval_episodes fresh episodes on separate envs."""
+        return evaluate_policy(state.sac, rng)
+
+    def evaluate_policy(sac_state: SACState, rng):
         eval_reset, eval_step = jax.vmap(eval_env.reset), jax.vmap(eval_env.step)
         env_state = eval_reset(jax.random.split(rng, config.eval_episodes))
         zeros = jnp.zeros(config.eval_episodes)
 
         def step(carry, _):
             env_state, alive, ret, vel, length = carry
-            action = sac.deterministic_policy(state.sac, env_state.obs)
+            action = sac.deterministic_policy(sac_state, env_state.obs)
             env_state = eval_step(env_state, action)
             live = alive * env_state.valid
             ret = ret + live * env_state.reward
@@ -176,8 +180,8 @@ def make_train(config: Config) -> Trainer:
         state, outs = jax.lax.scan(lambda s, _: chunk(s), state, None, length=num_chunks)
         return state, outs, evaluate(state, k_eval)
 
-    return Trainer(config=config, init=init, chunk=chunk, evaluate=evaluate, train=train,
-                   num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac)
+    return Trainer(config=config, init=init, chunk=chunk, evaluate=evaluate, evaluate_policy=evaluate_policy,
+                   train=train, num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac)
 
 
 def main(argv=None) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -85,6 +86,14 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch, quantum):
             assert 1 <= episode["length"] <= config.episode_length and np.isfinite(episode["return"])
             assert episode["terminated"] or episode["length"] == config.episode_length
         assert len(result["mjx_returns"]) == 2 and all(1 <= n <= config.episode_length for n in result["mjx_lengths"])
+        # The same run copied without its checkpoints evaluates the same, from policy.msgpack alone.
+        bare = tmp_path / "bare"
+        bare.mkdir()
+        for name in ("config.json", "metrics.jsonl", "policy.msgpack"):
+            shutil.copy(run_dir / name, bare / name)
+        again = eval_gymnasium.evaluate_run(str(bare), episodes=2, mjx_episodes=2, seed=0)
+        for key in ("gymnasium_episodes", "mjx_returns", "checkpoint_chunk", "env_steps", "logged_eval_return"):
+            assert again[key] == result[key]
         # theta [L+1, n, 3] and lam [L, n] at n=17 (one qubit per walker2d observation), L=2.
         assert counts["actor"]["circuit"] == 3 * 17 * 3 + 2 * 17
         assert counts["actor"]["head"] == 17 * 12 + 12
