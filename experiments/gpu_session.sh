@@ -34,7 +34,7 @@ profile() {
     --overrides '{"buffer_size": 20000, "learning_starts": 1024}' --out "$out/profile.json" 2>&1 | tail -10
 }
 brax() {
-  # Ours took ~190 s of this for 1M steps (init, compile, 10 evals included); brax needs ~190 s more.
+  # Ours took most of a 230 s limit for 1M steps (init, compile, 10 evals), too little was left for brax.
   timeout 420 python3 experiments/bench_sac.py brax --steps 1000000 --evals 10 \
     --overrides "{\"update_unroll\": $unroll}" --out "$out/brax.json" 2>&1 | quiet | tail -26
 }
@@ -42,7 +42,7 @@ quantum() {
   timeout 110 python3 experiments/bench_sac.py quantum --seconds 25 --evals 4 --steps 2000000 \
     --overrides "{\"update_unroll\": $unroll}" --out "$out/quantum.json" 2>&1 | quiet | tail -7
 }
-paper() {  # classical vs quantum, 5 seeds each, with the best seed's GIFs rendered through EGL
+paper() {  # classical vs quantum, 5 seeds each (and the best seed's GIFs, where the machine has GL)
   python3 -c "from qdrl_jax import render; print('GL backend', render.gl_backend())" 2>&1 | tail -1
   local name=${NAME:-walker2d-gpu}
   timeout ${PAPER_S:-220} python3 experiments/paper_walker2d.py --name $name --steps ${STEPS:-150000} --seeds 5 \

@@ -334,8 +334,9 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
 
 
 def save_policies(state, logs, chunk: int, log) -> None:
-    """Each member's policy.msgpack (its SACState, kB), even without checkpoints: enough to render
-    or evaluate the member on another machine than the one that trained it."""
+    """Each member's policy.msgpack (actor params, observation statistics), even without
+    checkpoints: enough to render or evaluate the member on another machine than the one that
+    trained it."""
     from qdrl_jax.checkpoint import save_policy
 
     for i, ml in enumerate(logs):
@@ -456,7 +457,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="use the first N local devices, members sharded over them (default: all that "
                              "divide the member count)")
     parser.add_argument("--checkpoints", action=argparse.BooleanOptionalAction, default=True,
-                        help="save each member's final training state (default: True)")
+                        help="save each member's final training state (default: True; policy.msgpack, "
+                             "the policy alone, is written either way)")
     return parser
 
 
