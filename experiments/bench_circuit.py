@@ -71,10 +71,12 @@ def device_memory():
 
 
 # ----------------------------------------------------------------------------- methods
-def pennylane_fn(n, L):
+def pennylane_circuit(n, L, interface):
+    """The re-uploading circuit as a PennyLane default.qubit QNode. x is one sample [n] (jax,
+    vmapped by the caller) or a batch [B, n] (parameter broadcasting)."""
     import pennylane as qml
 
-    @qml.qnode(qml.device("default.qubit", wires=n), interface="jax")
+    @qml.qnode(qml.device("default.qubit", wires=n), interface=interface)
     def circuit(theta, lam, x):
         for layer in range(L + 1):
             for q in range(n):
@@ -84,9 +86,14 @@ def pennylane_fn(n, L):
                 for a, b in ring_edges(n):
                     qml.CZ(wires=[a, b])
                 for q in range(n):
-                    qml.RX(lam[layer, q] * x[q], wires=q)
+                    qml.RX(lam[layer, q] * x[..., q], wires=q)
         return [qml.expval(qml.PauliZ(q)) for q in range(n)]
 
+    return circuit
+
+
+def pennylane_fn(n, L):
+    circuit = pennylane_circuit(n, L, "jax")
     return jax.vmap(lambda x, t, l: jnp.stack(circuit(t, l, x)), in_axes=(0, None, None))
 
 
@@ -96,18 +103,7 @@ def pennylane_autograd_fn(n, L, backward):
     import pennylane as qml
     from pennylane import numpy as pnp
 
-    @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
-    def circuit(theta, lam, x):
-        for layer in range(L + 1):
-            for q in range(n):
-                qml.RX(theta[layer, q, 0], wires=q), qml.RY(theta[layer, q, 1], wires=q)
-                qml.RZ(theta[layer, q, 2], wires=q)
-            if layer < L:
-                for a, b in ring_edges(n):
-                    qml.CZ(wires=[a, b])
-                for q in range(n):
-                    qml.RX(lam[layer, q] * x[:, q], wires=q)
-        return [qml.expval(qml.PauliZ(q)) for q in range(n)]
+    circuit = pennylane_circuit(n, L, "autograd")
 
     def total(theta, lam, x):
         return pnp.sum(pnp.stack(circuit(theta, lam, x)))
