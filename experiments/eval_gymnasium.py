@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from qdrl_jax.checkpoint import POLICY_FILE, Checkpointer, load_policy  # noqa: E402
+from qdrl_jax.checkpoint import restore_sac  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 
@@ -37,22 +37,12 @@ def restore(run_dir: str):
     if config.env != "walker2d":
         raise SystemExit(f"{run_dir}: env {config.env!r}; Gymnasium evaluation is for walker2d runs only")
     trainer = make_train(config)
-    ckpt_dir = os.path.join(run_dir, "checkpoints")
-    step = None
-    if os.path.isdir(ckpt_dir):
-        ckpt = Checkpointer(ckpt_dir)
-        step = ckpt.latest_step()
-        if step is not None:
-            state = ckpt.restore(step, jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
-        ckpt.close()
-        if step is not None:
-            return config, trainer, state.sac, step, int(state.env_steps)
-    if os.path.exists(os.path.join(run_dir, POLICY_FILE)):
-        like = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype),
-                                      jax.eval_shape(trainer.sac.init, jax.random.PRNGKey(config.seed)))
-        sac_state, env_steps, step = load_policy(run_dir, like)
-        return config, trainer, sac_state, step, env_steps
-    raise SystemExit(f"{run_dir}: no checkpoint and no {POLICY_FILE} to evaluate")
+    try:
+        like = jax.eval_shape(trainer.sac.init, jax.random.PRNGKey(config.seed))
+        sac_state, step, env_steps = restore_sac(run_dir, like)
+    except FileNotFoundError as err:
+        raise SystemExit(f"{err}: nothing to evaluate") from None
+    return config, trainer, sac_state, step, env_steps
 
 
 def gymnasium_returns(config, trainer, sac_state, episodes: int, seed: int) -> list[dict]:

@@ -84,3 +84,29 @@ def load_policy(run_dir: str, sac_like) -> tuple:
     restored = flax.serialization.from_bytes(like, blob)
     sac_state = sac_like.replace(**restored["policy"])
     return sac_state, int(restored["env_steps"]), int(restored["chunk"])
+
+
+def restore_sac(run_dir: str, sac_like) -> tuple:
+    """(SACState, chunk, env steps) for evaluating or rendering a run: from its latest checkpoint
+    (a partial restore of the TrainState's `sac` and `env_steps` fields, skipping the replay
+    buffer and the env states), else from its policy.msgpack (e.g. a run copied without its
+    checkpoints from the machine that trained it). `sac_like` may be abstract (jax.eval_shape)."""
+    directory = os.path.abspath(os.path.join(run_dir, "checkpoints"))
+    manager = ocp.CheckpointManager(directory) if os.path.isdir(directory) else None
+    step = manager.latest_step() if manager else None
+    if step is None:
+        if manager:
+            manager.close()
+        if os.path.exists(os.path.join(run_dir, POLICY_FILE)):
+            zeros = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), sac_like)
+            sac_state, env_steps, chunk = load_policy(run_dir, zeros)
+            return sac_state, chunk, env_steps
+        raise FileNotFoundError(f"{run_dir}: no checkpoint under checkpoints/ and no {POLICY_FILE}")
+    # An explicit device: the saved sharding names the training machine's (e.g. a GPU's).
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+                                      {"sac": sac_like, "env_steps": jax.ShapeDtypeStruct((), jnp.int32)})
+    restored = manager.restore(step, args=ocp.args.PyTreeRestore(
+        item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract), partial_restore=True))
+    manager.close()
+    return restored["sac"], step, int(restored["env_steps"])

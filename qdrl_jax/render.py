@@ -125,37 +125,13 @@ class Offscreen:
 
 
 def load_policy(run_dir: str, config: Config, env):
-    """(SAC functions, SACState, checkpoint step, env steps) of the run's latest checkpoint, or of
-    its policy.msgpack where it has no checkpoints (e.g. copied from the machine that trained it).
-
-    Only the TrainState's `sac` and `env_steps` fields are read."""
-    import orbax.checkpoint as ocp
-
-    from qdrl_jax import checkpoint
+    """(SAC functions, SACState, checkpoint step, env steps): checkpoint.restore_sac's."""
+    from qdrl_jax.checkpoint import restore_sac
     from qdrl_jax.sac import make_sac
 
     sac = make_sac(config, env.observation_size, env.action_size)
-    like = jax.eval_shape(sac.init, jax.random.PRNGKey(config.seed))
-    directory = os.path.abspath(os.path.join(run_dir, "checkpoints"))
-    manager = ocp.CheckpointManager(directory) if os.path.isdir(directory) else None
-    step = manager.latest_step() if manager else None
-    if step is None:
-        if manager:
-            manager.close()
-        if os.path.exists(os.path.join(run_dir, checkpoint.POLICY_FILE)):
-            zeros = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), like)
-            sac_state, env_steps, chunk = checkpoint.load_policy(run_dir, zeros)
-            return sac, sac_state, chunk, env_steps
-        raise FileNotFoundError(f"{run_dir}: no checkpoint under checkpoints/ and no {checkpoint.POLICY_FILE}")
-    # An explicit device: the saved sharding names the training machine's (e.g. a GPU's).
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
-                                      {"sac": like, "env_steps": jax.ShapeDtypeStruct((), jnp.int32)})
-    # Partial restore skips the replay buffer (GBs for humanoid) and the env states.
-    restored = manager.restore(step, args=ocp.args.PyTreeRestore(
-        item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract), partial_restore=True))
-    manager.close()
-    return sac, restored["sac"], step, int(restored["env_steps"])
+    sac_state, step, env_steps = restore_sac(run_dir, jax.eval_shape(sac.init, jax.random.PRNGKey(config.seed)))
+    return sac, sac_state, step, env_steps
 
 
 def _forward_x(env, ps):
