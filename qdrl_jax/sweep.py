@@ -327,37 +327,30 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         if ml.diverged_at is not None:
             log(f"warning: member {ml.member.name} had non-finite losses or parameters from chunk {ml.diverged_at}")
     log(format_table(summary))
-    save_policies(state, logs, trainer.num_chunks, log)
-    if checkpoints:
-        save_checkpoints(state, logs, trainer.num_chunks, config.max_checkpoints, log)
+    save_members(state, logs, trainer.num_chunks, checkpoints, config.max_checkpoints, log)
     return summary
 
 
-def save_policies(state, logs, chunk: int, log) -> None:
-    """Each member's policy.msgpack (actor params, observation statistics), even without
-    checkpoints: enough to render or evaluate the member on another machine than the one that
-    trained it."""
-    from qdrl_jax.checkpoint import save_policy
+def save_members(state, logs, step: int, checkpoints: bool, max_to_keep: int, log) -> None:
+    """Into each member's run dir, after the logs so that a failed save loses no results: its
+    policy.msgpack (actor params, observation statistics; written even without checkpoints, and
+    enough to render or evaluate the member on another machine) and, with `checkpoints`, its
+    final TrainState, restorable like a train run's."""
+    from qdrl_jax.checkpoint import Checkpointer, save_policy
 
     for i, ml in enumerate(logs):
+        member = member_slice(state, i)  # once per member: it slices the replay buffer too
         try:
-            member = member_slice(state, i)
-            save_policy(ml.dir, member.sac, int(member.env_steps), chunk)
+            save_policy(ml.dir, member.sac, int(member.env_steps), step)
         except Exception as err:  # noqa: BLE001 - the training results are already on disk
             log(f"warning: no policy file for member {ml.member.name}: {type(err).__name__}: {err}")
-
-
-def save_checkpoints(state, logs, step: int, max_to_keep: int, log) -> None:
-    """Each member's final TrainState into its run dir, restorable like a train run's (after the logs,
-    so that a failed save loses no results)."""
-    from qdrl_jax.checkpoint import Checkpointer
-
-    for i, ml in enumerate(logs):
+        if not checkpoints:
+            continue
         try:
             ckpt = Checkpointer(os.path.join(ml.dir, "checkpoints"), max_to_keep)
-            ckpt.save(step, member_slice(state, i))
+            ckpt.save(step, member)
             ckpt.close()
-        except Exception as err:  # noqa: BLE001 - the training results are already on disk
+        except Exception as err:  # noqa: BLE001
             log(f"warning: no checkpoint for member {ml.member.name}: {type(err).__name__}: {err}")
 
 
