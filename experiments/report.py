@@ -369,13 +369,26 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
     if gifs:
         lines += ["## Policies", ""]
         for label, path in gifs:
-            lines += [f"**{label}**", "", f"![{label}]({rel(path)})", ""]
+            lines += [f"**{label}**" + gif_caption(path, out_dir), "", f"![{label}]({rel(path)})", ""]
     lines += ["## Runs", "", *[f"- {label}: " + ", ".join(f"`{r['name']}`" for r in rs) for label, rs in groups.items()], ""]
     with open(os.path.join(out_dir, "REPORT.md"), "w") as f:
         f.write("\n".join(lines))
     with open(os.path.join(out_dir, "report.json"), "w") as f:
         json.dump(_clean(data), f, indent=2)
     return os.path.join(out_dir, "REPORT.md")
+
+
+def gif_caption(gif_path: str, out_dir: str) -> str:
+    """Which run the GIF shows and what its rendered episode scored, from the .json that
+    `qdrl_jax.render` writes beside it (absent for GIFs made by other means)."""
+    info = _read_json(os.path.splitext(gif_path)[0] + ".json")
+    if not info or not info.get("episodes"):
+        return ""
+    ep = info["episodes"][0]
+    run = os.path.relpath(info["run"], out_dir) if info.get("run") else "?"
+    return (f": `{run}` after {info.get('env_steps', 0):,} env steps, deterministic episode return "
+            f"{ep['return']:.1f} over {ep['length']} steps, {ep['forward_velocity']:+.2f} m/s"
+            + (f" (`{info['command']}`)" if info.get("command") else ""))
 
 
 def _clean(obj):

@@ -20,6 +20,7 @@ import dataclasses
 import importlib
 import json
 import os
+import shlex
 import sys
 import warnings
 from pathlib import Path
@@ -253,9 +254,13 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
     if ext in ("", ".gif"):
         imageio.mimsave(stem + ".gif", gif, duration=1000.0 / fps, loop=0)
         written.append(stem + ".gif")
+    # The CLI line that redoes this rendering, whoever called, so a report can cite it.
+    command = ["python", "-m", "qdrl_jax.render", run_dir, "--episodes", str(episodes), "--out", stem + ext,
+               "--max-steps", str(max_steps), "--width", str(width), "--height", str(height),
+               "--stride", str(stride), "--gif-downsample", str(gif_downsample), "--seed", str(seed)]
     with open(stem + ".json", "w") as f:
         json.dump({"run": run_dir, "checkpoint": step, "env_steps": env_steps, "fps": fps, "stride": stride,
-                   "frames": frames, "episodes": summary}, f, indent=2)
+                   "frames": frames, "episodes": summary, "command": shlex.join(command)}, f, indent=2)
     written.append(stem + ".json")
     for s in summary:
         log(f"episode {s['episode']}: return {s['return']:.1f}, length {s['length']}, "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 from pathlib import Path
 
 import jax
@@ -55,6 +56,11 @@ def test_render_writes_decodable_videos(run_dir):
     assert summary["frames"] == frames
     gif = iio.imread(next(p for p in paths if p.endswith(".gif")), index=None)
     assert gif.shape[:3] == (frames, 24, 32)
+    command = shlex.split(summary["command"])  # what a report cites to redo this rendering
+    assert command[:4] == ["python", "-m", "qdrl_jax.render", run_dir]
+    assert dict(zip(command[4::2], command[5::2])) == {
+        "--episodes": "2", "--out": os.path.join(run_dir, "videos", "policy-1"), "--max-steps": "5",
+        "--width": "64", "--height": "48", "--stride": "1", "--gif-downsample": "2", "--seed": "0"}
     try:
         import imageio_ffmpeg  # noqa: F401
     except ImportError:

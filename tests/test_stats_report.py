@@ -125,6 +125,9 @@ def test_report_regenerates_table_and_figures(tmp_path):
         truth["quantum"].append(write_run(results / "runs" / f"walker2d-quantum-{seed}", True, seed, rng))
     (results / "classical" / "sweep.json").write_text(json.dumps({"command": ["python", "-m", "qdrl_jax.sweep", "--seeds", "3"]}))
     (results / "quantum.gif").write_bytes(GIF_1X1)
+    render_info = {"run": str(results / "runs" / "walker2d-quantum-1"), "env_steps": 4096, "command": "python -m qdrl_jax.render X",
+                   "episodes": [{"episode": 0, "return": 123.45, "length": 1000, "forward_velocity": 0.5}]}
+    (results / "quantum.json").write_text(json.dumps(render_info))
 
     report = load_report()
     assert report.main([str(results), "--window", "5"]) == 0
@@ -161,3 +164,5 @@ def test_report_regenerates_table_and_figures(tmp_path):
     assert f"| {diff:.1f} [" in row and row.endswith("| quantum higher |")  # fixture: ~300 vs ~200 per episode
     assert "python -m qdrl_jax.sweep --seeds 3" in text
     assert "quantum.gif" in text and "classical.gif" not in text
+    assert ("**quantum**: `runs/walker2d-quantum-1` after 4,096 env steps, deterministic episode return 123.5 "
+            "over 1000 steps, +0.50 m/s (`python -m qdrl_jax.render X`)") in text
