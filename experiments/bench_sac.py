@@ -5,7 +5,9 @@
   python experiments/bench_sac.py profile   # per-part timings: env, critic update, actor update (both kinds)
 
 Each mode prints a table and writes JSON to --out. SPS counts env transitions (summed over
-envs) per second of training, compile and evaluation time excluded.
+envs) per second of training, compile and evaluation time excluded. brax mode saves its JSON
+after our run and again at each of brax's evaluations, so a time limit that cuts brax's run
+still leaves the ratio at the steps it reached ("complete": false).
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ def train_ours(config: Config, eval_every_steps: int, seconds: float = float("in
             "prefill_s": prefill_s, "train_s": train_s, "curve": curve, "env_steps": int(state.env_steps)}
 
 
-def train_brax(total_steps: int, num_evals: int, env_options: dict) -> dict:
+def train_brax(total_steps: int, num_evals: int, env_options: dict, on_eval=lambda result: None) -> dict:
     if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.11; brax 0.14.2 still calls it
         def device_put_replicated(x, devices):
             return jax.tree_util.tree_map(lambda a: jax.device_put(jnp.stack([a] * len(devices)), devices[0]), x)
@@ -84,6 +86,7 @@ def train_brax(total_steps: int, num_evals: int, env_options: dict) -> dict:
                           "train_sps": float(metrics.get("training/sps", float("nan")))})
             print(f"  brax: {int(step):>9,d} steps  eval return {curve[-1]['eval_return']:8.1f}  "
                   f"{curve[-1]['train_sps']:9,.0f} sps", flush=True)
+            on_eval(brax_result(curve, t0))
 
     c = BRAX_CONFIG
     brax_sac.train(
@@ -94,8 +97,14 @@ def train_brax(total_steps: int, num_evals: int, env_options: dict) -> dict:
         max_replay_size=c["buffer_size"], grad_updates_per_step=c["updates_per_step"],
         deterministic_eval=True, max_devices_per_host=1, progress_fn=progress,
     )
+    return brax_result(curve, t0)
+
+
+def brax_result(curve: list, t0: float) -> dict:
+    # Its first two evals are the initial policy (no sps) and the epoch that includes compile.
     sps = [p["train_sps"] for p in curve[2:]] or [p["train_sps"] for p in curve]
-    return {"sps": float(np.median(sps)), "wall_s": time.perf_counter() - t0, "curve": curve}
+    return {"sps": float(np.median(sps)), "wall_s": time.perf_counter() - t0, "curve": list(curve),
+            "complete": False}
 
 
 def mode_brax(args) -> dict:
@@ -103,12 +112,18 @@ def mode_brax(args) -> dict:
     config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "total_steps": args.steps,
                                           "eval_episodes": 16, **json.loads(args.overrides)})
     ours = train_ours(config, args.steps // args.evals)
-    theirs = train_brax(args.steps, args.evals + 1, {})
+    result = {"ours": ours, "brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config)}
+    write_json(args, result)
+
+    def partial(theirs):  # saved at every brax eval: a time limit then leaves a same-command ratio
+        write_json(args, {**result, "brax": theirs, "speedup": ours["sps"] / theirs["sps"]})
+
+    theirs = {**train_brax(args.steps, args.evals + 1, {}, partial), "complete": True}
     print(f"\n{'trainer':<10}{'env steps/s':>14}{'final eval return':>20}  ({device_name()})")
     for name, r in (("qdrl-jax", ours), ("brax sac", theirs)):
         print(f"{name:<10}{r['sps']:>14,.0f}{r['curve'][-1]['eval_return']:>20.1f}")
     print(f"speed-up {ours['sps'] / theirs['sps']:.2f}x")
-    return {"ours": ours, "brax": theirs, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config)}
+    return {**result, "brax": theirs, "speedup": ours["sps"] / theirs["sps"]}
 
 
 def mode_quantum(args) -> dict:
@@ -196,15 +211,26 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
 
 def mode_profile(args) -> dict:
     overrides = json.loads(args.overrides)
-    unrolls = tuple(int(u) for u in args.unrolls.split(","))
-    rows = [profile_kind(False, overrides, unrolls), profile_kind(True, overrides, unrolls)]
-    keys = [k for k in rows[0] if k != "kind"]
+    # Each unroll compiles a whole chunk (~1 min on a GPU): never the same one twice.
+    unrolls = tuple(dict.fromkeys(int(u) for u in args.unrolls.split(",")))
+    kinds = [k for k in args.kinds.split(",") if k]
+    if set(kinds) - {"classical", "quantum"}:
+        raise SystemExit("--kinds takes classical and/or quantum")
+    rows = []
+    for kind in kinds:  # printed and saved per kind, so a time limit keeps the first
+        rows.append(profile_kind(kind == "quantum", overrides, unrolls))
+        print_profile(rows, overrides)
+        write_json(args, {"profile": rows})
+    return {"profile": rows}
+
+
+def print_profile(rows: list, overrides: dict) -> None:
+    keys = list(dict.fromkeys(k for r in rows for k in r if k != "kind"))
     print(f"\nper-part time per env step, walker2d, brax config {overrides or ''} ({device_name()}), ms")
     print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
     for k in keys:
         scale, fmt = (1, ">12d") if k == "kernels_per_update" else (1e3, ">12.3f")
-        print(f"{k:<30}" + "".join(format(scale * r[k], fmt) if k in r else f"{'-':>12}" for r in rows))
-    return {"profile": rows}
+        print(f"{k:<30}" + "".join(format(scale * r[k], fmt) if k in r else f"{'-':>12}" for r in rows), flush=True)
 
 
 def main() -> None:
@@ -215,13 +241,16 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=float("inf"), help="training-time budget (quantum)")
     parser.add_argument("--overrides", default="{}", help="JSON dict of Config overrides")
     parser.add_argument("--unrolls", default="1,8", help="update_unroll values timed by profile")
+    parser.add_argument("--kinds", default="classical,quantum", help="actor kinds profiled, in this order")
     parser.add_argument("--out", default="bench_out/sac.json")
     args = parser.parse_args()
-    result = {"mode": args.mode, "device": device_name(), "jax": jax.__version__,
-              **{"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile}[args.mode](args)}
+    write_json(args, {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile}[args.mode](args))
+
+
+def write_json(args, result: dict) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump(result, f, indent=2)
+        json.dump({"mode": args.mode, "device": device_name(), "jax": jax.__version__, **result}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -108,21 +108,26 @@ def main(argv=None) -> int:
     device = jax.devices()[0].device_kind
     print(f"{config.env} {config.kind}, {args.seeds} seeds, {config.num_envs} envs x {config.steps_per_chunk} steps "
           f"x {config.updates_per_step} updates per chunk, batch {config.batch_size}, on {device}", flush=True)
-    results = [bench_sweep(config, seeds, args.chunks, args.reps), bench_sequential(config, seeds, args.chunks, args.reps)]
-    speedup = results[0]["sps_total"] / results[1]["sps_total"]
-    print(f"\n{'mode':<24} {'members':>7} {'env steps':>11} {'train s':>8} {'sps total':>11} {'sps/member':>11} "
-          f"{'compile s':>9} {'init+compile s':>13}")
-    for r in results:
-        print(f"{r['mode']:<24} {r['members']:>7} {r['env_steps']:>11,} {r['train_s']:>8.2f} {r['sps_total']:>11,.0f} "
-              f"{r['sps_per_member']:>11,.0f} {r['compile_s']:>9.1f} {r['init_s']:>13.1f}")
-    print(f"one program / sequential: {speedup:.2f}x aggregate env steps/s")
     out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                    f"bench_sweep-{config.env}-{config.kind}.json")
     os.makedirs(os.path.dirname(out), exist_ok=True)
-    with open(out, "w") as f:
-        json.dump({"device": device, "config": json.loads(config.to_json()), "seeds": args.seeds,
-                   "chunks_per_segment": args.chunks, "timed_segments": args.reps, "results": results,
-                   "speedup": speedup}, f, indent=2)
+    print(f"\n{'mode':<24} {'members':>7} {'env steps':>11} {'train s':>8} {'sps total':>11} {'sps/member':>11} "
+          f"{'compile s':>9} {'init s':>7}", flush=True)
+    results, speedup = [], None
+    # Each side is printed and saved as soon as it ends: a time limit that cuts the second
+    # side (each compiles its own program, ~1 min on a GPU) still leaves the first.
+    for bench in (bench_sweep, bench_sequential):
+        r = bench(config, seeds, args.chunks, args.reps)
+        results.append(r)
+        print(f"{r['mode']:<24} {r['members']:>7} {r['env_steps']:>11,} {r['train_s']:>8.2f} {r['sps_total']:>11,.0f} "
+              f"{r['sps_per_member']:>11,.0f} {r['compile_s']:>9.1f} {r['init_s']:>7.1f}", flush=True)
+        if len(results) == 2:
+            speedup = results[0]["sps_total"] / results[1]["sps_total"]
+            print(f"one program / sequential: {speedup:.2f}x aggregate env steps/s")
+        with open(out, "w") as f:
+            json.dump({"device": device, "config": json.loads(config.to_json()), "seeds": args.seeds,
+                       "chunks_per_segment": args.chunks, "timed_segments": args.reps, "results": results,
+                       "speedup": speedup}, f, indent=2)
     print(f"wrote {out}")
     return 0
 

@@ -19,8 +19,8 @@ quiet() { grep -vi -e warn -e "failed to import"; }
 
 parity() {
   python3 -c "import pennylane; print('pennylane', pennylane.__version__)" 2>&1 | tail -1
-  timeout 60 python3 -m pytest -q -p no:cacheprovider tests/test_statevector.py tests/test_lightcone.py \
-    -k "pennylane or float32 or values" 2>&1 | tail -2
+  timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_statevector.py tests/test_lightcone.py \
+    -k "pennylane or float32 or values or grads" 2>&1 | tail -2
 }
 circuit_a() {
   timeout 100 python3 experiments/bench_circuit.py --sections a --no-gate-by-gate --pennylane-batches 256 \
@@ -30,12 +30,14 @@ circuit_bc() {
   timeout 80 python3 experiments/bench_circuit.py --sections b,c --out "$out/circuit_bc.json" 2>&1 | quiet | tail -12
 }
 profile() {
-  timeout 150 python3 experiments/bench_sac.py profile --unrolls 1,$unroll \
-    --overrides '{"buffer_size": 20000, "learning_starts": 1024}' --out "$out/profile.json" 2>&1 | tail -10
+  # 150 s cut it before the first kind ended (two chunk compiles per kind, ~1 min each, then):
+  # one unroll now, and each kind prints and saves when done.
+  timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll \
+    --overrides '{"buffer_size": 20000, "learning_starts": 1024}' --out "$out/profile.json" 2>&1 | quiet | tail -24
 }
 brax() {
-  # Ours took most of a 230 s limit for 1M steps (init, compile, 10 evals), too little was left for brax.
-  timeout 420 python3 experiments/bench_sac.py brax --steps 1000000 --evals 10 \
+  # Needs a call of its own: at 420 s brax's half was cut at 603k of 1M steps (H100, 2026-12-13).
+  timeout 570 python3 experiments/bench_sac.py brax --steps 1000000 --evals 10 \
     --overrides "{\"update_unroll\": $unroll}" --out "$out/brax.json" 2>&1 | quiet | tail -26
 }
 quantum() {
@@ -63,7 +65,9 @@ graphs() {  # does running loops inside CUDA graphs cut the 128-env walker step?
   done
 }
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
-  timeout ${SWEEP_S:-90} python3 experiments/bench_sweep.py --quantum --seeds 8 --chunks 2 --reps 2 \
+  # 90 s and 170 s both cut it before the first side (init + compile + 3 segments) ended; each
+  # side now prints when done.
+  timeout ${SWEEP_S:-300} python3 experiments/bench_sweep.py --quantum --seeds 8 --chunks 2 --reps 2 \
     --out "$out/sweep_quantum.json" 2>&1 | quiet | tail -8
 }
 
