@@ -9,6 +9,7 @@ and prints each median time beside its bandwidth floor (NOTES_circuit.md counts 
 measured against this device's copy bandwidth.
 
     python experiments/bench_circuit.py [--quick] [--out PATH.json] [--no-pennylane] [--sections a,b,c,sweep]
+        [--in-program K]   # time per evaluation with K of them in one program, as inside the SAC step
 """
 
 import argparse
@@ -173,7 +174,16 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
             f = method_fn(name, n, L, **kw)
             if backward:
                 f = jax.grad(lambda x, t, l, f=f: f(x, t, l).sum(), argnums=(0, 1, 2))
-            t, c = time_calls(jax.jit(f), inputs, budget_s=0.1 if args.quick else 1.0)
+            k = args.in_program if name != "pennylane" else 0
+            if k:
+                t, c = time_calls(jax.jit(in_program(f, k)), [(stack_batches(xs, i, k), theta, lam)
+                                                              for i in range(ROTATE)],
+                                  budget_s=0.1 if args.quick else 1.0)
+                t /= k
+                row.update(timing=f"in one program, {k} per call")
+            else:
+                t, c = time_calls(jax.jit(f), inputs, budget_s=0.1 if args.quick else 1.0)
+                row.update(timing="per call")
             fl = floor_bytes(name, n, L, B, backward) / bw
             row.update(time_ms=1e3 * t, compile_s=c, floor_ms=1e3 * fl, x_floor=t / fl, note="")
         except MemoryError as e:
@@ -186,6 +196,23 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
             write_json(args, rows, bw)
         if row.get("note"):
             break  # no backward if the forward could not run
+
+
+def in_program(f, k):
+    """k evaluations of f, on k different batches, unrolled into one program: the time per
+    evaluation then excludes the per-call dispatch and loop overheads that a jitted call pays
+    once but a circuit fused into the SAC step does not."""
+    def total(out):
+        return sum(jnp.sum(o) for o in jax.tree_util.tree_leaves(out))
+
+    def run(xs, theta, lam):
+        return jax.lax.scan(lambda acc, x: (acc + total(f(x, theta, lam)), None), jnp.float32(0), xs,
+                            unroll=True)[0]
+    return run
+
+
+def stack_batches(xs, first, k):
+    return jnp.stack([xs[(first + j) % len(xs)] * (1 + 1e-3 * (j // len(xs))) for j in range(k)])
 
 
 def print_row(r):
@@ -223,6 +250,9 @@ def main():
     ap.add_argument("--sections", default="a,b,c,sweep")
     ap.add_argument("--pennylane-batches", default=None,
                     help="comma list of section-a batch sizes that also time PennyLane (default: all)")
+    ap.add_argument("--in-program", type=int, default=0, metavar="K",
+                    help="time K evaluations unrolled in one compiled program and report the time per "
+                         "evaluation (not for PennyLane); default 0: one jitted call per evaluation")
     ap.add_argument("--mem-budget", type=float, default=64 * 2**30, help="bytes, if the device does not report it")
     args = ap.parse_args()
     quick = args.quick
@@ -245,6 +275,8 @@ def main():
     dev = jax.devices()[0]
     bw = copy_bandwidth((64 if quick else 1024) << 20)
     print(f"device {dev.device_kind} ({dev.platform}), jax {jax.__version__}, copy bandwidth {bw / 1e9:.1f} GB/s")
+    print("timing: " + (f"per evaluation, {args.in_program} unrolled in one program per call (PennyLane: per call)"
+                        if args.in_program else "per jitted call"))
     print(f"{'sect':6} {'method':18} {'n':>4} {'L':>2} {'B':>5} {'pass':8} {'time_ms':>11} {'floor_ms':>10} "
           f"{'x_floor':>9} {'compile':>8}")
     rows = []

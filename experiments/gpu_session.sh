@@ -2,7 +2,7 @@
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: all parts, in the order below)
-# parts: parity circuit_a profile brax quantum circuit_bc paper sweep graphs
+# parts: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -25,6 +25,10 @@ parity() {
 circuit_a() {
   timeout 100 python3 experiments/bench_circuit.py --sections a --no-gate-by-gate --pennylane-batches 256 \
     --out "$out/circuit_a.json" 2>&1 | quiet | tail -22
+}
+circuit_ip() {  # per evaluation with 8 unrolled in one program: no per-call dispatch, as in the SAC step
+  timeout ${CIRCUIT_IP_S:-150} python3 experiments/bench_circuit.py --sections a,b,c --no-gate-by-gate --no-pennylane \
+    --in-program 8 --out "$out/circuit_ip.json" 2>&1 | quiet | tail -32
 }
 circuit_bc() {
   timeout 80 python3 experiments/bench_circuit.py --sections b,c --out "$out/circuit_bc.json" 2>&1 | quiet | tail -12
@@ -72,6 +76,6 @@ sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequentia
 }
 
 nvidia-smi --query-gpu=name --format=csv,noheader
-for part in "${@:-parity circuit_a profile brax quantum circuit_bc paper sweep graphs}"; do
+for part in "${@:-parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep graphs}"; do
   for p in $part; do echo "== $p ($(date +%T))"; $p; done
 done
