@@ -2,7 +2,7 @@
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: all parts, in the order below)
-# parts: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep graphs
+# parts: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep qtune graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -59,6 +59,15 @@ paper() {  # classical vs quantum, 5 seeds each (and the best seed's GIFs, where
   # checkpoints. Each member's policy.msgpack comes along, so that `paper_walker2d.py
   # --report-only --gifs` renders the GIFs on a machine with OpenGL (this one has none).
   (cd experiments/results && tar czf "$out/results-$name.tgz" --exclude checkpoints $name)
+}
+qtune() {  # does the quantum actor close the 1M-step gap to classical with its own learning rates
+  # tuned? circuit lr x head lr, 3 seeds each, 18 members in one program. Report here afterwards:
+  #   python experiments/report.py experiments/results/walker2d-qtune experiments/results/walker2d-1m/raw/classical
+  local dir=experiments/results/walker2d-qtune/raw/quantum
+  timeout ${QTUNE_S:-560} python3 -m qdrl_jax.sweep --env walker2d --quantum --seeds 3 --total-steps ${STEPS:-1000000} \
+    --circuit-lr 1e-3,3e-3,1e-2 --head-lr 3e-4,1e-3 --eval-every 12 --eval-episodes 8 --no-checkpoints \
+    --update-unroll 1 --out $dir 2>&1 | quiet | tail -30
+  (cd experiments/results && tar czf "$out/results-walker2d-qtune.tgz" --exclude checkpoints walker2d-qtune)
 }
 graphs() {  # does running loops inside CUDA graphs cut the 128-env walker step? (MJX's solver is a
   # while loop of unknown trip count: one device-to-host sync per iteration, 4 frames per step)
