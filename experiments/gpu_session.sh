@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
-#   bash experiments/gpu_session.sh brax quantum paper      (default: all parts, in the order below)
+#   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune, in that order)
 # parts: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep qtune graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
