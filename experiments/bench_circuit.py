@@ -28,10 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from qdrl_jax import quantum as Q  # noqa: E402
+from qdrl_jax.circuit_diagram import qnode  # noqa: E402
 from qdrl_jax.quantum import lightcone as lc  # noqa: E402
 from qdrl_jax.quantum import statevector as sv  # noqa: E402
-from qdrl_jax.quantum.gates import ring_edges  # noqa: E402
 
 warnings.filterwarnings("ignore", message="Explicitly requested dtype")  # PennyLane's complex128 casts
 ROTATE = 4  # distinct input batches cycled through, so no call sees the previous inputs
@@ -72,29 +71,10 @@ def device_memory():
 
 
 # ----------------------------------------------------------------------------- methods
-def pennylane_circuit(n, L, interface):
-    """The re-uploading circuit as a PennyLane default.qubit QNode. x is one sample [n] (jax,
-    vmapped by the caller) or a batch [B, n] (parameter broadcasting)."""
-    import pennylane as qml
-
-    @qml.qnode(qml.device("default.qubit", wires=n), interface=interface)
-    def circuit(theta, lam, x):
-        for layer in range(L + 1):
-            for q in range(n):
-                qml.RX(theta[layer, q, 0], wires=q), qml.RY(theta[layer, q, 1], wires=q)
-                qml.RZ(theta[layer, q, 2], wires=q)
-            if layer < L:
-                for a, b in ring_edges(n):
-                    qml.CZ(wires=[a, b])
-                for q in range(n):
-                    qml.RX(lam[layer, q] * x[..., q], wires=q)
-        return [qml.expval(qml.PauliZ(q)) for q in range(n)]
-
-    return circuit
-
-
 def pennylane_fn(n, L):
-    circuit = pennylane_circuit(n, L, "jax")
+    """PennyLane default.qubit through its jax interface, vmapped over the samples; the QNode
+    comes from the gate list the circuit drawing and the PennyLane export share."""
+    circuit = qnode(n, L, "cz", "jax")
     return jax.vmap(lambda x, t, l: jnp.stack(circuit(t, l, x)), in_axes=(0, None, None))
 
 
@@ -104,7 +84,7 @@ def pennylane_autograd_fn(n, L, backward):
     import pennylane as qml
     from pennylane import numpy as pnp
 
-    circuit = pennylane_circuit(n, L, "autograd")
+    circuit = qnode(n, L, "cz", "autograd")
 
     def total(theta, lam, x):
         return pnp.sum(pnp.stack(circuit(theta, lam, x)))
@@ -162,30 +142,27 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
                 raise MemoryError("skipped in --quick: its gradient takes ~20 s to compile on CPU")
             if need > 0.8 * mem:
                 raise MemoryError(f"skipped: needs ~{need / 2**30:.0f} GiB")
+            note = ""
             if name == "pennylane_autograd":
                 t, c = time_calls(pennylane_autograd_fn(n, L, backward), inputs, min_repeats=2, max_repeats=3,
                                   budget_s=0.0)
-                fl = floor_bytes(name, n, L, B, backward) / bw
-                row.update(time_ms=1e3 * t, compile_s=c, floor_ms=1e3 * fl, x_floor=t / fl,
-                           note="host CPU, not the device")
-                rows.append(row)
-                print_row(row)
-                continue
-            f = method_fn(name, n, L, **kw)
-            if backward:
-                f = jax.grad(lambda x, t, l, f=f: f(x, t, l).sum(), argnums=(0, 1, 2))
-            k = args.in_program if name != "pennylane" else 0
-            if k:
-                t, c = time_calls(jax.jit(in_program(f, k)), [(stack_batches(xs, i, k), theta, lam)
-                                                              for i in range(ROTATE)],
-                                  budget_s=0.1 if args.quick else 1.0)
-                t /= k
-                row.update(timing=f"in one program, {k} per call")
+                note = "host CPU, not the device"
             else:
-                t, c = time_calls(jax.jit(f), inputs, budget_s=0.1 if args.quick else 1.0)
-                row.update(timing="per call")
+                f = method_fn(name, n, L, **kw)
+                if backward:
+                    f = jax.grad(lambda x, t, l, f=f: f(x, t, l).sum(), argnums=(0, 1, 2))
+                k = args.in_program if name != "pennylane" else 0
+                if k:
+                    t, c = time_calls(jax.jit(in_program(f, k)), [(stack_batches(xs, i, k), theta, lam)
+                                                                  for i in range(ROTATE)],
+                                      budget_s=0.1 if args.quick else 1.0)
+                    t /= k
+                    row.update(timing=f"in one program, {k} per call")
+                else:
+                    t, c = time_calls(jax.jit(f), inputs, budget_s=0.1 if args.quick else 1.0)
+                    row.update(timing="per call")
             fl = floor_bytes(name, n, L, B, backward) / bw
-            row.update(time_ms=1e3 * t, compile_s=c, floor_ms=1e3 * fl, x_floor=t / fl, note="")
+            row.update(time_ms=1e3 * t, compile_s=c, floor_ms=1e3 * fl, x_floor=t / fl, note=note)
         except MemoryError as e:
             row.update(note=str(e))
         except Exception as e:  # e.g. PennyLane's jax interface on jax >= 0.11
@@ -194,7 +171,7 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
         print_row(row)
         if args.out:
             write_json(args, rows, bw)
-        if row.get("note"):
+        if "time_ms" not in row:
             break  # no backward if the forward could not run
 
 

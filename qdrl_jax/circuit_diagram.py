@@ -189,22 +189,41 @@ def to_qnode(theta, lam, entangler: str = "cz"):
 
     theta, lam = np.asarray(theta, np.float64), np.asarray(lam, np.float64)
     L, n = lam.shape
-    ops = {"RX": qml.RX, "RY": qml.RY, "RZ": qml.RZ, "CZ": qml.CZ, "CNOT": qml.CNOT}
-    circuit_gates = gates(n, L, entangler)
-
-    def angle(g: Gate, x):
-        return theta[g.index] if len(g.index) == 3 else lam[g.index] * x[..., g.index[1]]
+    apply = _gate_applier(n, L, entangler)
 
     @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
     def circuit(x):
+        return apply(theta, lam, x)
+
+    return circuit
+
+
+def qnode(n: int, L: int, entangler: str = "cz", interface: str = "autograd"):
+    """The circuit as a PennyLane default.qubit QNode (theta, lam, x) -> tuple of <Z_i>, its
+    parameters as arguments, so PennyLane can differentiate in all three (as the circuit
+    benchmark times it); x is [n] or [batch, n]."""
+    import pennylane as qml
+
+    return qml.qnode(qml.device("default.qubit", wires=n), interface=interface)(_gate_applier(n, L, entangler))
+
+
+def _gate_applier(n: int, L: int, entangler: str):
+    """The quantum function (theta, lam, x) -> tuple of <Z_i> that plays `gates` in PennyLane."""
+    import pennylane as qml
+
+    ops = {"RX": qml.RX, "RY": qml.RY, "RZ": qml.RZ, "CZ": qml.CZ, "CNOT": qml.CNOT}
+    circuit_gates = gates(n, L, entangler)
+
+    def apply(theta, lam, x):
         for g in circuit_gates:
             if g.param:
-                ops[g.name](angle(g, x), wires=g.wires[0])
+                angle = theta[g.index] if len(g.index) == 3 else lam[g.index] * x[..., g.index[1]]
+                ops[g.name](angle, wires=g.wires[0])
             else:
                 ops[g.name](wires=list(g.wires))
         return tuple(qml.expval(qml.PauliZ(i)) for i in range(n))
 
-    return circuit
+    return apply
 
 
 def _run_params(run_dir: str):

@@ -49,9 +49,7 @@ def bootstrap_ci(x, stat: Callable = np.mean, n_boot: int = 10_000, confidence: 
         values = np.asarray(stat(samples, axis=-1), dtype=np.float64)
     except TypeError:
         values = np.array([stat(row) for row in samples], dtype=np.float64)
-    alpha = 100.0 * (1.0 - confidence) / 2.0
-    lo, hi = np.percentile(values, [alpha, 100.0 - alpha])
-    return (float(lo), float(hi))
+    return _percentile_interval(values, confidence)
 
 
 def bootstrap_diff_ci(a, b, n_boot: int = 10_000, confidence: float = 0.95, seed: int = 0) -> tuple[float, float]:
@@ -68,9 +66,13 @@ def bootstrap_diff_ci(a, b, n_boot: int = 10_000, confidence: float = 0.95, seed
     rng = np.random.default_rng(seed)
     ia = rng.integers(0, a.size, size=(n_boot, a.size))
     ib = rng.integers(0, b.size, size=(n_boot, b.size))
-    diffs = b[ib].mean(axis=1) - a[ia].mean(axis=1)
+    return _percentile_interval(b[ib].mean(axis=1) - a[ia].mean(axis=1), confidence)
+
+
+def _percentile_interval(values, confidence: float) -> tuple[float, float]:
+    """The (1-confidence)/2 and (1+confidence)/2 percentiles (numpy's linear interpolation)."""
     alpha = 100.0 * (1.0 - confidence) / 2.0
-    lo, hi = np.percentile(diffs, [alpha, 100.0 - alpha])
+    lo, hi = np.percentile(values, [alpha, 100.0 - alpha])
     return (float(lo), float(hi))
 
 
