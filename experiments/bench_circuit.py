@@ -40,6 +40,9 @@ def block(tree):
     return jax.block_until_ready(tree)
 
 
+AUTOGRAD_SAMPLES = 4  # per timed call of the host-CPU PennyLane fallback
+
+
 def time_calls(fn, inputs, min_repeats=5, max_repeats=50, budget_s=1.0):
     """(median seconds, compile+first-run seconds); inputs are rotated between calls."""
     t0 = time.perf_counter()
@@ -71,16 +74,25 @@ def device_memory():
 
 
 # ----------------------------------------------------------------------------- methods
+def shim_jax_is_concrete():
+    """PennyLane 0.45's jax interface calls jax.core.is_concrete, removed in jax 0.11; put back
+    the one-line definition jax 0.10 had, so that its rows can run on the GPU machine too."""
+    if not hasattr(jax.core, "is_concrete"):
+        jax.core.is_concrete = lambda x: (x.to_concrete_value() if isinstance(x, jax.core.Tracer) else x) is not None
+
+
 def pennylane_fn(n, L):
     """PennyLane default.qubit through its jax interface, vmapped over the samples; the QNode
     comes from the gate list the circuit drawing and the PennyLane export share."""
+    shim_jax_is_concrete()
     circuit = qnode(n, L, "cz", "jax")
     return jax.vmap(lambda x, t, l: jnp.stack(circuit(t, l, x)), in_axes=(0, None, None))
 
 
 def pennylane_autograd_fn(n, L, backward):
     """PennyLane default.qubit through its numpy/autograd interface (runs on the host CPU),
-    batched by parameter broadcasting: the fallback where its jax interface fails."""
+    one sample at a time: the fallback where its jax interface fails. (Parameter broadcasting
+    fails inside PennyLane 0.45 from n=17 on: a tensordot shape mismatch in apply_rx.)"""
     import pennylane as qml
     from pennylane import numpy as pnp
 
@@ -89,11 +101,14 @@ def pennylane_autograd_fn(n, L, backward):
     def total(theta, lam, x):
         return pnp.sum(pnp.stack(circuit(theta, lam, x)))
 
-    def run(x, theta, lam):
+    def one(x, theta, lam):
         args = [pnp.array(np.asarray(a, np.float64), requires_grad=True) for a in (theta, lam, x)]
         if backward:
             return qml.grad(total, argnums=[0, 1, 2])(*args)
         return np.stack(circuit(*args), -1)
+
+    def run(x, theta, lam):
+        return [one(xi, theta, lam) for xi in np.asarray(x)]
 
     return run
 
@@ -144,9 +159,12 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
                 raise MemoryError(f"skipped: needs ~{need / 2**30:.0f} GiB")
             note = ""
             if name == "pennylane_autograd":
-                t, c = time_calls(pennylane_autograd_fn(n, L, backward), inputs, min_repeats=2, max_repeats=3,
-                                  budget_s=0.0)
-                note = "host CPU, not the device"
+                # Its cost is linear in B (a loop over samples): time a few and scale to B.
+                k = min(B, AUTOGRAD_SAMPLES)
+                t, c = time_calls(pennylane_autograd_fn(n, L, backward), [(x[:k], th, lm) for x, th, lm in inputs],
+                                  min_repeats=2, max_repeats=3, budget_s=0.0)
+                t *= B / k
+                note = f"host CPU, not the device; {k} samples timed, scaled to B={B}"
             else:
                 f = method_fn(name, n, L, **kw)
                 if backward:

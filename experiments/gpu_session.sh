@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
-#   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune, in that order)
+#   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune and graphs, in that order)
 # parts: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep qtune graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
@@ -22,8 +22,8 @@ parity() {
   timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_statevector.py tests/test_lightcone.py \
     -k "pennylane or float32 or values or grads" 2>&1 | tail -2
 }
-circuit_a() {
-  timeout 100 python3 experiments/bench_circuit.py --sections a --no-gate-by-gate --pennylane-batches 256 \
+circuit_a() {  # PennyLane's jax rows (jax.core.is_concrete shimmed on jax 0.11) compile for ~45 s (H200)
+  timeout ${CIRCUIT_A_S:-160} python3 experiments/bench_circuit.py --sections a --no-gate-by-gate --pennylane-batches 256 \
     --out "$out/circuit_a.json" 2>&1 | quiet | tail -22
 }
 circuit_ip() {  # per evaluation with 8 unrolled in one program: no per-call dispatch, as in the SAC step
@@ -40,7 +40,8 @@ profile() {
     --overrides '{"buffer_size": 20000, "learning_starts": 1024}' --out "$out/profile.json" 2>&1 | quiet | tail -24
 }
 brax() {
-  # Needs a call of its own: at 420 s brax's half was cut at 603k of 1M steps (H100, 2026-12-13).
+  # Needs a call of its own: at 420 s brax's half was cut at 603k of 1M steps (H100, 2026-12-13);
+  # both halves of 1M steps took 305 s on an H200 the same night.
   timeout 570 python3 experiments/bench_sac.py brax --steps 1000000 --evals 10 \
     --overrides "{\"update_unroll\": $unroll}" --out "$out/brax.json" 2>&1 | quiet | tail -26
 }
@@ -71,6 +72,7 @@ qtune() {  # does the quantum actor close the 1M-step gap to classical with its 
 }
 graphs() {  # does running loops inside CUDA graphs cut the 128-env walker step? (MJX's solver is a
   # while loop of unknown trip count: one device-to-host sync per iteration, 4 frames per step)
+  # Answered on an H100 (2026-12-13): no, 32,775 env steps/s with them against 35,853 without.
   for flags in "" "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"; do
     echo "XLA_FLAGS=$flags"
     XLA_FLAGS="$flags" timeout 90 python3 experiments/bench_envs.py --parts throughput --envs walker2d \
@@ -85,6 +87,6 @@ sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequentia
 }
 
 nvidia-smi --query-gpu=name --format=csv,noheader
-for part in "${@:-parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep graphs}"; do
+for part in "${@:-parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep}"; do
   for p in $part; do echo "== $p ($(date +%T))"; $p; done
 done

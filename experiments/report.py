@@ -5,8 +5,9 @@
 
 Every directory under the given paths that holds config.json and metrics.jsonl is a run (so sweep
 members and `python -m qdrl_jax.train` runs both count). Runs are grouped by their config minus
-seed and out; groups are labelled by actor kind plus whatever else differs between them. Writes
-into the output directory (default: the first path): the figures as PNG, report.json and REPORT.md.
+seed and out; groups are labelled by actor kind plus whatever else differs between configs of that
+kind, and each quantum group gets its own quantum-minus-classical table. Writes into the output
+directory (default: the first path): the figures as PNG, report.json and REPORT.md.
 
 The paper's metrics are those of training episodes (stochastic policy, one run per method):
 total episodes, average return, max return, steps per second, cumulative steps, running speed.
@@ -107,17 +108,25 @@ def summarize_run(rows: list[dict], episodes: dict) -> dict:
 
 
 def group_runs(runs: list[dict]) -> dict[str, list[dict]]:
-    """Runs of the same config (seed and out aside), labelled by kind and what else differs."""
+    """Runs of the same config (seed and out aside), labelled by kind and by what else differs
+    between configs of that kind (so a classical baseline is not labelled with the circuit
+    learning rates a quantum sweep beside it varied, which it never used)."""
     keyed: dict[str, list] = {}
     for run in runs:
         key = json.dumps({k: v for k, v in run["config"].items() if k not in IGNORED_KEYS}, sort_keys=True)
         keyed.setdefault(key, []).append(run)
     configs = [json.loads(k) for k in keyed]
-    differing = sorted({k for c in configs for k in c if any(c.get(k) != o.get(k) for o in configs)} - {"quantum"})
+
+    def differing(kind_configs):
+        return sorted({k for c in kind_configs for k in c
+                       if any(c.get(k) != o.get(k) for o in kind_configs)} - {"quantum"})
+
+    by_kind = {q: differing([c for c in configs if bool(c.get("quantum")) == q]) for q in (False, True)}
     groups = {}
     for (key, members), cfg in zip(keyed.items(), configs):
-        label = "quantum" if cfg.get("quantum") else "classical"
-        extra = ", ".join(f"{k}={cfg.get(k)}" for k in differing)
+        quantum = bool(cfg.get("quantum"))
+        extra = ", ".join(f"{k}={cfg.get(k)}" for k in by_kind[quantum])
+        label = "quantum" if quantum else "classical"
         label = f"{label} ({extra})" if extra else label
         groups[label] = sorted(members, key=lambda r: r["config"].get("seed", 0))
     # Classical first: the paper's baseline column.
@@ -278,25 +287,35 @@ def build_tables(groups: dict) -> tuple[list[str], dict]:
 
 
 def comparison(groups: dict) -> list[str]:
-    """Quantum minus classical, per metric, with a two-sample bootstrap interval, said in words."""
-    labels = {label.split(" ")[0]: label for label in groups}
-    if not {"classical", "quantum"} <= set(labels):
+    """Quantum minus classical, per metric, with a two-sample bootstrap interval, said in words:
+    one table per (classical, quantum) pair of groups."""
+    classical = [label for label in groups if label.split(" ")[0] == "classical"]
+    quantum = [label for label in groups if label.split(" ")[0] == "quantum"]
+    pairs = [(c, q) for c in classical for q in quantum]
+    if not pairs:
         return []
-    c, q = groups[labels["classical"]], groups[labels["quantum"]]
-    lines = ["", "### Quantum minus classical (difference of seed means, 95% two-sample bootstrap CI)", "",
-             "| metric | classical | quantum | quantum - classical | reading |", "| --- | --- | --- | --- | --- |"]
-    for key, header, fmt in COLUMNS:
-        if key not in ("final_eval_return", "avg_return", "max_return"):
-            continue
-        a = np.array([_num(r["summary"][key]) for r in c])
-        b = np.array([_num(r["summary"][key]) for r in q])
-        a, b = a[np.isfinite(a)], b[np.isfinite(b)]
-        if not (a.size and b.size):
-            continue
-        lo, hi = stats.bootstrap_diff_ci(a, b)
-        reading = "quantum higher" if lo > 0 else "classical higher" if hi < 0 else "no clear difference (CI holds 0)"
-        lines.append(f"| {header} | {fmt.format(a.mean())} | {fmt.format(b.mean())} | "
-                     f"{fmt.format(b.mean() - a.mean())} [{fmt.format(lo)}, {fmt.format(hi)}] | {reading} |")
+    lines = ["", "### Quantum minus classical (difference of seed means, 95% two-sample bootstrap CI)"]
+    if len(quantum) > 1:
+        lines += ["", f"{len(quantum)} quantum configurations. The best of them on these same seeds overstates what "
+                      "that configuration would do on fresh seeds (it was picked for being high): confirm a pick "
+                      "with new seeds before reading its interval as a result."]
+    for c_label, q_label in pairs:
+        if len(pairs) > 1:
+            lines += ["", f"#### {q_label} − {c_label}"]
+        lines += ["", "| metric | classical | quantum | quantum - classical | reading |", "| --- | --- | --- | --- | --- |"]
+        c, q = groups[c_label], groups[q_label]
+        for key, header, fmt in COLUMNS:
+            if key not in ("final_eval_return", "avg_return", "max_return"):
+                continue
+            a = np.array([_num(r["summary"][key]) for r in c])
+            b = np.array([_num(r["summary"][key]) for r in q])
+            a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+            if not (a.size and b.size):
+                continue
+            lo, hi = stats.bootstrap_diff_ci(a, b)
+            reading = "quantum higher" if lo > 0 else "classical higher" if hi < 0 else "no clear difference (CI holds 0)"
+            lines.append(f"| {header} | {fmt.format(a.mean())} | {fmt.format(b.mean())} | "
+                         f"{fmt.format(b.mean() - a.mean())} [{fmt.format(lo)}, {fmt.format(hi)}] | {reading} |")
     return lines
 
 

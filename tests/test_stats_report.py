@@ -92,10 +92,10 @@ PARAMS = {"classical": {"actor": {"mlp": 73484, "total": 73484}, "critic": {"mlp
           "quantum": {"actor": {"circuit": 187, "head": 216, "total": 403}, "critic": {"mlp": 140290, "total": 140290}}}
 
 
-def write_run(run_dir, quantum: bool, seed: int, rng) -> dict:
+def write_run(run_dir, quantum: bool, seed: int, rng, **overrides) -> dict:
     """A run directory as cli.run or a sweep member writes it, with random but known contents."""
     os.makedirs(run_dir)
-    config = Config(env="walker2d", quantum=quantum, seed=seed, out=str(run_dir), total_steps=4000)
+    config = Config(env="walker2d", quantum=quantum, seed=seed, out=str(run_dir), total_steps=4000, **overrides)
     (run_dir / "config.json").write_text(config.to_json())
     (run_dir / "params.json").write_text(json.dumps(PARAMS["quantum" if quantum else "classical"]))
     n = int(rng.integers(20, 40))
@@ -166,3 +166,25 @@ def test_report_regenerates_table_and_figures(tmp_path):
     assert "quantum.gif" in text and "classical.gif" not in text
     assert ("**quantum**: `runs/walker2d-quantum-1` after 4,096 env steps, deterministic episode return 123.5 "
             "over 1000 steps, +0.50 m/s (`python -m qdrl_jax.render X`)") in text
+
+
+def test_report_of_a_quantum_tuning_sweep_beside_a_classical_baseline(tmp_path):
+    """Several quantum configs: labels name only what varies within a kind, and each config
+    gets its own difference table against the baseline, with the selection caveat."""
+    rng = np.random.default_rng(1)
+    results = tmp_path / "results"
+    truth = {"classical": [r for r in (write_run(results / "c" / f"s{seed}", False, seed, rng) for seed in range(3))]}
+    for i, lr in enumerate((1e-3, 1e-2)):
+        truth[f"quantum (circuit_lr={lr})"] = [write_run(results / "q" / f"c{i}-s{seed}", True, seed, rng, circuit_lr=lr)
+                                               for seed in range(3)]
+    report = load_report()
+    assert report.main([str(results), "--window", "5"]) == 0
+    assert list(json.loads((results / "report.json").read_text())) == list(truth)
+    text = (results / "REPORT.md").read_text()
+    assert "overstates" in text
+    classical_avg = np.mean([r["avg_return"] for r in truth["classical"]])
+    for label in list(truth)[1:]:
+        section = text.split(f"#### {label} − classical\n", 1)[1]
+        row = next(line for line in section.splitlines() if line.startswith("| average return |"))
+        diff = np.mean([r["avg_return"] for r in truth[label]]) - classical_avg
+        assert f"| {classical_avg:.1f} | " in row and f"| {diff:.1f} [" in row
