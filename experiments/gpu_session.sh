@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
-#   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune and graphs, in that order)
-# parts: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep qtune graphs
+#   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune, qconfirm and graphs, in that order)
+# parts: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep qtune qconfirm graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -69,6 +69,15 @@ qtune() {  # does the quantum actor close the 1M-step gap to classical with its 
     --circuit-lr 1e-3,3e-3,1e-2 --head-lr 3e-4,1e-3 --eval-every 12 --eval-episodes 8 --no-checkpoints \
     --update-unroll 1 --out $dir 2>&1 | quiet | tail -30
   (cd experiments/results && tar czf "$out/results-walker2d-qtune.tgz" --exclude checkpoints walker2d-qtune)
+}
+qconfirm() {  # the best qtune pick (circuit 3e-3, head 1e-3) on 5 fresh seeds: was it luck?
+  # Report here afterwards (classical: the 1M experiment's 5 seeds):
+  #   python experiments/report.py experiments/results/walker2d-qconfirm experiments/results/walker2d-1m/raw/classical
+  local dir=experiments/results/walker2d-qconfirm/raw/quantum
+  timeout ${QCONFIRM_S:-400} python3 -m qdrl_jax.sweep --env walker2d --quantum --seeds 5 --seed 100 \
+    --total-steps ${STEPS:-1000000} --circuit-lr 3e-3 --head-lr 1e-3 --eval-every 12 --eval-episodes 8 \
+    --no-checkpoints --update-unroll 1 --out $dir 2>&1 | quiet | tail -12
+  (cd experiments/results && tar czf "$out/results-walker2d-qconfirm.tgz" --exclude checkpoints walker2d-qconfirm)
 }
 graphs() {  # does running loops inside CUDA graphs cut the 128-env walker step? (MJX's solver is a
   # while loop of unknown trip count: one device-to-host sync per iteration, 4 frames per step)
