@@ -30,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from qdrl_jax.circuit_diagram import qnode  # noqa: E402
 from qdrl_jax.quantum import lightcone as lc  # noqa: E402
+from qdrl_jax.quantum import lightcone_kernel as lc_kernel  # noqa: E402
 from qdrl_jax.quantum import statevector as sv  # noqa: E402
 
 warnings.filterwarnings("ignore", message="Explicitly requested dtype")  # PennyLane's complex128 casts
@@ -120,6 +121,8 @@ def method_fn(name, n, L, **kw):
         return sv.expvals_gate_by_gate
     if name == "lightcone":
         return functools.partial(lc.expvals, **kw)
+    if name == "lightcone_kernel":
+        return lc_kernel.expvals
     if name == "pennylane":
         return pennylane_fn(n, L)
     raise KeyError(name)
@@ -151,7 +154,8 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
     mem = device_memory() or args.mem_budget
     for backward in (False, True):
         row = dict(section=section, method=label, n=n, L=L, B=B, pass_="fwd+bwd" if backward else "fwd")
-        need = saved_states(name, n, L) * B * 2**n * 8 if backward else 3 * B * 2**n * 8 * (name != "lightcone")
+        state_vector = not name.startswith("lightcone")
+        need = saved_states(name, n, L) * B * 2**n * 8 if backward else 3 * B * 2**n * 8 * state_vector
         try:
             if backward and args.quick and name == "pennylane":
                 raise MemoryError("skipped in --quick: its gradient takes ~20 s to compile on CPU")
@@ -229,9 +233,10 @@ def summary(rows, n):
     t = {(r["method"], r["B"], r["pass_"]): r.get("time_ms") for r in rows if r["section"] == "a" and r["n"] == n}
     for B in sorted({r["B"] for r in rows if r["section"] == "a"}):
         for p in ("fwd", "fwd+bwd"):
-            s, pl, lcn = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone"))
+            s, pl, lcn, lck = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone", "lightcone_kernel"))
             parts = [f"pennylane/statevector = {pl / s:7.1f}x"] if s and pl else []
             parts += [f"statevector/lightcone = {s / lcn:7.1f}x"] if s and lcn else []
+            parts += [f"statevector/lightcone_kernel = {s / lck:7.1f}x"] if s and lck else []
             if parts:
                 print(f"  B={B:5d} {p:8}: " + ",  ".join(parts))
 
@@ -243,6 +248,8 @@ def main():
     ap.add_argument("--no-pennylane", action="store_true")
     ap.add_argument("--no-gate-by-gate", action="store_true", help="skip the slow gate-by-gate reference")
     ap.add_argument("--sections", default="a,b,c,sweep")
+    ap.add_argument("--kernel", choices=["auto", "on", "off"], default="auto",
+                    help="time the Pallas light-cone kernel too (auto: off on a CPU, where Pallas interprets it)")
     ap.add_argument("--pennylane-batches", default=None,
                     help="comma list of section-a batch sizes that also time PennyLane (default: all)")
     ap.add_argument("--in-program", type=int, default=0, metavar="K",
@@ -261,6 +268,7 @@ def main():
         except Exception as e:  # missing, or broken against this jax
             print(f"pennylane not importable ({type(e).__name__}: {e}): skipped")
 
+    kernel = ["lightcone_kernel"] if args.kernel == "on" or (args.kernel == "auto" and jax.default_backend() != "cpu") else []
     n, L = (6, 2) if quick else (17, 2)
     batches_a = [1, 8] if quick else [1, 32, 256, 1024]
     big_b = 32 if quick else 4096
@@ -281,7 +289,7 @@ def main():
             if args.pennylane_batches:
                 pl = pl and B in {int(b) for b in args.pennylane_batches.split(",")}
             plain = [] if args.no_gate_by_gate else ["gate_by_gate"]
-            for name in ["statevector"] + plain + (["pennylane"] if pl else []) + ["lightcone"]:
+            for name in ["statevector"] + plain + (["pennylane"] if pl else []) + ["lightcone"] + kernel:
                 run_case(rows, "a", name, n, L, B, bw, args)
             jax_pl_failed = any(r["method"] == "pennylane" and "time_ms" not in r for r in rows)
             if pl and jax_pl_failed and B <= (8 if quick else 256):
@@ -289,12 +297,13 @@ def main():
     if "b" in sections:
         pl_ok = not quick and any(r["method"] == "pennylane" and r["B"] == batches_a[-1] and "time_ms" in r
                                   for r in rows)
-        for name in ["lightcone", "statevector"] + (["pennylane"] if pl_ok else []):
+        for name in ["lightcone"] + kernel + ["statevector"] + (["pennylane"] if pl_ok else []):
             run_case(rows, "b", name, n, L, big_b, bw, args)
     if "c" in sections:
         for cn in cone_ns:
             for B in cone_bs:
-                run_case(rows, "c", "lightcone", cn, L, B, bw, args)
+                for name in ["lightcone"] + kernel:
+                    run_case(rows, "c", name, cn, L, B, bw, args)
     if "sweep" in sections:
         for k in ([3, 5] if quick else [3, 4, 5, 6, 7]):
             run_case(rows, "sweep", "statevector", n, L, sweep_b, bw, args, label=f"statevector/k={k}", chunk=k)

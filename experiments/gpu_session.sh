@@ -2,7 +2,7 @@
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune, qconfirm and graphs, in that order)
-# parts: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep qtune qconfirm graphs
+# parts: parity circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep qtune qconfirm graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -21,14 +21,16 @@ parity() {
   python3 -c "import pennylane; print('pennylane', pennylane.__version__)" 2>&1 | tail -1
   timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_statevector.py tests/test_lightcone.py \
     -k "pennylane or float32 or values or grads" 2>&1 | tail -2
+  # the Pallas light cone through Triton (on the CPU, CI runs it in Pallas' interpreter)
+  timeout 240 python3 -m pytest -q -p no:cacheprovider tests/test_lightcone_kernel.py 2>&1 | tail -2
 }
 circuit_a() {  # PennyLane's jax rows (jax.core.is_concrete shimmed on jax 0.11) compile for ~45 s (H200)
   timeout ${CIRCUIT_A_S:-160} python3 experiments/bench_circuit.py --sections a --no-gate-by-gate --pennylane-batches 256 \
     --out "$out/circuit_a.json" 2>&1 | quiet | tail -22
 }
 circuit_ip() {  # per evaluation with 8 unrolled in one program: no per-call dispatch, as in the SAC step
-  timeout ${CIRCUIT_IP_S:-150} python3 experiments/bench_circuit.py --sections a,b,c --no-gate-by-gate --no-pennylane \
-    --in-program 8 --out "$out/circuit_ip.json" 2>&1 | quiet | tail -32
+  timeout ${CIRCUIT_IP_S:-300} python3 experiments/bench_circuit.py --sections a,b,c --no-gate-by-gate --no-pennylane \
+    --in-program 8 --out "$out/circuit_ip.json" 2>&1 | quiet | tail -48
 }
 circuit_bc() {
   timeout 80 python3 experiments/bench_circuit.py --sections b,c --out "$out/circuit_bc.json" 2>&1 | quiet | tail -12
@@ -38,6 +40,11 @@ profile() {
   # one unroll now, and each kind prints and saves when done.
   timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll \
     --overrides '{"buffer_size": 20000, "learning_starts": 1024}' --out "$out/profile.json" 2>&1 | quiet | tail -24
+}
+profile_kernel() {  # the quantum step with the Pallas light cone: does its actor pass reach the MLP's?
+  timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll --kinds quantum \
+    --overrides '{"buffer_size": 20000, "learning_starts": 1024, "circuit_method": "lightcone_kernel"}' \
+    --out "$out/profile_kernel.json" 2>&1 | quiet | tail -12
 }
 brax() {
   # Needs a call of its own: at 420 s brax's half was cut at 603k of 1M steps (H100, 2026-12-13);

@@ -7,7 +7,7 @@ import os
 from qdrl_jax.config import Config
 
 ENVS = {"walker2d": (17, 6), "humanoid": (244, 17), "point": (4, 2)}  # (obs_dim, act_dim)
-METHODS = ("auto", "statevector", "lightcone")
+METHODS = ("auto", "statevector", "lightcone", "lightcone_kernel")
 
 
 class ConfigError(ValueError):
@@ -75,7 +75,14 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
         method = config.circuit_method
         if method == "auto":
             method = quantum.select_method(n, config.n_layers, "cz")
-        if method == "lightcone":
+        if method == "lightcone_kernel":
+            from qdrl_jax.quantum.lightcone_kernel import MAX_LAYERS
+
+            if not (1 <= config.n_layers <= MAX_LAYERS and 2 * config.n_layers + 1 < n):
+                raise ConfigError(f"--circuit-method lightcone_kernel needs 1 <= --n-layers <= {MAX_LAYERS} and "
+                                  f"2 * n_layers + 1 < qubits (got {config.n_layers} layers, {n} qubits); "
+                                  "use --circuit-method lightcone")
+        if method in ("lightcone", "lightcone_kernel"):
             continue  # n states of 2^(2L+1) amplitudes per sample: never near a device's memory
         if n > quantum.MAX_STATEVECTOR_QUBITS:
             raise ConfigError(f"a {n}-qubit statevector exceeds the simulator's limit of "

@@ -9,7 +9,10 @@ final RX, RY, RZ(theta[L]) layer and readout <Z_i> for all i. theta: [L+1, n, 3]
 x may have any leading batch shape (or none). float32 in -> float32 out (complex64 inside);
 with jax x64 enabled, float64 inputs compute in complex128. jit/vmap/grad-able in all args.
 method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS), "lightcone" (exact
-per-qubit backward light cone, CZ only, n <= MAX_QUBITS) or "auto" (see select_method).
+per-qubit backward light cone, CZ only, n <= MAX_QUBITS), "lightcone_kernel" (the same light
+cone as one Pallas kernel per pass, float32, 1 <= L <= 2 and 2L+1 < n; experimental: not yet
+timed on a GPU, and slow to compile on a CPU, where Pallas interprets it) or "auto" (see
+select_method; it never picks the kernel).
 entangler: "cz" or "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)).
 """
 
@@ -19,13 +22,13 @@ import math
 import jax
 import jax.numpy as jnp
 
-from . import lightcone, statevector
+from . import lightcone, lightcone_kernel, statevector
 from .statevector import MAX_STATEVECTOR_QUBITS, expvals_gate_by_gate, statevector_bytes
 
 # The light cone's cost is n * 2^(2L+1) per sample, linear in n: 1024 qubits at L=2 is ~33k
 # amplitudes per sample; the bound only guards against absurd configs.
 MAX_QUBITS = 1024
-METHODS = ("auto", "statevector", "lightcone")
+METHODS = ("auto", "statevector", "lightcone", "lightcone_kernel")
 ENTANGLERS = ("cz", "cnot")
 
 __all__ = ["expvals", "expvals_gate_by_gate", "select_method", "param_shapes", "init_params",
@@ -73,6 +76,6 @@ def expvals(x, theta, lam, *, method="auto", entangler="cz"):
         method = select_method(n, L, entangler)
     elif entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
-    impl = lightcone.expvals if method == "lightcone" else statevector.expvals
+    impl = {"lightcone": lightcone.expvals, "lightcone_kernel": lightcone_kernel.expvals}.get(method, statevector.expvals)
     out = impl(x.reshape(-1, n), theta, lam, entangler=entangler)
     return out.reshape(x.shape[:-1] + (n,))
