@@ -5,6 +5,7 @@ Times forward and forward+backward (grad of the output sum w.r.t. x, theta, lam)
   (b) n=17, L=2, B=4096: lightcone, statevector (pennylane if it ran at B=1024)
   (c) lightcone at n in {17, 64, 244}, B in {256, 4096}
   (sweep) n=17, L=2, B=256: statevector chunk sizes, lightcone group sizes
+with lightcone_kernel (the Pallas light cone) beside lightcone on a GPU (--kernel on|off|auto),
 and prints each median time beside its bandwidth floor (NOTES_circuit.md counts the passes)
 measured against this device's copy bandwidth.
 
