@@ -135,6 +135,30 @@ def _cone_z(rows, L):
     return z
 
 
+def _product_state_grads(v, lam):
+    """Complex gradients of the v[b][a] of a product state, given the state's: for bit b, lam
+    contracted with conj(v) over every other bit, as a left (prefix) times a right (suffix)
+    contraction -- ~4 * 2^w complex products instead of w * 2^w * (w-1)."""
+    w = len(v)
+    right = [None] * w  # right[b]: lam contracted over bits > b; indexed by bits 0..b, MSB first
+    right[w - 1] = lam
+    for b in range(w - 1, 0, -1):
+        r = right[b]
+        right[b - 1] = [_add(_cmul(v[b][0], r[2 * p]), _cmul(v[b][1], r[2 * p + 1])) for p in range(len(r) // 2)]
+    out, left = [], None  # left: the product state of v[0..b-1]
+    for b in range(w):
+        for a in range(2):
+            if left is None:
+                total = right[b][a]
+            else:
+                total = _cmul(left[0], right[b][a])
+                for p in range(1, len(left)):
+                    total = _add(total, _cmul(left[p], right[b][2 * p + a]))
+            out += list(total)
+        left = list(v[0]) if left is None else [_mul(q, v[b][bit]) for q in left for bit in (0, 1)]
+    return out
+
+
 def _cone_grad(rows, ct, L):
     """d(ct * <Z_center>)/d(rows) by the adjoint method, uncomputing the state through the
     (unitary) gates instead of storing it: for y = M a, dL/da = M^+ dL/dy and dL/dM[o][i] =
@@ -166,19 +190,7 @@ def _cone_grad(rows, ct, L):
                     acc[o][i] = _add(acc[o][i], _cmul(a[i], y[o]))
         grad_m[g] = acc
         lam = _gate(lam, w, b, m, adjoint=True)
-    out = []
-    for b in range(w):  # product state: conj of every other factor
-        for a in range(2):
-            total = (0.0, 0.0)
-            for idx in range(2**w):
-                if ((idx >> (w - 1 - b)) & 1) != a:
-                    continue
-                term = lam[idx]
-                for b2 in range(w):
-                    if b2 != b:
-                        term = _cmul(v[b2][(idx >> (w - 1 - b2)) & 1], term)
-                total = _add(total, term)
-            out += list(total)
+    out = _product_state_grads(v, lam)
     for g in range(len(gates)):
         for o in range(2):
             for i in range(2):
