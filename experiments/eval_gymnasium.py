@@ -3,9 +3,10 @@
   python experiments/eval_gymnasium.py RUN_DIR [--episodes 10]       # a train run or a sweep member
   python experiments/eval_gymnasium.py SWEEP_DIR                     # every member of a sweep
 
-Loads the run's latest checkpoint (or, without one, its policy.msgpack) and runs its deterministic policy (tanh of the actor's mean,
-with the run's observation normalisation) for K episodes in Walker2d-v4, whose observation is
-ours (qpos[1:], clip(qvel, -10, 10)), and in our MJX env on separate eval envs. The physics
+Loads the run's latest checkpoint (or, without one, its policy.msgpack) and runs its
+deterministic policy (tanh of the actor's mean, with the run's observation normalisation) for
+K episodes in Walker2d-v4, whose observation is ours (qpos[1:], clip(qvel, -10, 10)), and in
+our MJX env on separate eval envs. The physics
 differ (brax's walker XML with Euler vs Gymnasium's RK4 model with all geoms colliding), so
 this measures how far the MJX-trained policy transfers. Writes gymnasium_eval.json into the
 run directory, which experiments/report.py picks up.

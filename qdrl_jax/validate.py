@@ -7,7 +7,6 @@ import os
 from qdrl_jax.config import Config
 
 ENVS = {"walker2d": (17, 6), "humanoid": (244, 17), "point": (4, 2)}  # (obs_dim, act_dim)
-METHODS = ("auto", "statevector", "lightcone", "lightcone_kernel")
 
 
 class ConfigError(ValueError):
@@ -47,6 +46,8 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
         raise ConfigError(f"--log-std-min {config.log_std_min} must be below --log-std-max {config.log_std_max}")
     if any(w <= 0 for w in config.hidden):
         raise ConfigError(f"--hidden widths must be positive, got {config.hidden}")
+    from qdrl_jax.quantum import METHODS
+
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
     if config.quantum or config.quantum_critic:
@@ -76,9 +77,9 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
         if method == "auto":
             method = quantum.select_method(n, config.n_layers, "cz")
         if method == "lightcone_kernel":
-            from qdrl_jax.quantum.lightcone_kernel import MAX_LAYERS
+            from qdrl_jax.quantum.lightcone_kernel import MAX_LAYERS, supports
 
-            if not (1 <= config.n_layers <= MAX_LAYERS and 2 * config.n_layers + 1 < n):
+            if not supports(n, config.n_layers):
                 raise ConfigError(f"--circuit-method lightcone_kernel needs 1 <= --n-layers <= {MAX_LAYERS} and "
                                   f"2 * n_layers + 1 < qubits (got {config.n_layers} layers, {n} qubits); "
                                   "use --circuit-method lightcone")

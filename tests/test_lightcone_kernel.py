@@ -64,9 +64,3 @@ def test_vmap_and_rejections():
         Q.expvals(x3, t3, l3, method="lightcone_kernel")
     with pytest.raises(ValueError, match="CZ ring"):
         Q.expvals(x, theta, lam, method="lightcone_kernel", entangler="cnot")
-
-
-def test_the_cli_accepts_exactly_the_simulator_methods():
-    from qdrl_jax import validate
-
-    assert validate.METHODS == Q.METHODS

@@ -32,6 +32,12 @@ LANES = 128  # cones per kernel program; one warp-friendly block of the lane axi
 MAX_LAYERS = 2
 
 
+def supports(n, L):
+    """Whether the kernel handles an n-qubit, L-layer circuit (its limits, checked by expvals
+    and by the CLI's config validation)."""
+    return 1 <= L <= MAX_LAYERS and 2 * L + 1 < n
+
+
 def _table_rows(L):
     """Static layout of one cone's inputs: v0 window (w qubits x 2 amplitudes) then one 2x2
     per gate of the cone program, each complex entry as (re, im) rows."""
@@ -60,15 +66,14 @@ def _add(a, b):
 
 def _parse(rows, L):
     """Rows -> (v [w][2] complex, [(bit, m [2][2] complex)] per gate, in program order)."""
-    w = 2 * L + 1
-    _, steps, _ = cone_program(L)
+    w, gate_bits, _ = _table_rows(L)
     it = iter(rows)
 
     def cplx():
         return next(it), next(it)
 
     v = [[cplx() for _ in range(2)] for _ in range(w)]
-    gates = [(b, [[cplx(), cplx()] for _ in range(2)]) for _, gbits, _ in steps for b in gbits]  # m[out][in]
+    gates = [(b, [[cplx(), cplx()] for _ in range(2)]) for _, b in gate_bits]  # m[out][in]
     return v, gates
 
 
@@ -268,7 +273,7 @@ def expvals(x, theta, lam, *, entangler="cz"):
         raise ValueError(f"the light-cone kernel needs the diagonal CZ ring (got entangler={entangler!r}); "
                          "use method='statevector'")
     (B, n), L = x.shape, lam.shape[0]
-    if not 1 <= L <= MAX_LAYERS or 2 * L + 1 >= n:
+    if not supports(n, L):
         raise ValueError(f"the light-cone kernel needs 1 <= L <= {MAX_LAYERS} and 2L+1 < n (got n={n}, L={L}); "
                          "use method='lightcone'")
     if real_and_complex_dtypes(x, theta, lam)[0] != jnp.float32:
