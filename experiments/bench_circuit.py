@@ -5,11 +5,12 @@ Times forward and forward+backward (grad of the output sum w.r.t. x, theta, lam)
   (b) n=17, L=2, B=4096: lightcone, statevector (pennylane if it ran at B=1024)
   (c) lightcone at n in {17, 64, 244}, B in {256, 4096}
   (sweep) n=17, L=2, B=256: statevector chunk sizes, lightcone group sizes
+  (lanes) n=17, L=2, B in {256, 4096}: lightcone_kernel with --kernel-lanes cones per program
 with lightcone_kernel (the Pallas light cone) beside lightcone on a GPU (--kernel on|off|auto),
 and prints each median time beside its bandwidth floor (NOTES_circuit.md counts the passes)
 measured against this device's copy bandwidth.
 
-    python experiments/bench_circuit.py [--quick] [--out PATH.json] [--no-pennylane] [--sections a,b,c,sweep]
+    python experiments/bench_circuit.py [--quick] [--out PATH.json] [--no-pennylane] [--sections a,b,c,sweep,lanes]
         [--in-program K]   # time per evaluation with K of them in one program, as inside the SAC step
 """
 
@@ -123,7 +124,7 @@ def method_fn(name, n, L, **kw):
     if name == "lightcone":
         return functools.partial(lc.expvals, **kw)
     if name == "lightcone_kernel":
-        return lc_kernel.expvals
+        return functools.partial(lc_kernel.expvals, **kw)
     if name == "pennylane":
         return pennylane_fn(n, L)
     raise KeyError(name)
@@ -248,9 +249,11 @@ def main():
     ap.add_argument("--out", help="write results as JSON here")
     ap.add_argument("--no-pennylane", action="store_true")
     ap.add_argument("--no-gate-by-gate", action="store_true", help="skip the slow gate-by-gate reference")
-    ap.add_argument("--sections", default="a,b,c,sweep")
+    ap.add_argument("--sections", default="a,b,c,sweep,lanes")
     ap.add_argument("--kernel", choices=["auto", "on", "off"], default="auto",
                     help="time the Pallas light-cone kernel too (auto: off on a CPU, where Pallas interprets it)")
+    ap.add_argument("--kernel-lanes", default="32,64,128",
+                    help="section 'lanes': the kernel at n=17, L=2 with these cones per program")
     ap.add_argument("--pennylane-batches", default=None,
                     help="comma list of section-a batch sizes that also time PennyLane (default: all)")
     ap.add_argument("--in-program", type=int, default=0, metavar="K",
@@ -305,6 +308,11 @@ def main():
             for B in cone_bs:
                 for name in ["lightcone"] + kernel:
                     run_case(rows, "c", name, cn, L, B, bw, args)
+    if "lanes" in sections and kernel:
+        for B in ([32] if quick else [256, 4096]):
+            for lanes in (int(v) for v in args.kernel_lanes.split(",")):
+                run_case(rows, "lanes", "lightcone_kernel", n, L, B, bw, args, label=f"lightcone_kernel/l={lanes}",
+                         lanes=lanes)
     if "sweep" in sections:
         for k in ([3, 5] if quick else [3, 4, 5, 6, 7]):
             run_case(rows, "sweep", "statevector", n, L, sweep_b, bw, args, label=f"statevector/k={k}", chunk=k)

@@ -22,15 +22,17 @@ parity() {
   timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_statevector.py tests/test_lightcone.py \
     -k "pennylane or float32 or values or grads" 2>&1 | tail -2
   # the Pallas light cone through Triton (on the CPU, CI runs it in Pallas' interpreter)
-  timeout 240 python3 -m pytest -q -p no:cacheprovider tests/test_lightcone_kernel.py 2>&1 | tail -2
+  # (the whole log is kept: a lowering error is longer than a summary line)
+  timeout 240 python3 -m pytest -q -p no:cacheprovider --durations=5 tests/test_lightcone_kernel.py \
+    > "$out/parity_kernel.log" 2>&1; tail -12 "$out/parity_kernel.log"
 }
 circuit_a() {  # PennyLane's jax rows (jax.core.is_concrete shimmed on jax 0.11) compile for ~45 s (H200)
   timeout ${CIRCUIT_A_S:-160} python3 experiments/bench_circuit.py --sections a --no-gate-by-gate --pennylane-batches 256 \
     --out "$out/circuit_a.json" 2>&1 | quiet | tail -22
 }
 circuit_ip() {  # per evaluation with 8 unrolled in one program: no per-call dispatch, as in the SAC step
-  timeout ${CIRCUIT_IP_S:-300} python3 experiments/bench_circuit.py --sections a,b,c --no-gate-by-gate --no-pennylane \
-    --in-program 8 --out "$out/circuit_ip.json" 2>&1 | quiet | tail -48
+  timeout ${CIRCUIT_IP_S:-300} python3 experiments/bench_circuit.py --sections a,lanes,b,c --no-gate-by-gate --no-pennylane \
+    --in-program 8 --out "$out/circuit_ip.json" 2>&1 | quiet | tail -56
 }
 circuit_bc() {
   timeout 80 python3 experiments/bench_circuit.py --sections b,c --out "$out/circuit_bc.json" 2>&1 | quiet | tail -12

@@ -33,6 +33,13 @@ def test_values_match_the_xla_light_cone(n, L, batch):
                                Q.expvals(x, theta, lam, method="lightcone"), atol=2e-6)
 
 
+def test_lanes_per_program_do_not_change_values():
+    x, theta, lam = inputs(17, 2, 5)  # 85 cones: 3 programs of 32 with a padded tail, or 1 of 128
+    np.testing.assert_array_equal(lk.expvals(x, theta, lam, lanes=32), lk.expvals(x, theta, lam, lanes=128))
+    with pytest.raises(ValueError, match="lanes must be one of"):
+        lk.expvals(x, theta, lam, lanes=48)
+
+
 @pytest.mark.parametrize("n, L, batch", [(7, 1, 5), (6, 2, 2)])
 def test_grads_match_the_xla_light_cone(n, L, batch):
     x, theta, lam = inputs(n, L, batch, seed=1)

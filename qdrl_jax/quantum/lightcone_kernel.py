@@ -20,12 +20,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plt
 
 from . import lightcone
 from .gates import fused_layers, real_and_complex_dtypes
 from .lightcone import cone_program
 
-LANES = 128  # cones per kernel program; one warp-friendly block of the lane axis
+LANES = 128  # default cones per kernel program (its block of the lane axis; one thread per lane)
+# Fewer lanes per program give more programs, i.e. more of the GPU's SMs busy at small batches
+# (B=256 at n=17 is 34 programs of 128): bench_circuit.py --kernel-lanes compares them.
+LANE_CHOICES = (32, 64, 128)
 # Each cone is unrolled into straight-line code that grows ~4x per layer (twice the amplitudes,
 # twice the gates): L=2 (the paper's circuit) compiles in ~30 s on a CPU, L=3 exhausted 24 GB.
 # Deeper circuits: method="lightcone".
@@ -65,16 +69,33 @@ def _add(a, b):
 
 
 def _parse(rows, L):
-    """Rows -> (v [w][2] complex, [(bit, m [2][2] complex)] per gate, in program order)."""
+    """rows[k] -> (load_v, [(bit, load_m)] per gate, in program order): load_v() gives v
+    [w][2] complex, load_m() a gate's m [2][2] complex (m[out][in]). Loading at the point of
+    use (and again in the backward pass) keeps a GPU lane's live values to the state, not the
+    whole table."""
     w, gate_bits, _ = _table_rows(L)
-    it = iter(rows)
 
-    def cplx():
-        return next(it), next(it)
+    def cplx(k):
+        return rows[k], rows[k + 1]
 
-    v = [[cplx() for _ in range(2)] for _ in range(w)]
-    gates = [(b, [[cplx(), cplx()] for _ in range(2)]) for _, b in gate_bits]  # m[out][in]
-    return v, gates
+    def load_v():
+        return [[cplx(4 * b + 2 * a) for a in range(2)] for b in range(w)]
+
+    def loader(g):
+        o = 4 * w + 8 * g
+        return lambda: [[cplx(o + 4 * r + 2 * c) for c in range(2)] for r in range(2)]
+
+    return load_v, [(b, loader(g)) for g, (_, b) in enumerate(gate_bits)]
+
+
+class _RefRows:
+    """A kernel's table ref, read a row (one value per lane) at a time."""
+
+    def __init__(self, ref):
+        self.ref = ref
+
+    def __getitem__(self, k):
+        return self.ref[k, :]
 
 
 def _product_state(v):
@@ -121,12 +142,12 @@ def _schedule(L):
 def _forward(rows, L):
     """The final cone state (before readout) and what the backward pass needs."""
     w = 2 * L + 1
-    v, gates = _parse(rows, L)
+    load_v, gates = _parse(rows, L)
     ops, center = _schedule(L)
-    amps = _product_state(v)
+    amps = _product_state(load_v())
     for op in ops:
-        amps = _flip(amps, w, op[1]) if op[0] == "flip" else _gate(amps, w, op[2], gates[op[1]][1])
-    return amps, v, gates, ops, center
+        amps = _flip(amps, w, op[1]) if op[0] == "flip" else _gate(amps, w, op[2], gates[op[1]][1]())
+    return amps, load_v, gates, ops, center
 
 
 def _cone_z(rows, L):
@@ -164,25 +185,29 @@ def _product_state_grads(v, lam):
     return out
 
 
-def _cone_grad(rows, ct, L):
+def _cone_grad(rows, ct, L, emit=None):
     """d(ct * <Z_center>)/d(rows) by the adjoint method, uncomputing the state through the
     (unitary) gates instead of storing it: for y = M a, dL/da = M^+ dL/dy and dL/dM[o][i] =
     sum over amplitude pairs of dL/dy_o conj(a_i), with complex gradients written dRe + i dIm.
     (jax.vjp of _cone_z gives the same and compiles about as slowly on a CPU, but keeps every
     intermediate state live where this keeps two, the state and its adjoint: the better fit for
-    a GPU's registers. Neither has been timed through Triton yet.)"""
+    a GPU's registers.) Each gradient row goes to emit(k, row) as soon as it is known, so that
+    a kernel stores it rather than holding it; without emit, the rows are returned in order."""
+    if emit is None:
+        out = {}
+        _cone_grad(rows, ct, L, emit=out.__setitem__)
+        return [out[k] for k in sorted(out)]
     w = 2 * L + 1
-    amps, v, gates, ops, center = _forward(rows, L)
+    amps, load_v, gates, ops, center = _forward(rows, L)
     stride = 1 << (w - 1 - center)
     lam = [((-2 * ct) * a[0], (-2 * ct) * a[1]) if i & stride else ((2 * ct) * a[0], (2 * ct) * a[1])
            for i, a in enumerate(amps)]
-    grad_m = [None] * len(gates)
     for op in reversed(ops):
         if op[0] == "flip":
             amps, lam = _flip(amps, w, op[1]), _flip(lam, w, op[1])
             continue
         g, b = op[1], op[2]
-        m = gates[g][1]
+        m = gates[g][1]()
         amps = _gate(amps, w, b, m, adjoint=True)  # the state before this gate
         st = 1 << (w - 1 - b)
         acc = [[(0.0, 0.0), (0.0, 0.0)], [(0.0, 0.0), (0.0, 0.0)]]
@@ -193,14 +218,14 @@ def _cone_grad(rows, ct, L):
             for o in range(2):
                 for i in range(2):
                     acc[o][i] = _add(acc[o][i], _cmul(a[i], y[o]))
-        grad_m[g] = acc
-        lam = _gate(lam, w, b, m, adjoint=True)
-    out = _product_state_grads(v, lam)
-    for g in range(len(gates)):
         for o in range(2):
             for i in range(2):
-                out += list(grad_m[g][o][i])
-    return out
+                k = 4 * w + 8 * g + 4 * o + 2 * i
+                emit(k, acc[o][i][0])
+                emit(k + 1, acc[o][i][1])
+        lam = _gate(lam, w, b, m, adjoint=True)
+    for k, g in enumerate(_product_state_grads(load_v(), lam)):
+        emit(k, g)
 
 
 def _interpret():
@@ -208,49 +233,53 @@ def _interpret():
 
 
 def _forward_kernel(table_ref, z_ref, *, L, K):
-    z_ref[...] = _cone_z([table_ref[k, :] for k in range(K)], L)
+    z_ref[...] = _cone_z(_RefRows(table_ref), L)
 
 
 def _backward_kernel(table_ref, ct_ref, grad_ref, *, L, K):
-    rows = [table_ref[k, :] for k in range(K)]
-    for k, g in enumerate(_cone_grad(rows, ct_ref[...], L)):
-        grad_ref[k, :] = g
+    ct = ct_ref[...]
+
+    def emit(k, row):
+        grad_ref[k, :] = row
+
+    _cone_grad(_RefRows(table_ref), ct, L, emit)
     for k in range(K, grad_ref.shape[0]):  # the padding rows
-        grad_ref[k, :] = jnp.zeros_like(rows[0])
+        grad_ref[k, :] = jnp.zeros_like(ct)
 
 
-def _call(kernel, table, extra, out_shape, out_rows):
+def _call(kernel, table, extra, out_shape, out_rows, lanes):
     K, M = table.shape
-    spec_rows = pl.BlockSpec((K, LANES), lambda i: (0, i))
-    spec_lane = pl.BlockSpec((LANES,), lambda i: (i,))
+    spec_rows = pl.BlockSpec((K, lanes), lambda i: (0, i))
+    spec_lane = pl.BlockSpec((lanes,), lambda i: (i,))
     return pl.pallas_call(
-        kernel, grid=(M // LANES,), out_shape=out_shape,
+        kernel, grid=(M // lanes,), out_shape=out_shape,
         in_specs=[spec_rows] + [spec_lane] * len(extra),
         out_specs=spec_rows if out_rows else spec_lane,
+        compiler_params=plt.CompilerParams(num_warps=max(1, lanes // 32)),
         interpret=_interpret())(table, *extra)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
-def _cones(table, L):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
+def _cones(table, L, lanes):
     M = table.shape[1]
     return _call(functools.partial(_forward_kernel, L=L, K=_table_rows(L)[2]), table, [],
-                 jax.ShapeDtypeStruct((M,), table.dtype), out_rows=False)
+                 jax.ShapeDtypeStruct((M,), table.dtype), out_rows=False, lanes=lanes)
 
 
-def _cones_fwd(table, L):
-    return _cones(table, L), table
+def _cones_fwd(table, L, lanes):
+    return _cones(table, L, lanes), table
 
 
-def _cones_bwd(L, table, ct):
+def _cones_bwd(L, lanes, table, ct):
     grad = _call(functools.partial(_backward_kernel, L=L, K=_table_rows(L)[2]), table, [ct],
-                 jax.ShapeDtypeStruct(table.shape, table.dtype), out_rows=True)
+                 jax.ShapeDtypeStruct(table.shape, table.dtype), out_rows=True, lanes=lanes)
     return (grad,)
 
 
 _cones.defvjp(_cones_fwd, _cones_bwd)
 
 
-def cone_table(x, theta, lam):
+def cone_table(x, theta, lam, lanes=LANES):
     """The kernels' input: every cone's gates as a real [K padded, B*n padded] table (rows in
     _parse's order, one lane per (sample, qubit)), differentiable in x, theta and lam."""
     rdt, cdt = real_and_complex_dtypes(x, theta, lam)
@@ -264,11 +293,14 @@ def cone_table(x, theta, lam):
     entries = jnp.concatenate([vw] + mats, axis=-1)  # [B, n, K/2] complex
     table = jnp.stack([jnp.real(entries), jnp.imag(entries)], -1).reshape(B * n, K).T
     # Triton wants power-of-two blocks: zero rows (never read) and zero lanes (cut off later).
-    return jnp.pad(table, ((0, (1 << (K - 1).bit_length()) - K), (0, -(B * n) % LANES)))
+    return jnp.pad(table, ((0, (1 << (K - 1).bit_length()) - K), (0, -(B * n) % lanes)))
 
 
-def expvals(x, theta, lam, *, entangler="cz"):
-    """<Z_i> for x [B, n] (flat batch), as lightcone.expvals, with the cones in Pallas kernels."""
+def expvals(x, theta, lam, *, entangler="cz", lanes=LANES):
+    """<Z_i> for x [B, n] (flat batch), as lightcone.expvals, with the cones in Pallas kernels
+    of `lanes` cones each (one of LANE_CHOICES)."""
+    if lanes not in LANE_CHOICES:
+        raise ValueError(f"lanes must be one of {LANE_CHOICES} (got {lanes!r})")
     if entangler != "cz":
         raise ValueError(f"the light-cone kernel needs the diagonal CZ ring (got entangler={entangler!r}); "
                          "use method='statevector'")
@@ -278,4 +310,4 @@ def expvals(x, theta, lam, *, entangler="cz"):
                          "use method='lightcone'")
     if real_and_complex_dtypes(x, theta, lam)[0] != jnp.float32:
         raise ValueError("the light-cone kernel computes in float32; use method='lightcone' for float64")
-    return _cones(cone_table(x, theta, lam), L)[:B * n].reshape(B, n)
+    return _cones(cone_table(x, theta, lam, lanes), L, lanes)[:B * n].reshape(B, n)
