@@ -252,6 +252,7 @@ def main():
     ap.add_argument("--sections", default="a,b,c,sweep,lanes")
     ap.add_argument("--kernel", choices=["auto", "on", "off"], default="auto",
                     help="time the Pallas light-cone kernel too (auto: off on a CPU, where Pallas interprets it)")
+    ap.add_argument("--batches-a", default=None, help="comma list: section a's batch sizes (default 1,32,256,1024)")
     ap.add_argument("--kernel-lanes", default="32,64,128",
                     help="section 'lanes': the kernel at n=17, L=2 with these cones per program")
     ap.add_argument("--pennylane-batches", default=None,
@@ -275,6 +276,8 @@ def main():
     kernel = ["lightcone_kernel"] if args.kernel == "on" or (args.kernel == "auto" and jax.default_backend() != "cpu") else []
     n, L = (6, 2) if quick else (17, 2)
     batches_a = [1, 8] if quick else [1, 32, 256, 1024]
+    if args.batches_a:
+        batches_a = [int(b) for b in args.batches_a.split(",")]
     big_b = 32 if quick else 4096
     cone_ns, cone_bs = ([8, 32], [8, 64]) if quick else ([17, 64, 244], [256, 4096])
     sweep_b = 8 if quick else 256

@@ -31,8 +31,11 @@ circuit_a() {  # PennyLane's jax rows (jax.core.is_concrete shimmed on jax 0.11)
     --out "$out/circuit_a.json" 2>&1 | quiet | tail -22
 }
 circuit_ip() {  # per evaluation with 8 unrolled in one program: no per-call dispatch, as in the SAC step
-  timeout ${CIRCUIT_IP_S:-300} python3 experiments/bench_circuit.py --sections a,lanes,b,c --no-gate-by-gate --no-pennylane \
-    --in-program 8 --out "$out/circuit_ip.json" 2>&1 | quiet | tail -56
+  # B=256 (the targets' size) first, with the kernel's lanes per program, then the larger sizes.
+  timeout ${CIRCUIT_IP_S:-300} python3 experiments/bench_circuit.py --sections a,lanes --batches-a 256,1024 \
+    --no-gate-by-gate --no-pennylane --in-program 8 --out "$out/circuit_ip.json" 2>&1 | quiet | tail -24
+  timeout ${CIRCUIT_IP_BC_S:-200} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \
+    --in-program 8 --out "$out/circuit_ip_bc.json" 2>&1 | quiet | tail -30
 }
 circuit_bc() {
   timeout 80 python3 experiments/bench_circuit.py --sections b,c --out "$out/circuit_bc.json" 2>&1 | quiet | tail -12
