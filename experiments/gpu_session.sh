@@ -2,7 +2,7 @@
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune, qconfirm and graphs, in that order)
-# parts: parity circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep qtune qconfirm graphs
+# parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep qtune qconfirm graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -21,9 +21,11 @@ parity() {
   python3 -c "import pennylane; print('pennylane', pennylane.__version__)" 2>&1 | tail -1
   timeout 120 python3 -m pytest -q -p no:cacheprovider tests/test_statevector.py tests/test_lightcone.py \
     -k "pennylane or float32 or values or grads" 2>&1 | tail -2
-  # the Pallas light cone through Triton (on the CPU, CI runs it in Pallas' interpreter)
+  parity_kernel
+}
+parity_kernel() {  # the Pallas light cone through Triton (on the CPU, CI runs it in Pallas' interpreter)
   # (the whole log is kept: a lowering error is longer than a summary line)
-  timeout 240 python3 -m pytest -q -p no:cacheprovider --durations=5 tests/test_lightcone_kernel.py \
+  timeout ${PARITY_KERNEL_S:-240} python3 -m pytest -q -p no:cacheprovider --durations=5 tests/test_lightcone_kernel.py \
     > "$out/parity_kernel.log" 2>&1; tail -12 "$out/parity_kernel.log"
 }
 circuit_a() {  # PennyLane's jax rows (jax.core.is_concrete shimmed on jax 0.11) compile for ~45 s (H200)
