@@ -71,3 +71,15 @@ def test_vmap_and_rejections():
         Q.expvals(x3, t3, l3, method="lightcone_kernel")
     with pytest.raises(ValueError, match="CZ ring"):
         Q.expvals(x, theta, lam, method="lightcone_kernel", entangler="cnot")
+
+
+def test_forward_and_backward_lower_to_triton(monkeypatch):
+    """What CI can check of the GPU path without a GPU: Pallas lowers both kernels for CUDA
+    (Triton IR in the HLO), so no op they use lacks a Triton lowering rule. Compiling that IR
+    (ptxas) and running it needs the GPU: gpu_session.sh parity_kernel."""
+    monkeypatch.setattr(lk, "_interpret", lambda: False)
+    x, theta, lam = inputs(17, 2, 16)
+    f = lambda *a: lk.expvals(*a, lanes=32)  # noqa: E731
+    for fn, kernels in ((f, 1), (jax.grad(lambda *a: (f(*a) ** 2).sum(), argnums=(0, 1, 2)), 2)):
+        hlo = jax.jit(fn).trace(x, theta, lam).lower(lowering_platforms=("cuda",)).as_text()
+        assert hlo.count("__gpu$xla.gpu.triton") == kernels
