@@ -24,7 +24,8 @@ parity() {
   parity_kernel
 }
 parity_kernel() {  # the Pallas light cone through Triton (on the CPU, CI runs it in Pallas' interpreter)
-  # (the whole log is kept: a lowering error is longer than a summary line)
+  # (the whole log is kept: a lowering error is longer than a summary line). On an H100
+  # (2026-12-14) the L=2 gradient test was still compiling when an 80 s limit cut it.
   timeout ${PARITY_KERNEL_S:-240} python3 -m pytest -q -p no:cacheprovider --durations=5 tests/test_lightcone_kernel.py \
     > "$out/parity_kernel.log" 2>&1; tail -12 "$out/parity_kernel.log"
 }
