@@ -31,7 +31,8 @@ LANES = 128  # default cones per kernel program (its block of the lane axis; one
 # (B=256 at n=17 is 34 programs of 128): bench_circuit.py --kernel-lanes compares them.
 LANE_CHOICES = (32, 64, 128)
 # Each cone is unrolled into straight-line code that grows ~4x per layer (twice the amplitudes,
-# twice the gates): L=2 (the paper's circuit) compiles in ~30 s on a CPU, L=3 exhausted 24 GB.
+# twice the gates): L=2 (the paper's circuit) compiles in ~30 s on a CPU, L=3 exhausted 24 GB;
+# through Triton on an H100 the L=2 backward had not compiled after a minute (BENCHMARKS.md).
 # Deeper circuits: method="lightcone".
 MAX_LAYERS = 2
 
