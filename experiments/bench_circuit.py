@@ -6,6 +6,7 @@ Times forward and forward+backward (grad of the output sum w.r.t. x, theta, lam)
   (c) lightcone at n in {17, 64, 244}, B in {256, 4096}
   (sweep) n=17, L=2, B=256: statevector chunk sizes, lightcone group sizes
   (lanes) n=17, L=2, B in {256, 4096}: lightcone_kernel with --kernel-lanes cones per program
+          (the default 128 only where section a or b has not timed it already)
 with lightcone_kernel (the Pallas light cone) beside lightcone on a GPU (--kernel on|off|auto),
 and prints each median time beside its bandwidth floor (NOTES_circuit.md counts the passes)
 measured against this device's copy bandwidth.
@@ -314,6 +315,10 @@ def main():
     if "lanes" in sections and kernel:
         for B in ([32] if quick else [256, 4096]):
             for lanes in (int(v) for v in args.kernel_lanes.split(",")):
+                # the default width's row is sections a and b's lightcone_kernel row: do not
+                # compile its (slow) backward twice
+                if lanes == lc_kernel.LANES and (("a" in sections and B in batches_a) or ("b" in sections and B == big_b)):
+                    continue
                 run_case(rows, "lanes", "lightcone_kernel", n, L, B, bw, args, label=f"lightcone_kernel/l={lanes}",
                          lanes=lanes)
     if "sweep" in sections:

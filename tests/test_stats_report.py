@@ -173,7 +173,7 @@ def test_report_of_a_quantum_tuning_sweep_beside_a_classical_baseline(tmp_path):
     gets its own difference table against the baseline, with the selection caveat."""
     rng = np.random.default_rng(1)
     results = tmp_path / "results"
-    truth = {"classical": [r for r in (write_run(results / "c" / f"s{seed}", False, seed, rng) for seed in range(3))]}
+    truth = {"classical": [write_run(results / "c" / f"s{seed}", False, seed, rng) for seed in range(3)]}
     for i, lr in enumerate((1e-3, 1e-2)):
         truth[f"quantum (circuit_lr={lr})"] = [write_run(results / "q" / f"c{i}-s{seed}", True, seed, rng, circuit_lr=lr)
                                                for seed in range(3)]

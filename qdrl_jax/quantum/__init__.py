@@ -10,9 +10,10 @@ x may have any leading batch shape (or none). float32 in -> float32 out (complex
 with jax x64 enabled, float64 inputs compute in complex128. jit/vmap/grad-able in all args.
 method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS), "lightcone" (exact
 per-qubit backward light cone, CZ only, n <= MAX_QUBITS), "lightcone_kernel" (the same light
-cone as one Pallas kernel per pass, float32, 1 <= L <= 2 and 2L+1 < n; experimental: not yet
-timed on a GPU, and slow to compile on a CPU, where Pallas interprets it) or "auto" (see
-select_method; it never picks the kernel).
+cone as one Pallas kernel per pass, float32, 1 <= L <= 2 and 2L+1 < n; experimental: on an
+H100 its forward was no faster than "lightcone" and its L=2 backward slow to compile, as on a
+CPU, where Pallas interprets it; BENCHMARKS.md) or "auto" (see select_method; it never picks
+the kernel).
 entangler: "cz" or "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)).
 """
 
