@@ -1,9 +1,10 @@
 """Benchmark the re-uploading circuit simulators (see experiments/NOTES_circuit.md).
 
 Times forward and forward+backward (grad of the output sum w.r.t. x, theta, lam) of
-  (a) n=17, L=2, B in {1, 32, 256, 1024}: statevector, gate_by_gate, pennylane, lightcone
+  (a) n=17, L=2, B in {1, 32, 256, 1024}: statevector, gate_by_gate, pennylane, lightcone, heisenberg
   (b) n=17, L=2, B=4096: lightcone, statevector (pennylane if it ran at B=1024)
-  (c) lightcone at n in {17, 64, 244}, B in {256, 4096}
+  (c) lightcone and heisenberg at n in {17, 64, 244}, B in {256, 4096}
+  (impl) heisenberg as XLA fuses it, by plain autodiff, and (on a GPU) as Pallas kernels
   (sweep) n=17, L=2, B=256: statevector chunk sizes, lightcone group sizes
   (lanes) n=17, L=2, B in {256, 4096}: lightcone_kernel with --kernel-lanes cones per program
           (the default 128 only where section a or b has not timed it already)
@@ -31,7 +32,9 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from hlo_kernels import kernel_count  # noqa: E402  (experiments/, the script's own folder)
 from qdrl_jax.circuit_diagram import qnode  # noqa: E402
+from qdrl_jax.quantum import heisenberg as heis  # noqa: E402
 from qdrl_jax.quantum import lightcone as lc  # noqa: E402
 from qdrl_jax.quantum import lightcone_kernel as lc_kernel  # noqa: E402
 from qdrl_jax.quantum import statevector as sv  # noqa: E402
@@ -124,6 +127,8 @@ def method_fn(name, n, L, **kw):
         return sv.expvals_gate_by_gate
     if name == "lightcone":
         return functools.partial(lc.expvals, **kw)
+    if name == "heisenberg":
+        return functools.partial(heis.expvals, **kw)
     if name == "lightcone_kernel":
         return functools.partial(lc_kernel.expvals, **kw)
     if name == "pennylane":
@@ -141,7 +146,7 @@ def saved_states(name, n, L):
 def floor_bytes(name, n, L, B, backward):
     """Minimum bytes moved (NOTES_circuit.md): state passes for state-vector methods,
     input/output traffic for the light cone (its cone states can live on chip)."""
-    if name.startswith("lightcone"):
+    if name.startswith("lightcone") or name == "heisenberg":
         return (16 if backward else 8) * B * n
     passes = 5 * L if backward else 2 * L
     return passes * B * 2**n * 8
@@ -157,7 +162,7 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
     mem = device_memory() or args.mem_budget
     for backward in (False, True):
         row = dict(section=section, method=label, n=n, L=L, B=B, pass_="fwd+bwd" if backward else "fwd")
-        state_vector = not name.startswith("lightcone")
+        state_vector = not (name.startswith("lightcone") or name == "heisenberg")
         need = saved_states(name, n, L) * B * 2**n * 8 if backward else 3 * B * 2**n * 8 * state_vector
         try:
             if backward and args.quick and name == "pennylane":
@@ -178,14 +183,16 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
                     f = jax.grad(lambda x, t, l, f=f: f(x, t, l).sum(), argnums=(0, 1, 2))
                 k = args.in_program if name != "pennylane" else 0
                 if k:
-                    t, c = time_calls(jax.jit(in_program(f, k)), [(stack_batches(xs, i, k), theta, lam)
-                                                                  for i in range(ROTATE)],
-                                      budget_s=0.1 if args.quick else 1.0)
-                    t /= k
-                    row.update(timing=f"in one program, {k} per call")
+                    inputs_k = [(stack_batches(xs, i, k), theta, lam) for i in range(ROTATE)]
+                    fn, timing = jax.jit(in_program(f, k)), f"in one program, {k} per call"
                 else:
-                    t, c = time_calls(jax.jit(f), inputs, budget_s=0.1 if args.quick else 1.0)
-                    row.update(timing="per call")
+                    inputs_k, fn, timing = inputs, jax.jit(f), "per call"
+                t0 = time.perf_counter()
+                compiled = fn.lower(*inputs_k[0]).compile()
+                lower_s = time.perf_counter() - t0
+                t, c = time_calls(compiled, inputs_k, budget_s=0.1 if args.quick else 1.0)
+                t, c = t / max(k, 1), c + lower_s
+                row.update(timing=timing, kernels=kernel_count(compiled), kernels_per_eval=kernel_count(compiled) / max(k, 1))
             fl = floor_bytes(name, n, L, B, backward) / bw
             row.update(time_ms=1e3 * t, compile_s=c, floor_ms=1e3 * fl, x_floor=t / fl, note=note)
         except MemoryError as e:
@@ -219,7 +226,8 @@ def stack_batches(xs, first, k):
 
 def print_row(r):
     if "time_ms" in r:
-        cols = f"{r['time_ms']:11.3f} {r['floor_ms']:10.4f} {r['x_floor']:9.1f} {r['compile_s']:8.1f}"
+        cols = (f"{r['time_ms']:11.3f} {r['floor_ms']:10.4f} {r['x_floor']:9.1f} {r['compile_s']:8.1f} "
+                f"{r.get('kernels_per_eval', float('nan')):7.1f}")
     else:
         cols = f"{'':11} {'':10} {'':9} {'':8}  {r['note']}"
     print(f"{r['section']:6} {r['method']:18} {r['n']:4d} {r['L']:2d} {r['B']:5d} {r['pass_']:8} {cols}", flush=True)
@@ -236,9 +244,12 @@ def summary(rows, n):
     t = {(r["method"], r["B"], r["pass_"]): r.get("time_ms") for r in rows if r["section"] == "a" and r["n"] == n}
     for B in sorted({r["B"] for r in rows if r["section"] == "a"}):
         for p in ("fwd", "fwd+bwd"):
-            s, pl, lcn, lck = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone", "lightcone_kernel"))
+            s, pl, lcn, hs, lck = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone", "heisenberg",
+                                                               "lightcone_kernel"))
             parts = [f"pennylane/statevector = {pl / s:7.1f}x"] if s and pl else []
             parts += [f"statevector/lightcone = {s / lcn:7.1f}x"] if s and lcn else []
+            parts += [f"statevector/heisenberg = {s / hs:7.1f}x"] if s and hs else []
+            parts += [f"pennylane/heisenberg = {pl / hs:7.1f}x"] if pl and hs else []
             parts += [f"statevector/lightcone_kernel = {s / lck:7.1f}x"] if s and lck else []
             if parts:
                 print(f"  B={B:5d} {p:8}: " + ",  ".join(parts))
@@ -250,9 +261,11 @@ def main():
     ap.add_argument("--out", help="write results as JSON here")
     ap.add_argument("--no-pennylane", action="store_true")
     ap.add_argument("--no-gate-by-gate", action="store_true", help="skip the slow gate-by-gate reference")
-    ap.add_argument("--sections", default="a,b,c,sweep,lanes")
+    ap.add_argument("--sections", default="a,b,c,impl,sweep,lanes")
     ap.add_argument("--kernel", choices=["auto", "on", "off"], default="auto",
                     help="time the Pallas light-cone kernel too (auto: off on a CPU, where Pallas interprets it)")
+    ap.add_argument("--impls", default=None,
+                    help="section 'impl': comma list of heisenberg impls (default xla,autodiff, and pallas on a GPU)")
     ap.add_argument("--batches-a", default=None, help="comma list: section a's batch sizes (default 1,32,256,1024)")
     ap.add_argument("--kernel-lanes", default="32,64,128",
                     help="section 'lanes': the kernel at n=17, L=2 with these cones per program")
@@ -289,7 +302,8 @@ def main():
     print("timing: " + (f"per evaluation, {args.in_program} unrolled in one program per call (PennyLane: per call)"
                         if args.in_program else "per jitted call"))
     print(f"{'sect':6} {'method':18} {'n':>4} {'L':>2} {'B':>5} {'pass':8} {'time_ms':>11} {'floor_ms':>10} "
-          f"{'x_floor':>9} {'compile':>8}")
+          f"{'x_floor':>9} {'compile':>8} {'kernels':>7}")
+    print("kernels: launching top-level ops of the compiled program on this backend, per evaluation")
     rows = []
     if "a" in sections:
         for B in batches_a:
@@ -297,7 +311,7 @@ def main():
             if args.pennylane_batches:
                 pl = pl and B in {int(b) for b in args.pennylane_batches.split(",")}
             plain = [] if args.no_gate_by_gate else ["gate_by_gate"]
-            for name in ["statevector"] + plain + (["pennylane"] if pl else []) + ["lightcone"] + kernel:
+            for name in ["statevector"] + plain + (["pennylane"] if pl else []) + ["lightcone", "heisenberg"] + kernel:
                 run_case(rows, "a", name, n, L, B, bw, args)
             jax_pl_failed = any(r["method"] == "pennylane" and "time_ms" not in r for r in rows)
             if pl and jax_pl_failed and B <= (8 if quick else 256):
@@ -305,12 +319,12 @@ def main():
     if "b" in sections:
         pl_ok = not quick and any(r["method"] == "pennylane" and r["B"] == batches_a[-1] and "time_ms" in r
                                   for r in rows)
-        for name in ["lightcone"] + kernel + ["statevector"] + (["pennylane"] if pl_ok else []):
+        for name in ["lightcone", "heisenberg"] + kernel + ["statevector"] + (["pennylane"] if pl_ok else []):
             run_case(rows, "b", name, n, L, big_b, bw, args)
     if "c" in sections:
         for cn in cone_ns:
             for B in cone_bs:
-                for name in ["lightcone"] + kernel:
+                for name in ["lightcone", "heisenberg"] + kernel:
                     run_case(rows, "c", name, cn, L, B, bw, args)
     if "lanes" in sections and kernel:
         for B in ([32] if quick else [256, 4096]):
@@ -321,6 +335,11 @@ def main():
                     continue
                 run_case(rows, "lanes", "lightcone_kernel", n, L, B, bw, args, label=f"lightcone_kernel/l={lanes}",
                          lanes=lanes)
+    if "impl" in sections:  # the closed form as XLA fuses it, as Pallas kernels, by plain autodiff
+        impls = (args.impls or ("xla,autodiff" + (",pallas" if jax.default_backend() != "cpu" else ""))).split(",")
+        for cn, B in ([(6, 8)] if quick else [(17, 256), (17, 4096), (244, 256)]):
+            for impl in impls:
+                run_case(rows, "impl", "heisenberg", cn, L, B, bw, args, label=f"heisenberg/{impl}", impl=impl)
     if "sweep" in sections:
         for k in ([3, 5] if quick else [3, 4, 5, 6, 7]):
             run_case(rows, "sweep", "statevector", n, L, sweep_b, bw, args, label=f"statevector/k={k}", chunk=k)

@@ -25,6 +25,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from hlo_kernels import kernel_count  # noqa: E402  (experiments/, the script's own folder)
 from qdrl_jax import replay  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
@@ -146,15 +147,6 @@ def time_fn(fn, *args, repeats: int = 5) -> float:
     return float(np.median(times))
 
 
-def kernel_count(compiled) -> int:
-    """Instructions of the compiled entry computation that launch work (fusions, gemms, copies...)."""
-    text = compiled.as_text()
-    entry = text[text.index("ENTRY"):]
-    entry = entry[:entry.index("\n}")]
-    inert = ("parameter(", "constant(", "get-tuple-element(", "tuple(", "bitcast(", "ROOT")
-    return sum(1 for line in entry.splitlines()[1:] if "=" in line and not any(k in line for k in inert))
-
-
 def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
     """Seconds per vectorised env step spent in each part of the fused step."""
     config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "quantum": quantum,
@@ -191,6 +183,10 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
         loss = lambda p: jnp.sum(sac.critic.apply(p, batch.obs, batch.action))  # noqa: E731
         return jnp.sum(jax.tree_util.tree_leaves(jax.grad(loss)(s.critic_params))[0])
 
+    def pass_kernels(loss_of):
+        batch, key = jax.tree_util.tree_map(lambda x: x[0], batches), keys[0]
+        return kernel_count(jax.jit(loss_of).lower(state.sac, batch, key).compile())
+
     env_step = jax.jit(lambda es, a: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es, None,
                                                   length=steps)[0])
     actions = jnp.zeros((config.num_envs, trainer.env.action_size))
@@ -206,6 +202,8 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
         "kernels_per_update": kernel_count(one_update.compile()),
         "actor_fwd_bwd_per_update_s": one_loss(actor_grad),
         "critic_fwd_bwd_per_update_s": one_loss(critic_grad),
+        "actor_fwd_bwd_kernels": pass_kernels(actor_grad),
+        "critic_fwd_bwd_kernels": pass_kernels(critic_grad),
     }
 
 
@@ -229,7 +227,7 @@ def print_profile(rows: list, overrides: dict) -> None:
     print(f"\nper-part time per env step, walker2d, brax config {overrides or ''} ({device_name()}), ms")
     print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
     for k in keys:
-        scale, fmt = (1, ">12d") if k == "kernels_per_update" else (1e3, ">12.3f")
+        scale, fmt = (1, ">12d") if "kernels" in k else (1e3, ">12.3f")
         print(f"{k:<30}" + "".join(format(scale * r[k], fmt) if k in r else f"{'-':>12}" for r in rows), flush=True)
 
 

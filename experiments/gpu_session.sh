@@ -2,7 +2,8 @@
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune, qconfirm and graphs, in that order)
-# parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep qtune qconfirm graphs
+# parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
+#        profile_heis qtune qconfirm graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -75,6 +76,22 @@ paper() {  # classical vs quantum, 5 seeds each (and the best seed's GIFs, where
   # checkpoints. Each member's policy.msgpack comes along, so that `paper_walker2d.py
   # --report-only --gifs` renders the GIFs on a machine with OpenGL (this one has none).
   (cd experiments/results && tar czf "$out/results-$name.tgz" --exclude checkpoints $name)
+}
+heis() {  # the Heisenberg closed form: GPU parity, then kernels and time against the light cone
+  timeout ${PARITY_HEIS_S:-90} python3 -m pytest -q -p no:cacheprovider tests/test_heisenberg.py 2>&1 | tail -3
+  timeout ${CIRCUIT_HEIS_S:-200} python3 experiments/bench_circuit.py --sections a,impl --batches-a 256,1024 \
+    --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -24
+}
+heis_bc() {  # larger batches and n, in program; then PennyLane's jax rows per call (its compile is ~45 s)
+  timeout ${CIRCUIT_HEIS_BC_S:-150} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \
+    --kernel off --in-program 8 --out "$out/circuit_heis_bc.json" 2>&1 | quiet | tail -22
+  timeout ${CIRCUIT_HEIS_PL_S:-150} python3 experiments/bench_circuit.py --sections a --batches-a 256 --no-gate-by-gate \
+    --kernel off --pennylane-batches 256 --out "$out/circuit_heis_pl.json" 2>&1 | quiet | tail -12
+}
+profile_heis() {  # classical against quantum with the Heisenberg closed form, same command
+  timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll \
+    --overrides '{"buffer_size": 20000, "learning_starts": 1024, "circuit_method": "heisenberg"}' \
+    --out "$out/profile_heis.json" 2>&1 | quiet | tail -16
 }
 qtune() {  # does the quantum actor close the 1M-step gap to classical with its own learning rates
   # tuned? circuit lr x head lr, 3 seeds each, 18 members in one program. Report here afterwards:

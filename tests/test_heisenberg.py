@@ -1,0 +1,122 @@
+"""The Heisenberg closed form == PennyLane default.qubit == full state vector (float64), its
+custom VJP == plain autodiff of the same formula, and == the light cone at 244 qubits."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from qdrl_jax import quantum as Q
+from qdrl_jax.quantum import heisenberg as H
+
+from pennylane_reference import our_grads, ours, pl_grads, pl_values, x64
+from pennylane_reference import random_inputs as _random_inputs
+
+
+def random_inputs(n, L, batch=3, seed=0):
+    return _random_inputs(np.random.default_rng(9000 + 100 * n + L + seed), n, L, batch)
+
+
+@pytest.mark.parametrize("L", [1, 2])
+@pytest.mark.parametrize("n", [5, 7, 9, 12, 17])
+def test_values_match_reference(n, L):
+    theta, lam, x, _ = random_inputs(n, L)
+    ref = ours(theta, lam, x, method="statevector") if n > 12 else pl_values(theta, lam, x)
+    np.testing.assert_allclose(ours(theta, lam, x, method="heisenberg"), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("n,L", [(5, 2), (7, 1), (12, 2), (17, 2)])
+def test_grads_match_reference(n, L):
+    theta, lam, x, c = random_inputs(n, L, batch=1 if n > 12 else 2)
+    refs = our_grads(theta, lam, x, c, method="statevector") if n > 12 else pl_grads(theta, lam, x, c)
+    for g, r in zip(our_grads(theta, lam, x, c, method="heisenberg"), refs):
+        np.testing.assert_allclose(g, r, atol=1e-4)
+
+
+@pytest.mark.parametrize("impl", ["xla", "pallas"])
+@pytest.mark.parametrize("n,L", [(6, 1), (9, 2)])
+def test_custom_vjps_equal_autodiff(n, L, impl):
+    # both hand-structured VJPs against plain autodiff of the same formula, float64
+    theta, lam, x, c = random_inputs(n, L, batch=4)
+
+    def f(impl, *a):
+        return jnp.sum(H.expvals(a[2], a[0], a[1], impl=impl) * c)
+
+    with x64():
+        for g, r in zip(jax.jit(jax.grad(functools.partial(f, impl), argnums=(0, 1, 2)))(theta, lam, x),
+                        jax.jit(jax.grad(functools.partial(f, "autodiff"), argnums=(0, 1, 2)))(theta, lam, x)):
+            np.testing.assert_allclose(g, r, atol=1e-12)
+        np.testing.assert_allclose(H.expvals(x, theta, lam, impl=impl), H.expvals(x, theta, lam, impl="autodiff"),
+                                   atol=1e-12)
+
+
+def test_244_qubits_match_light_cone():
+    n, L = 244, 2
+    theta, lam, x, c = random_inputs(n, L, batch=2)
+    np.testing.assert_allclose(ours(theta, lam, x, method="heisenberg"), ours(theta, lam, x, method="lightcone"),
+                               atol=1e-10)
+    for g, r in zip(our_grads(theta, lam, x, c, method="heisenberg"), our_grads(theta, lam, x, c, method="lightcone")):
+        np.testing.assert_allclose(g, r, atol=1e-10)
+
+
+def test_float32_jit_and_vmap():
+    n, L = 17, 2
+    theta, lam, x, _ = random_inputs(n, L, batch=4)
+    ref = ours(theta, lam, x, method="statevector")
+    t32, l32, x32 = (jnp.asarray(np.float32(a)) for a in (theta, lam, x))
+    f = functools.partial(Q.expvals, method="heisenberg")
+    out = jax.jit(f)(x32, t32, l32)
+    assert out.dtype == jnp.float32
+    np.testing.assert_allclose(out, ref, atol=1e-5)
+    vm = jax.jit(jax.vmap(f, in_axes=(0, None, None)))(x32, t32, l32)
+    np.testing.assert_allclose(vm, out, atol=1e-6)
+    g = jax.jit(jax.vmap(jax.grad(lambda xx: f(xx, t32, l32).sum())))(x32[:, None])
+    assert g.shape == (4, 1, n) and np.all(np.isfinite(g))
+
+
+def test_cz_conjugation_table():
+    # CZ path on 3 bits: X in the middle picks up Z on both neighbours; Z commutes; an edge
+    # X (bit 0) gets Z only on bit 1; X X on a lone CZ edge becomes Y Y (XZ.ZX = (-iY)(iY))
+    assert H._conjugated((0, 1, 0)) == (1.0, (3, 1, 3))
+    assert H._conjugated((0, 3, 0)) == (1.0, (0, 3, 0))
+    assert H._conjugated((1, 0, 0)) == (1.0, (1, 3, 0))
+    assert H._conjugated((1, 1)) == (1.0, (2, 2))
+
+
+def test_rejections():
+    t, l, x = jnp.zeros((4, 9, 3)), jnp.zeros((3, 9)), jnp.zeros((1, 9))
+    with pytest.raises(ValueError, match="L <= 2"):
+        Q.expvals(x, t, l, method="heisenberg")
+    t, l, x = jnp.zeros((3, 4, 3)), jnp.zeros((2, 4)), jnp.zeros((1, 4))
+    with pytest.raises(ValueError, match="2L\\+1 <= n"):
+        Q.expvals(x, t, l, method="heisenberg")
+    t, l, x = jnp.zeros((3, 9, 3)), jnp.zeros((2, 9)), jnp.zeros((1, 9))
+    with pytest.raises(ValueError, match="CZ"):
+        Q.expvals(x, t, l, method="heisenberg", entangler="cnot")
+
+
+def test_pallas_kernels_lower_to_triton(monkeypatch):
+    """Without a GPU, CI can still check that every op of the closed form and of its VJP has a
+    Triton lowering rule: the forward is two kernels (table, batch), the backward two more."""
+    from qdrl_jax.quantum import elementwise_kernel
+
+    monkeypatch.setattr(elementwise_kernel, "_interpret", lambda: False)
+    theta, lam, x, _ = (jnp.asarray(a, jnp.float32) for a in random_inputs(17, 2, batch=16))
+    f = lambda *a: H.expvals(*a, impl="pallas")  # noqa: E731
+    for fn, kernels in ((f, 2), (jax.grad(lambda *a: (f(*a) ** 2).sum(), argnums=(0, 1, 2)), 4)):
+        hlo = jax.jit(fn).trace(x, theta, lam).lower(lowering_platforms=("cuda",)).as_text()
+        assert hlo.count("__gpu$xla.gpu.triton") == kernels
+
+
+def test_pallas_float32_matches_xla():
+    # the dtype the GPU runs (Triton there, the interpreter on a CPU)
+    theta, lam, x, c = (jnp.asarray(a, jnp.float32) for a in random_inputs(17, 2, batch=8))
+    outs = {}
+    for impl in ("xla", "pallas"):
+        f = lambda t, l, xx, impl=impl: jnp.sum(H.expvals(xx, t, l, impl=impl) * c)  # noqa: E731
+        outs[impl] = (jax.jit(lambda t, l, xx, impl=impl: H.expvals(xx, t, l, impl=impl))(theta, lam, x),
+                      *jax.jit(jax.grad(f, argnums=(0, 1, 2)))(theta, lam, x))
+    for a, b in zip(outs["pallas"], outs["xla"]):
+        np.testing.assert_allclose(a, b, atol=2e-5)
