@@ -89,9 +89,10 @@ heis_bc() {  # larger batches and n, in program; then PennyLane's jax rows per c
     --kernel off --pennylane-batches 256 --out "$out/circuit_heis_pl.json" 2>&1 | quiet | tail -12
 }
 profile_heis() {  # classical against quantum with the Heisenberg closed form, same command
+  # (HEIS_METHOD=heisenberg_kernel for its Pallas kernels)
   timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll \
-    --overrides '{"buffer_size": 20000, "learning_starts": 1024, "circuit_method": "heisenberg"}' \
-    --out "$out/profile_heis.json" 2>&1 | quiet | tail -16
+    --overrides "{\"buffer_size\": 20000, \"learning_starts\": 1024, \"circuit_method\": \"${HEIS_METHOD:-heisenberg}\"}" \
+    --out "$out/profile_${HEIS_METHOD:-heisenberg}.json" 2>&1 | quiet | tail -16
 }
 qtune() {  # does the quantum actor close the 1M-step gap to classical with its own learning rates
   # tuned? circuit lr x head lr, 3 seeds each, 18 members in one program. Report here afterwards:

@@ -83,14 +83,14 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
                 raise ConfigError(f"--circuit-method lightcone_kernel needs 1 <= --n-layers <= {MAX_LAYERS} and "
                                   f"2 * n_layers + 1 < qubits (got {config.n_layers} layers, {n} qubits); "
                                   "use --circuit-method lightcone")
-        if method == "heisenberg":
+        if method.startswith("heisenberg"):
             from qdrl_jax.quantum.heisenberg import MAX_LAYERS, supports
 
             if not supports(n, config.n_layers):
-                raise ConfigError(f"--circuit-method heisenberg needs 1 <= --n-layers <= {MAX_LAYERS} and "
+                raise ConfigError(f"--circuit-method {method} needs 1 <= --n-layers <= {MAX_LAYERS} and "
                                   f"2 * n_layers + 1 <= qubits (got {config.n_layers} layers, {n} qubits); "
                                   "use --circuit-method lightcone")
-        if method in ("lightcone", "heisenberg", "lightcone_kernel"):
+        if method in ("lightcone", "heisenberg", "heisenberg_kernel", "lightcone_kernel"):
             continue  # n states of 2^(2L+1) amplitudes per sample: never near a device's memory
         if n > quantum.MAX_STATEVECTOR_QUBITS:
             raise ConfigError(f"a {n}-qubit statevector exceeds the simulator's limit of "

@@ -11,7 +11,8 @@ with jax x64 enabled, float64 inputs compute in complex128. jit/vmap/grad-able i
 method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS), "lightcone" (exact
 per-qubit backward light cone, CZ only, n <= MAX_QUBITS), "heisenberg" (the same light cone in
 closed form: Z_i pulled back as Pauli strings, real elementwise arithmetic; CZ only, 1 <= L <= 2,
-2L+1 <= n), "lightcone_kernel" (the same light
+2L+1 <= n), "heisenberg_kernel" (the same with each elementwise map and its VJP as one Pallas
+kernel), "lightcone_kernel" (the same light
 cone as one Pallas kernel per pass, float32, 1 <= L <= 2 and 2L+1 < n; experimental: on an
 H100 its forward was no faster than "lightcone" and its L=2 backward slow to compile, as on a
 CPU, where Pallas interprets it; BENCHMARKS.md) or "auto" (see select_method; it never picks
@@ -31,7 +32,7 @@ from .statevector import MAX_STATEVECTOR_QUBITS, expvals_gate_by_gate, statevect
 # The light cone's cost is n * 2^(2L+1) per sample, linear in n: 1024 qubits at L=2 is ~33k
 # amplitudes per sample; the bound only guards against absurd configs.
 MAX_QUBITS = 1024
-METHODS = ("auto", "statevector", "lightcone", "heisenberg", "lightcone_kernel")
+METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_kernel", "lightcone_kernel")
 ENTANGLERS = ("cz", "cnot")
 
 __all__ = ["expvals", "expvals_gate_by_gate", "select_method", "param_shapes", "init_params",
@@ -79,10 +80,11 @@ def expvals(x, theta, lam, *, method="auto", entangler="cz"):
         method = select_method(n, L, entangler)
     elif entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
-    if method == "heisenberg" and not heisenberg.supports(n, L):
-        raise ValueError(f"method='heisenberg' needs 1 <= L <= {heisenberg.MAX_LAYERS} and 2L+1 <= n "
+    if method.startswith("heisenberg") and not heisenberg.supports(n, L):
+        raise ValueError(f"method={method!r} needs 1 <= L <= {heisenberg.MAX_LAYERS} and 2L+1 <= n "
                          f"(got L={L}, n={n}); use method='lightcone'")
     impl = {"lightcone": lightcone.expvals, "heisenberg": heisenberg.expvals,
+            "heisenberg_kernel": functools.partial(heisenberg.expvals, impl="pallas"),
             "lightcone_kernel": lightcone_kernel.expvals}.get(method, statevector.expvals)
     out = impl(x.reshape(-1, n), theta, lam, entangler=entangler)
     return out.reshape(x.shape[:-1] + (n,))
