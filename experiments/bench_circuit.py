@@ -264,6 +264,7 @@ def main():
     ap.add_argument("--sections", default="a,b,c,impl,sweep,lanes")
     ap.add_argument("--kernel", choices=["auto", "on", "off"], default="auto",
                     help="time the Pallas light-cone kernel too (auto: off on a CPU, where Pallas interprets it)")
+    ap.add_argument("--impl-sizes", default="17:256,17:4096,244:256", help="section 'impl': n:B cases")
     ap.add_argument("--impls", default=None,
                     help="section 'impl': comma list of heisenberg impls (default xla,autodiff, and pallas on a GPU)")
     ap.add_argument("--batches-a", default=None, help="comma list: section a's batch sizes (default 1,32,256,1024)")
@@ -337,7 +338,8 @@ def main():
                          lanes=lanes)
     if "impl" in sections:  # the closed form as XLA fuses it, as Pallas kernels, by plain autodiff
         impls = (args.impls or ("xla,autodiff" + (",pallas" if jax.default_backend() != "cpu" else ""))).split(",")
-        for cn, B in ([(6, 8)] if quick else [(17, 256), (17, 4096), (244, 256)]):
+        sizes = [tuple(int(v) for v in c.split(":")) for c in args.impl_sizes.split(",")]
+        for cn, B in ([(6, 8)] if quick else sizes):
             for impl in impls:
                 run_case(rows, "impl", "heisenberg", cn, L, B, bw, args, label=f"heisenberg/{impl}", impl=impl)
     if "sweep" in sections:

@@ -77,10 +77,11 @@ paper() {  # classical vs quantum, 5 seeds each (and the best seed's GIFs, where
   # --report-only --gifs` renders the GIFs on a machine with OpenGL (this one has none).
   (cd experiments/results && tar czf "$out/results-$name.tgz" --exclude checkpoints $name)
 }
-heis() {  # the Heisenberg closed form: GPU parity, then kernels and time against the light cone
+heis() {  # the Heisenberg closed form: kernels and time against the light cone at B=256, then GPU parity
+  timeout ${CIRCUIT_HEIS_S:-200} python3 experiments/bench_circuit.py --sections a,impl --batches-a 256 \
+    --impl-sizes ${IMPL_SIZES:-17:256} --impls autodiff,pallas --no-gate-by-gate --no-pennylane --kernel off \
+    --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -16
   timeout ${PARITY_HEIS_S:-90} python3 -m pytest -q -p no:cacheprovider tests/test_heisenberg.py 2>&1 | tail -3
-  timeout ${CIRCUIT_HEIS_S:-200} python3 experiments/bench_circuit.py --sections a,impl --batches-a 256,1024 \
-    --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -24
 }
 heis_bc() {  # larger batches and n, in program; then PennyLane's jax rows per call (its compile is ~45 s)
   timeout ${CIRCUIT_HEIS_BC_S:-150} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \

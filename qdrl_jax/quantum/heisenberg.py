@@ -58,16 +58,6 @@ def _heisenberg(c, axis, cos, sin):
     return tuple(res)
 
 
-def _rows(rows, t, first_angle):
-    """Rows k of R_A for A = RZ(t[..., 2]) RY(t[..., 1]) RX(first_angle): A^+ sigma_k A."""
-    out = []
-    for c in rows:
-        c = _heisenberg(c, 2, jnp.cos(t[..., 2]), jnp.sin(t[..., 2]))
-        c = _heisenberg(c, 1, jnp.cos(t[..., 1]), jnp.sin(t[..., 1]))
-        out.append(_heisenberg(c, 0, jnp.cos(first_angle), jnp.sin(first_angle)))
-    return out
-
-
 def _unit_rows(like, ks):
     one, zero = jnp.ones_like(like), jnp.zeros_like(like)
     return [tuple(one if q == k else zero for q in range(3)) for k in ks]
