@@ -2,9 +2,9 @@
 
 Times forward and forward+backward (grad of the output sum w.r.t. x, theta, lam) of
   (a) n=17, L=2, B in {1, 32, 256, 1024}: statevector, gate_by_gate, pennylane, lightcone, heisenberg
+      (and heisenberg_kernel, its Pallas kernels, on a GPU)
   (b) n=17, L=2, B=4096: lightcone, statevector (pennylane if it ran at B=1024)
   (c) lightcone and heisenberg at n in {17, 64, 244}, B in {256, 4096}
-  (impl) heisenberg as XLA fuses it, by plain autodiff, and (on a GPU) as Pallas kernels
   (sweep) n=17, L=2, B=256: statevector chunk sizes, lightcone group sizes
   (lanes) n=17, L=2, B in {256, 4096}: lightcone_kernel with --kernel-lanes cones per program
           (the default 128 only where section a or b has not timed it already)
@@ -129,6 +129,8 @@ def method_fn(name, n, L, **kw):
         return functools.partial(lc.expvals, **kw)
     if name == "heisenberg":
         return functools.partial(heis.expvals, **kw)
+    if name == "heisenberg_kernel":
+        return functools.partial(heis.expvals, impl="pallas", **kw)
     if name == "lightcone_kernel":
         return functools.partial(lc_kernel.expvals, **kw)
     if name == "pennylane":
@@ -146,7 +148,7 @@ def saved_states(name, n, L):
 def floor_bytes(name, n, L, B, backward):
     """Minimum bytes moved (NOTES_circuit.md): state passes for state-vector methods,
     input/output traffic for the light cone (its cone states can live on chip)."""
-    if name.startswith("lightcone") or name == "heisenberg":
+    if name.startswith("lightcone") or name.startswith("heisenberg"):
         return (16 if backward else 8) * B * n
     passes = 5 * L if backward else 2 * L
     return passes * B * 2**n * 8
@@ -162,7 +164,7 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
     mem = device_memory() or args.mem_budget
     for backward in (False, True):
         row = dict(section=section, method=label, n=n, L=L, B=B, pass_="fwd+bwd" if backward else "fwd")
-        state_vector = not (name.startswith("lightcone") or name == "heisenberg")
+        state_vector = not (name.startswith("lightcone") or name.startswith("heisenberg"))
         need = saved_states(name, n, L) * B * 2**n * 8 if backward else 3 * B * 2**n * 8 * state_vector
         try:
             if backward and args.quick and name == "pennylane":
@@ -244,12 +246,14 @@ def summary(rows, n):
     t = {(r["method"], r["B"], r["pass_"]): r.get("time_ms") for r in rows if r["section"] == "a" and r["n"] == n}
     for B in sorted({r["B"] for r in rows if r["section"] == "a"}):
         for p in ("fwd", "fwd+bwd"):
-            s, pl, lcn, hs, lck = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone", "heisenberg",
-                                                               "lightcone_kernel"))
+            s, pl, lcn, hs, hk, lck = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone", "heisenberg",
+                                                                   "heisenberg_kernel", "lightcone_kernel"))
             parts = [f"pennylane/statevector = {pl / s:7.1f}x"] if s and pl else []
             parts += [f"statevector/lightcone = {s / lcn:7.1f}x"] if s and lcn else []
             parts += [f"statevector/heisenberg = {s / hs:7.1f}x"] if s and hs else []
+            parts += [f"statevector/heisenberg_kernel = {s / hk:7.1f}x"] if s and hk else []
             parts += [f"pennylane/heisenberg = {pl / hs:7.1f}x"] if pl and hs else []
+            parts += [f"pennylane/heisenberg_kernel = {pl / hk:7.1f}x"] if pl and hk else []
             parts += [f"statevector/lightcone_kernel = {s / lck:7.1f}x"] if s and lck else []
             if parts:
                 print(f"  B={B:5d} {p:8}: " + ",  ".join(parts))
@@ -261,12 +265,9 @@ def main():
     ap.add_argument("--out", help="write results as JSON here")
     ap.add_argument("--no-pennylane", action="store_true")
     ap.add_argument("--no-gate-by-gate", action="store_true", help="skip the slow gate-by-gate reference")
-    ap.add_argument("--sections", default="a,b,c,impl,sweep,lanes")
+    ap.add_argument("--sections", default="a,b,c,sweep,lanes")
     ap.add_argument("--kernel", choices=["auto", "on", "off"], default="auto",
                     help="time the Pallas light-cone kernel too (auto: off on a CPU, where Pallas interprets it)")
-    ap.add_argument("--impl-sizes", default="17:256,17:4096,244:256", help="section 'impl': n:B cases")
-    ap.add_argument("--impls", default=None,
-                    help="section 'impl': comma list of heisenberg impls (default xla,autodiff, and pallas on a GPU)")
     ap.add_argument("--batches-a", default=None, help="comma list: section a's batch sizes (default 1,32,256,1024)")
     ap.add_argument("--kernel-lanes", default="32,64,128",
                     help="section 'lanes': the kernel at n=17, L=2 with these cones per program")
@@ -289,6 +290,8 @@ def main():
             print(f"pennylane not importable ({type(e).__name__}: {e}): skipped")
 
     kernel = ["lightcone_kernel"] if args.kernel == "on" or (args.kernel == "auto" and jax.default_backend() != "cpu") else []
+    # Pallas interprets kernels on a CPU: heisenberg_kernel only where it compiles (seconds, unlike the light cone's)
+    heis = ["heisenberg"] + (["heisenberg_kernel"] if jax.default_backend() != "cpu" else [])
     n, L = (6, 2) if quick else (17, 2)
     batches_a = [1, 8] if quick else [1, 32, 256, 1024]
     if args.batches_a:
@@ -312,7 +315,7 @@ def main():
             if args.pennylane_batches:
                 pl = pl and B in {int(b) for b in args.pennylane_batches.split(",")}
             plain = [] if args.no_gate_by_gate else ["gate_by_gate"]
-            for name in ["statevector"] + plain + (["pennylane"] if pl else []) + ["lightcone", "heisenberg"] + kernel:
+            for name in ["statevector"] + plain + (["pennylane"] if pl else []) + ["lightcone"] + heis + kernel:
                 run_case(rows, "a", name, n, L, B, bw, args)
             jax_pl_failed = any(r["method"] == "pennylane" and "time_ms" not in r for r in rows)
             if pl and jax_pl_failed and B <= (8 if quick else 256):
@@ -320,12 +323,12 @@ def main():
     if "b" in sections:
         pl_ok = not quick and any(r["method"] == "pennylane" and r["B"] == batches_a[-1] and "time_ms" in r
                                   for r in rows)
-        for name in ["lightcone", "heisenberg"] + kernel + ["statevector"] + (["pennylane"] if pl_ok else []):
+        for name in ["lightcone"] + heis + kernel + ["statevector"] + (["pennylane"] if pl_ok else []):
             run_case(rows, "b", name, n, L, big_b, bw, args)
     if "c" in sections:
         for cn in cone_ns:
             for B in cone_bs:
-                for name in ["lightcone", "heisenberg"] + kernel:
+                for name in ["lightcone"] + heis + kernel:
                     run_case(rows, "c", name, cn, L, B, bw, args)
     if "lanes" in sections and kernel:
         for B in ([32] if quick else [256, 4096]):
@@ -336,12 +339,6 @@ def main():
                     continue
                 run_case(rows, "lanes", "lightcone_kernel", n, L, B, bw, args, label=f"lightcone_kernel/l={lanes}",
                          lanes=lanes)
-    if "impl" in sections:  # the closed form as XLA fuses it, as Pallas kernels, by plain autodiff
-        impls = (args.impls or ("xla,autodiff" + (",pallas" if jax.default_backend() != "cpu" else ""))).split(",")
-        sizes = [tuple(int(v) for v in c.split(":")) for c in args.impl_sizes.split(",")]
-        for cn, B in ([(6, 8)] if quick else sizes):
-            for impl in impls:
-                run_case(rows, "impl", "heisenberg", cn, L, B, bw, args, label=f"heisenberg/{impl}", impl=impl)
     if "sweep" in sections:
         for k in ([3, 5] if quick else [3, 4, 5, 6, 7]):
             run_case(rows, "sweep", "statevector", n, L, sweep_b, bw, args, label=f"statevector/k={k}", chunk=k)

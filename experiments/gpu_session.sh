@@ -77,23 +77,24 @@ paper() {  # classical vs quantum, 5 seeds each (and the best seed's GIFs, where
   # --report-only --gifs` renders the GIFs on a machine with OpenGL (this one has none).
   (cd experiments/results && tar czf "$out/results-$name.tgz" --exclude checkpoints $name)
 }
-heis() {  # the Heisenberg closed form: kernels and time against the light cone at B=256, then GPU parity
-  timeout ${CIRCUIT_HEIS_S:-200} python3 experiments/bench_circuit.py --sections a,impl --batches-a 256 \
-    --impl-sizes ${IMPL_SIZES:-17:256} --impls autodiff,pallas --no-gate-by-gate --no-pennylane --kernel off \
-    --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -16
-  timeout ${PARITY_HEIS_S:-90} python3 -m pytest -q -p no:cacheprovider tests/test_heisenberg.py 2>&1 | tail -3
+heis() {  # the Heisenberg closed form: GPU parity (the Pallas kernels' first), then time and kernels at B=256
+  # On an H100 (2026-12-14) a 70 s limit cut the whole file after 16 tests (x64 compiles are slow there).
+  timeout ${PARITY_HEIS_S:-150} python3 -m pytest -q -p no:cacheprovider tests/test_heisenberg.py \
+    -k "pallas or float32" 2>&1 | tail -3
+  timeout ${CIRCUIT_HEIS_S:-120} python3 experiments/bench_circuit.py --sections a --batches-a 256 \
+    --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -12
 }
 heis_bc() {  # larger batches and n, in program; then PennyLane's jax rows per call (its compile is ~45 s)
   timeout ${CIRCUIT_HEIS_BC_S:-150} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \
     --kernel off --in-program 8 --out "$out/circuit_heis_bc.json" 2>&1 | quiet | tail -22
   timeout ${CIRCUIT_HEIS_PL_S:-150} python3 experiments/bench_circuit.py --sections a --batches-a 256 --no-gate-by-gate \
-    --kernel off --pennylane-batches 256 --out "$out/circuit_heis_pl.json" 2>&1 | quiet | tail -12
+    --kernel off --pennylane-batches 256 --out "$out/circuit_heis_pl.json" 2>&1 | quiet | tail -14
 }
 profile_heis() {  # classical against quantum with the Heisenberg closed form, same command
-  # (HEIS_METHOD=heisenberg_kernel for its Pallas kernels)
+  # (HEIS_METHOD=heisenberg for XLA's fusion of it; the default is its Pallas kernels, the faster on an H100)
   timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll \
-    --overrides "{\"buffer_size\": 20000, \"learning_starts\": 1024, \"circuit_method\": \"${HEIS_METHOD:-heisenberg}\"}" \
-    --out "$out/profile_${HEIS_METHOD:-heisenberg}.json" 2>&1 | quiet | tail -16
+    --overrides "{\"buffer_size\": 20000, \"learning_starts\": 1024, \"circuit_method\": \"${HEIS_METHOD:-heisenberg_kernel}\"}" \
+    --out "$out/profile_${HEIS_METHOD:-heisenberg_kernel}.json" 2>&1 | quiet | tail -16
 }
 qtune() {  # does the quantum actor close the 1M-step gap to classical with its own learning rates
   # tuned? circuit lr x head lr, 3 seeds each, 18 members in one program. Report here afterwards:

@@ -1,5 +1,5 @@
 """The Heisenberg closed form == PennyLane default.qubit == full state vector (float64), its
-custom VJP == plain autodiff of the same formula, and == the light cone at 244 qubits."""
+Pallas kernels == XLA's autodiff of the same formula, and == the light cone at 244 qubits."""
 
 import functools
 
@@ -35,10 +35,10 @@ def test_grads_match_reference(n, L):
         np.testing.assert_allclose(g, r, atol=1e-4)
 
 
-@pytest.mark.parametrize("impl", ["xla", "pallas"])
 @pytest.mark.parametrize("n,L", [(6, 1), (9, 2)])
-def test_custom_vjps_equal_autodiff(n, L, impl):
-    # both hand-structured VJPs against plain autodiff of the same formula, float64
+def test_pallas_kernels_equal_xla_autodiff(n, L):
+    # the kernels' hand-placed VJP against XLA's autodiff of the same formula, float64
+    impl = "pallas"
     theta, lam, x, c = random_inputs(n, L, batch=4)
 
     def f(impl, *a):
@@ -46,9 +46,9 @@ def test_custom_vjps_equal_autodiff(n, L, impl):
 
     with x64():
         for g, r in zip(jax.jit(jax.grad(functools.partial(f, impl), argnums=(0, 1, 2)))(theta, lam, x),
-                        jax.jit(jax.grad(functools.partial(f, "autodiff"), argnums=(0, 1, 2)))(theta, lam, x)):
+                        jax.jit(jax.grad(functools.partial(f, "xla"), argnums=(0, 1, 2)))(theta, lam, x)):
             np.testing.assert_allclose(g, r, atol=1e-12)
-        np.testing.assert_allclose(H.expvals(x, theta, lam, impl=impl), H.expvals(x, theta, lam, impl="autodiff"),
+        np.testing.assert_allclose(H.expvals(x, theta, lam, impl=impl), H.expvals(x, theta, lam, impl="xla"),
                                    atol=1e-12)
 
 

@@ -11,12 +11,13 @@ with jax x64 enabled, float64 inputs compute in complex128. jit/vmap/grad-able i
 method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS), "lightcone" (exact
 per-qubit backward light cone, CZ only, n <= MAX_QUBITS), "heisenberg" (the same light cone in
 closed form: Z_i pulled back as Pauli strings, real elementwise arithmetic; CZ only, 1 <= L <= 2,
-2L+1 <= n), "heisenberg_kernel" (the same with each elementwise map and its VJP as one Pallas
-kernel), "lightcone_kernel" (the same light
+2L+1 <= n; the fastest on a CPU), "heisenberg_kernel" (the same with each elementwise map and
+its VJP as one Pallas kernel; the fastest on an H100, its L=2 GPU parity run still owed:
+BENCHMARKS.md), "lightcone_kernel" (the same light
 cone as one Pallas kernel per pass, float32, 1 <= L <= 2 and 2L+1 < n; experimental: on an
 H100 its forward was no faster than "lightcone" and its L=2 backward slow to compile, as on a
-CPU, where Pallas interprets it; BENCHMARKS.md) or "auto" (see select_method; it never picks
-the kernel).
+CPU, where Pallas interprets it; BENCHMARKS.md) or "auto" (see select_method; it picks neither
+kernel nor a closed form).
 entangler: "cz" or "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)).
 """
 

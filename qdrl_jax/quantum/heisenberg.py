@@ -3,7 +3,8 @@
 Why: the light cone (lightcone.py) still simulates a 2^(2L+1)-amplitude state per cone, and at
 the batches SAC uses its time is kernel launches, not arithmetic. Pulling Z_i back through the
 circuit as a sum of Pauli strings instead turns the whole computation into real elementwise
-arithmetic on [B, n] arrays, which XLA fuses into a few kernels, forward and backward.
+arithmetic on [B, n] arrays: two elementwise maps (a per-cone table, a per-sample formula),
+which XLA fuses (impl="xla") or which run as one Pallas kernel each way (impl="pallas").
 
 Derivation (notation of lightcone.py: U_0 = V_0, U_j = V_j RX(lam[j-1] x) for j >= 1, D the
 CZ ring; V = RZ(t2) RY(t1) RX(t0), so U_j = RZ RY RX(t0 + lam x) on each qubit)
@@ -31,7 +32,6 @@ Deeper circuits need 4^(2L-1) Pauli coefficients per cone (1024 at L = 3), more 
 
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -98,37 +98,9 @@ def _expectation(S, string):
     return out
 
 
-def _plain(fn):
-    """The same map as _stacked(fn), differentiated by plain autodiff (the reference for tests)."""
+def _xla(fn):
+    """fn lifted to stacked arrays for XLA to fuse and differentiate (plain autodiff)."""
     return lambda *stacks: jnp.stack(fn(*(tuple(s) for s in stacks)))
-
-
-def _stacked(fn):
-    """fn: tuples of arrays -> tuple of arrays, elementwise with broadcasting. Returns the same map
-    on stacked arrays whose VJP builds each input's cotangent as ONE stacked array, summed over the
-    axes that input was broadcast along. Plain autodiff would give one slice, pad and (for inputs
-    broadcast over the batch) one reduction per stacked row: ~150 small kernels at L = 2, which
-    at SAC's batch sizes cost more than the arithmetic."""
-    @jax.custom_vjp
-    def f(*stacks):
-        return jnp.stack(fn(*(tuple(s) for s in stacks)))
-
-    def fwd(*stacks):
-        return f(*stacks), stacks
-
-    def bwd(stacks, ct):
-        shape = ct.shape[1:]
-        rows = [tuple(jnp.broadcast_to(r, shape) for r in s) for s in stacks]
-        cts = jax.vjp(lambda *ts: fn(*ts), *rows)[1](tuple(ct))
-        out = []
-        for c, s in zip(cts, stacks):
-            c = jnp.stack(c)
-            lead = len(shape) - (s.ndim - 1)  # broadcast axes of a row, after the stacking axis
-            out.append(c.sum(axis=tuple(range(1, 1 + lead))).reshape(s.shape) if lead else c)
-        return tuple(out)
-
-    f.defvjp(fwd, bwd)
-    return f
 
 
 def _window(a, offsets):
@@ -205,10 +177,12 @@ def _batch(L, wrap):
     return wrap(fn)
 
 
-# How the two elementwise maps (table, batch) become kernels: "xla" lets XLA fuse them, with
-# the stacked VJP; "pallas" makes each map and each VJP one Pallas kernel; "autodiff" is plain
-# autodiff of the same formula (the tests' reference for both VJPs).
-IMPLS = {"xla": _stacked, "pallas": elementwise_kernel.stacked_map, "autodiff": _plain}
+# How the two elementwise maps (table, batch) become kernels: "xla" leaves fusion and autodiff to
+# XLA (~50 kernels forward+backward at n=17, L=2, B=256 on an H100; fastest on a CPU); "pallas"
+# makes each map and each map's VJP one Pallas kernel (9 with XLA's glue; fastest on the H100).
+# A third variant, a custom VJP returning each cotangent as one stacked array for XLA to fuse,
+# was slower than both on both backends and took 78 s to compile on the H100 (BENCHMARKS.md).
+IMPLS = {"xla": _xla, "pallas": elementwise_kernel.stacked_map}
 
 
 def expvals(x, theta, lam, *, entangler="cz", impl="xla"):
