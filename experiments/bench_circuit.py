@@ -40,6 +40,7 @@ from qdrl_jax.quantum import lightcone_kernel as lc_kernel  # noqa: E402
 from qdrl_jax.quantum import statevector as sv  # noqa: E402
 
 warnings.filterwarnings("ignore", message="Explicitly requested dtype")  # PennyLane's complex128 casts
+CONE_METHODS = ("lightcone", "heisenberg")  # name prefixes of the methods that hold no full state
 ROTATE = 4  # distinct input batches cycled through, so no call sees the previous inputs
 
 
@@ -148,7 +149,7 @@ def saved_states(name, n, L):
 def floor_bytes(name, n, L, B, backward):
     """Minimum bytes moved (NOTES_circuit.md): state passes for state-vector methods,
     input/output traffic for the light cone (its cone states can live on chip)."""
-    if name.startswith("lightcone") or name.startswith("heisenberg"):
+    if name.startswith(CONE_METHODS):
         return (16 if backward else 8) * B * n
     passes = 5 * L if backward else 2 * L
     return passes * B * 2**n * 8
@@ -164,7 +165,7 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
     mem = device_memory() or args.mem_budget
     for backward in (False, True):
         row = dict(section=section, method=label, n=n, L=L, B=B, pass_="fwd+bwd" if backward else "fwd")
-        state_vector = not (name.startswith("lightcone") or name.startswith("heisenberg"))
+        state_vector = not name.startswith(CONE_METHODS)
         need = saved_states(name, n, L) * B * 2**n * 8 if backward else 3 * B * 2**n * 8 * state_vector
         try:
             if backward and args.quick and name == "pennylane":
@@ -194,7 +195,8 @@ def run_case(rows, section, name, n, L, B, bw, args, label=None, **kw):
                 lower_s = time.perf_counter() - t0
                 t, c = time_calls(compiled, inputs_k, budget_s=0.1 if args.quick else 1.0)
                 t, c = t / max(k, 1), c + lower_s
-                row.update(timing=timing, kernels=kernel_count(compiled), kernels_per_eval=kernel_count(compiled) / max(k, 1))
+                kernels = kernel_count(compiled)
+                row.update(timing=timing, kernels=kernels, kernels_per_eval=kernels / max(k, 1))
             fl = floor_bytes(name, n, L, B, backward) / bw
             row.update(time_ms=1e3 * t, compile_s=c, floor_ms=1e3 * fl, x_floor=t / fl, note=note)
         except MemoryError as e:

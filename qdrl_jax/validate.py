@@ -90,7 +90,7 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
                 raise ConfigError(f"--circuit-method {method} needs 1 <= --n-layers <= {MAX_LAYERS} and "
                                   f"2 * n_layers + 1 <= qubits (got {config.n_layers} layers, {n} qubits); "
                                   "use --circuit-method lightcone")
-        if method in ("lightcone", "heisenberg", "heisenberg_kernel", "lightcone_kernel"):
+        if method != "statevector":
             continue  # n states of 2^(2L+1) amplitudes per sample: never near a device's memory
         if n > quantum.MAX_STATEVECTOR_QUBITS:
             raise ConfigError(f"a {n}-qubit statevector exceeds the simulator's limit of "

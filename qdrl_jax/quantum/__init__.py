@@ -81,9 +81,6 @@ def expvals(x, theta, lam, *, method="auto", entangler="cz"):
         method = select_method(n, L, entangler)
     elif entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
-    if method.startswith("heisenberg") and not heisenberg.supports(n, L):
-        raise ValueError(f"method={method!r} needs 1 <= L <= {heisenberg.MAX_LAYERS} and 2L+1 <= n "
-                         f"(got L={L}, n={n}); use method='lightcone'")
     impl = {"lightcone": lightcone.expvals, "heisenberg": heisenberg.expvals,
             "heisenberg_kernel": functools.partial(heisenberg.expvals, impl="pallas"),
             "lightcone_kernel": lightcone_kernel.expvals}.get(method, statevector.expvals)

@@ -8,9 +8,9 @@ VJP another (jax.vjp of the same function, traced inside the kernel body), whate
     f = stacked_map(fn)   # fn(tuple of rows, ...) -> tuple of rows, elementwise with broadcasting
     out = f(stack_a, stack_b, ...)   # each stack [rows, ...]; out [outputs, *broadcast shape]
 
-Each lane of a kernel program is one element of the broadcast shape; a stack that is broadcast
-(e.g. a per-qubit table against a [B, n] batch) gets its cotangent summed over those axes in
-XLA. On a CPU backend the kernels run in Pallas' interpreter (tests); on a GPU through Triton.
+Each lane of a kernel program is one element of the broadcast shape. Stacks broadcast only along
+missing leading axes (e.g. a per-qubit table [K, n] against a batch [A, B, n]); such a stack gets
+its cotangent summed over those axes in XLA. On a CPU backend the kernels run in Pallas' interpreter (tests); on a GPU through Triton.
 """
 
 import math
@@ -33,6 +33,8 @@ def _pow2(k):
 
 def _lanes_layout(stacks):
     shape = jnp.broadcast_shapes(*(s.shape[1:] for s in stacks))
+    if any(s.shape[1:] != shape[len(shape) + 1 - s.ndim:] for s in stacks):
+        raise ValueError(f"stacks may broadcast only along missing leading axes, got {[s.shape for s in stacks]}")
     size = math.prod(shape)
     return shape, size, size + (-size) % LANES
 
@@ -110,10 +112,8 @@ def stacked_map(fn):
         out = []
         for g, s in zip(grads, stacks):
             g = g[:s.shape[0], :size].reshape((s.shape[0],) + shape)
-            lead = len(shape) - (s.ndim - 1)  # axes a row was broadcast along
-            g = g.sum(axis=tuple(range(1, 1 + lead))) if lead else g
-            axes = tuple(1 + i for i, (a, b) in enumerate(zip(s.shape[1:], shape[lead:])) if a == 1 and b != 1)
-            out.append((g.sum(axis=axes, keepdims=True) if axes else g).astype(s.dtype))
+            lead = len(shape) + 1 - s.ndim  # the leading axes a row was broadcast along
+            out.append((g.sum(axis=tuple(range(1, 1 + lead))) if lead else g).astype(s.dtype))
         return tuple(out)
 
     f.defvjp(fwd, bwd)

@@ -58,9 +58,10 @@ def _heisenberg(c, axis, cos, sin):
     return tuple(res)
 
 
-def _unit_rows(like, ks):
+def _unit(like, k):
+    """Coefficients of sigma_k, shaped like `like`."""
     one, zero = jnp.ones_like(like), jnp.zeros_like(like)
-    return [tuple(one if q == k else zero for q in range(3)) for k in ks]
+    return tuple(one if q == k else zero for q in range(3))
 
 
 _PAULI = [np.eye(2), np.array([[0, 1], [1, 0]]), np.array([[0, -1j], [1j, 0]]), np.diag([1.0, -1.0])]
@@ -103,9 +104,9 @@ def _xla(fn):
     return lambda *stacks: jnp.stack(fn(*(tuple(s) for s in stacks)))
 
 
-def _window(a, offsets):
-    """a [..., n] -> [len(offsets), ..., n]: row o holds a at qubit i + o for cone i."""
-    return jnp.stack([jnp.roll(a, -o, axis=-1) for o in offsets])
+def _shifted(a, o):
+    """a [..., n] at qubit i + o, for cone i."""
+    return jnp.roll(a, -o, axis=-1)
 
 
 def _table(L, wrap):
@@ -120,8 +121,7 @@ def _table(L, wrap):
         S = []
         for _ in range(w):  # Bloch vector of V_0|0>: Heisenberg image of Z at minus angles
             a0, a1, a2 = t.pop(0), t.pop(0), t.pop(0)
-            z = _unit_rows(a0, [2])[0]
-            s = _heisenberg(z, 0, jnp.cos(a0), -jnp.sin(a0))
+            s = _heisenberg(_unit(a0, 2), 0, jnp.cos(a0), -jnp.sin(a0))
             s = _heisenberg(s, 1, jnp.cos(a1), -jnp.sin(a1))
             s = _heisenberg(s, 2, jnp.cos(a2), -jnp.sin(a2))
             S.append((jnp.ones_like(a0),) + s)
@@ -130,8 +130,7 @@ def _table(L, wrap):
             for o in range(-(L - j), L - j + 1):
                 t2, t1 = t.pop(0), t.pop(0)
                 for k in _rows_needed(L, j, o):
-                    c = _unit_rows(t2, [k])[0]
-                    c = _heisenberg(c, 2, jnp.cos(t2), jnp.sin(t2))
+                    c = _heisenberg(_unit(t2, k), 2, jnp.cos(t2), jnp.sin(t2))
                     out.extend(_heisenberg(c, 1, jnp.cos(t1), jnp.sin(t1)))
         return tuple(out)
 
@@ -192,18 +191,19 @@ def expvals(x, theta, lam, *, entangler="cz", impl="xla"):
         raise ValueError(f"the Heisenberg closed form needs the diagonal CZ ring (got entangler={entangler!r})")
     n, L = x.shape[-1], lam.shape[0]
     if not supports(n, L):
-        raise ValueError(f"the Heisenberg closed form needs 1 <= L <= {MAX_LAYERS} and 2L+1 <= n (got L={L}, n={n})")
+        raise ValueError(f"the Heisenberg closed form needs 1 <= L <= {MAX_LAYERS} and 2L+1 <= n (got L={L}, n={n}); "
+                         "use method='lightcone'")
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {tuple(IMPLS)}, got {impl!r}")
     wrap = IMPLS[impl]
     dt = jnp.promote_types(jnp.result_type(x, theta, lam), jnp.float32)
     x, theta, lam = x.astype(dt), theta.astype(dt), lam.astype(dt)
-    per_cone = [_window(theta[0, :, k], [b - L]) for b in range(2 * L + 1) for k in range(3)]
+    per_cone = [_shifted(theta[0, :, k], b - L) for b in range(2 * L + 1) for k in range(3)]
     for j in range(1, L + 1):
         for o in range(-(L - j), L - j + 1):
-            per_cone += [_window(theta[j, :, 2], [o]), _window(theta[j, :, 1], [o])]
-    table = _table(L, wrap)(jnp.concatenate(per_cone))
+            per_cone += [_shifted(theta[j, :, 2], o), _shifted(theta[j, :, 1], o)]
+    table = _table(L, wrap)(jnp.stack(per_cone))
     alpha = theta[1:, :, 0][:, None, :] + lam[:, None, :] * x[None]  # [L, B, n]: RX angle of each data layer
     offsets = [(1, o) for o in range(-(L - 1), L)] + ([(2, 0)] if L == 2 else [])
-    angles = jnp.concatenate([_window(alpha[j - 1], [o]) for j, o in offsets])
+    angles = jnp.stack([_shifted(alpha[j - 1], o) for j, o in offsets])
     return _batch(L, wrap)(angles, table)[0]
