@@ -2,7 +2,7 @@
 
 Times forward and forward+backward (grad of the output sum w.r.t. x, theta, lam) of
   (a) n=17, L=2, B in {1, 32, 256, 1024}: statevector, gate_by_gate, pennylane, lightcone, heisenberg
-      (and heisenberg_kernel, its Pallas kernels, on a GPU)
+      (and heisenberg_kernel, its Pallas kernels, and heisenberg_fused, one kernel each way, on a GPU)
   (b) n=17, L=2, B=4096: lightcone, statevector (pennylane if it ran at B=1024)
   (c) lightcone and heisenberg at n in {17, 64, 244}, B in {256, 4096}
   (sweep) n=17, L=2, B=256: statevector chunk sizes, lightcone group sizes
@@ -132,6 +132,8 @@ def method_fn(name, n, L, **kw):
         return functools.partial(heis.expvals, **kw)
     if name == "heisenberg_kernel":
         return functools.partial(heis.expvals, impl="pallas", **kw)
+    if name == "heisenberg_fused":
+        return functools.partial(heis.expvals, impl="pallas_fused", **kw)
     if name == "lightcone_kernel":
         return functools.partial(lc_kernel.expvals, **kw)
     if name == "pennylane":
@@ -248,12 +250,14 @@ def summary(rows, n):
     t = {(r["method"], r["B"], r["pass_"]): r.get("time_ms") for r in rows if r["section"] == "a" and r["n"] == n}
     for B in sorted({r["B"] for r in rows if r["section"] == "a"}):
         for p in ("fwd", "fwd+bwd"):
-            s, pl, lcn, hs, hk, lck = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone", "heisenberg",
-                                                                   "heisenberg_kernel", "lightcone_kernel"))
+            s, pl, lcn, hs, hk, hf, lck = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone",
+                                                                       "heisenberg", "heisenberg_kernel",
+                                                                       "heisenberg_fused", "lightcone_kernel"))
             parts = [f"pennylane/statevector = {pl / s:7.1f}x"] if s and pl else []
             parts += [f"statevector/lightcone = {s / lcn:7.1f}x"] if s and lcn else []
             parts += [f"statevector/heisenberg = {s / hs:7.1f}x"] if s and hs else []
             parts += [f"statevector/heisenberg_kernel = {s / hk:7.1f}x"] if s and hk else []
+            parts += [f"statevector/heisenberg_fused = {s / hf:7.1f}x"] if s and hf else []
             parts += [f"pennylane/heisenberg = {pl / hs:7.1f}x"] if pl and hs else []
             parts += [f"pennylane/heisenberg_kernel = {pl / hk:7.1f}x"] if pl and hk else []
             parts += [f"statevector/lightcone_kernel = {s / lck:7.1f}x"] if s and lck else []
@@ -292,8 +296,8 @@ def main():
             print(f"pennylane not importable ({type(e).__name__}: {e}): skipped")
 
     kernel = ["lightcone_kernel"] if args.kernel == "on" or (args.kernel == "auto" and jax.default_backend() != "cpu") else []
-    # Pallas interprets kernels on a CPU: heisenberg_kernel only where it compiles (seconds, unlike the light cone's)
-    heis = ["heisenberg"] + (["heisenberg_kernel"] if jax.default_backend() != "cpu" else [])
+    # Pallas interprets kernels on a CPU: the heisenberg kernels only where they compile (seconds, unlike the light cone's)
+    heis = ["heisenberg"] + (["heisenberg_kernel", "heisenberg_fused"] if jax.default_backend() != "cpu" else [])
     n, L = (6, 2) if quick else (17, 2)
     batches_a = [1, 8] if quick else [1, 32, 256, 1024]
     if args.batches_a:

@@ -28,7 +28,7 @@ class Config:
     n_qubits: int = _f(0, "0: one qubit per observation dim when obs_dim <= 32, else 17 with an encoder")
     n_layers: int = _f(2, "re-uploading layers L of the circuit")
     qubits_per_obs: bool = _f(False, "force n_qubits = obs_dim (e.g. 244 for humanoid), no encoder")
-    circuit_method: str = _f("auto", "expvals method: auto | statevector | lightcone | heisenberg | heisenberg_kernel | lightcone_kernel")
+    circuit_method: str = _f("auto", "expvals method: auto | statevector | lightcone | heisenberg | heisenberg_kernel | heisenberg_fused | lightcone_kernel")
     seed: int = _f(0, "random seed (params, envs, exploration)")
     # Budget. Env steps count transitions summed over all envs (brax's convention).
     total_steps: int = _f(1_000_000, "env steps to train for, summed over envs (random prefill included)")

@@ -1,7 +1,10 @@
 """The Heisenberg closed form == PennyLane default.qubit == full state vector (float64), its
-Pallas kernels == XLA's autodiff of the same formula, and == the light cone at 244 qubits."""
+Pallas kernels (two maps, or fused into one kernel each way) == XLA's autodiff of the same
+formula, and == the light cone at 244 qubits."""
 
+import collections
 import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +13,7 @@ import pytest
 
 from qdrl_jax import quantum as Q
 from qdrl_jax.quantum import heisenberg as H
+from qdrl_jax.quantum import heisenberg_fused
 
 from pennylane_reference import our_grads, ours, pl_grads, pl_values, x64
 from pennylane_reference import random_inputs as _random_inputs
@@ -35,11 +39,13 @@ def test_grads_match_reference(n, L):
         np.testing.assert_allclose(g, r, atol=1e-4)
 
 
-@pytest.mark.parametrize("n,L", [(6, 1), (9, 2)])
-def test_pallas_kernels_equal_xla_autodiff(n, L):
-    # the kernels' hand-placed VJP against XLA's autodiff of the same formula, float64
-    impl = "pallas"
-    theta, lam, x, c = random_inputs(n, L, batch=4)
+@pytest.mark.parametrize("impl,n,L", [("pallas", 6, 1), ("pallas", 9, 2)]
+                         + [("pallas_fused", n, L) for n, L in [(5, 1), (6, 1), (7, 2), (9, 2), (17, 2)]])
+def test_pallas_kernels_equal_xla_autodiff(impl, n, L, monkeypatch):
+    # the kernels' hand-placed VJP against XLA's autodiff of the same formula, float64; the fused
+    # kernel with 4 samples a program, so 6 samples take two programs per cone, half the second padding
+    monkeypatch.setattr(heisenberg_fused, "MAX_LANES", 4)
+    theta, lam, x, c = random_inputs(n, L, batch=6 if impl == "pallas_fused" else 4)
 
     def f(impl, *a):
         return jnp.sum(H.expvals(a[2], a[0], a[1], impl=impl) * c)
@@ -61,12 +67,13 @@ def test_244_qubits_match_light_cone():
         np.testing.assert_allclose(g, r, atol=1e-10)
 
 
-def test_float32_jit_and_vmap():
+@pytest.mark.parametrize("method", ["heisenberg", "heisenberg_fused"])
+def test_float32_jit_and_vmap(method):
     n, L = 17, 2
     theta, lam, x, _ = random_inputs(n, L, batch=4)
     ref = ours(theta, lam, x, method="statevector")
     t32, l32, x32 = (jnp.asarray(np.float32(a)) for a in (theta, lam, x))
-    f = functools.partial(Q.expvals, method="heisenberg")
+    f = functools.partial(Q.expvals, method=method)
     out = jax.jit(f)(x32, t32, l32)
     assert out.dtype == jnp.float32
     np.testing.assert_allclose(out, ref, atol=1e-5)
@@ -97,26 +104,50 @@ def test_rejections():
         Q.expvals(x, t, l, method="heisenberg", entangler="cnot")
 
 
-def test_pallas_kernels_lower_to_triton(monkeypatch):
+@pytest.mark.parametrize("impl,kernels", [("pallas", (2, 4)), ("pallas_fused", (1, 2))])
+def test_pallas_kernels_lower_to_triton(impl, kernels, monkeypatch):
     """Without a GPU, CI can still check that every op of the closed form and of its VJP has a
-    Triton lowering rule: the forward is two kernels (table, batch), the backward two more."""
+    Triton lowering rule: "pallas" is two kernels forward (table, batch) and two more backward,
+    "pallas_fused" one and one."""
     from qdrl_jax.quantum import elementwise_kernel
 
     monkeypatch.setattr(elementwise_kernel, "_interpret", lambda: False)
     theta, lam, x, _ = (jnp.asarray(a, jnp.float32) for a in random_inputs(17, 2, batch=16))
-    f = lambda *a: H.expvals(*a, impl="pallas")  # noqa: E731
-    for fn, kernels in ((f, 2), (jax.grad(lambda *a: (f(*a) ** 2).sum(), argnums=(0, 1, 2)), 4)):
+    f = lambda *a: H.expvals(*a, impl=impl)  # noqa: E731
+    for fn, k in zip((f, jax.grad(lambda *a: (f(*a) ** 2).sum(), argnums=(0, 1, 2))), kernels):
         hlo = jax.jit(fn).trace(x, theta, lam).lower(lowering_platforms=("cuda",)).as_text()
-        assert hlo.count("__gpu$xla.gpu.triton") == kernels
+        assert hlo.count("__gpu$xla.gpu.triton") == k
 
 
-def test_pallas_float32_matches_xla():
+def test_fused_kernel_leaves_xla_one_op(monkeypatch):
+    """The point of "pallas_fused": in the program XLA gets for a GPU, the forward is the kernel
+    and free reshapes; the backward adds one reduction (the sum over the kernel's 2L+1 rows) and
+    slices of it, which fuse into their consumers. ("pallas": dozens of slices, pads, concats.)"""
+    from qdrl_jax.quantum import elementwise_kernel
+
+    monkeypatch.setattr(elementwise_kernel, "_interpret", lambda: False)
+    theta, lam, x, c = (jnp.asarray(a, jnp.float32) for a in random_inputs(9, 2, batch=4))
+    f = lambda t, l, xx: H.expvals(xx, t, l, impl="pallas_fused")  # noqa: E731
+    g = jax.grad(lambda t, l, xx: jnp.sum(f(t, l, xx) * c), argnums=(0, 1, 2))
+
+    def ops(fn):
+        text = jax.jit(fn).trace(theta, lam, x).lower(lowering_platforms=("cuda",)).as_text()
+        return collections.Counter(re.findall(r"= stablehlo\.(\w+)", text))
+
+    assert set(ops(f)) == {"reshape", "custom_call"}
+    bwd = ops(g)  # c's broadcast and multiply make the cotangent
+    assert bwd["reduce"] == 1 and set(bwd) <= {"reshape", "custom_call", "reduce", "slice", "constant",
+                                               "broadcast_in_dim", "multiply"}
+
+
+@pytest.mark.parametrize("impl", ["pallas", "pallas_fused"])
+def test_pallas_float32_matches_xla(impl):
     # the dtype the GPU runs (Triton there, the interpreter on a CPU)
     theta, lam, x, c = (jnp.asarray(a, jnp.float32) for a in random_inputs(17, 2, batch=8))
     outs = {}
-    for impl in ("xla", "pallas"):
-        f = lambda t, l, xx, impl=impl: jnp.sum(H.expvals(xx, t, l, impl=impl) * c)  # noqa: E731
-        outs[impl] = (jax.jit(lambda t, l, xx, impl=impl: H.expvals(xx, t, l, impl=impl))(theta, lam, x),
-                      *jax.jit(jax.grad(f, argnums=(0, 1, 2)))(theta, lam, x))
-    for a, b in zip(outs["pallas"], outs["xla"]):
+    for i in ("xla", impl):
+        f = lambda t, l, xx, i=i: jnp.sum(H.expvals(xx, t, l, impl=i) * c)  # noqa: E731
+        outs[i] = (jax.jit(lambda t, l, xx, i=i: H.expvals(xx, t, l, impl=i))(theta, lam, x),
+                   *jax.jit(jax.grad(f, argnums=(0, 1, 2)))(theta, lam, x))
+    for a, b in zip(outs[impl], outs["xla"]):
         np.testing.assert_allclose(a, b, atol=2e-5)

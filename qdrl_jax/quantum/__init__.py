@@ -13,11 +13,12 @@ per-qubit backward light cone, CZ only, n <= MAX_QUBITS), "heisenberg" (the same
 closed form: Z_i pulled back as Pauli strings, real elementwise arithmetic; CZ only, 1 <= L <= 2,
 2L+1 <= n; the fastest on a CPU), "heisenberg_kernel" (the same with each elementwise map and
 its VJP as one Pallas kernel; the fastest on an H100, its L=2 GPU parity run still owed:
-BENCHMARKS.md), "lightcone_kernel" (the same light
-cone as one Pallas kernel per pass, float32, 1 <= L <= 2 and 2L+1 < n; experimental: on an
-H100 its forward was no faster than "lightcone" and its L=2 backward slow to compile, as on a
-CPU, where Pallas interprets it; BENCHMARKS.md) or "auto" (see select_method; it picks neither
-kernel nor a closed form).
+BENCHMARKS.md), "heisenberg_fused" (the same as one Pallas kernel forward and one backward,
+XLA's glue folded in; fewer launches than "heisenberg_kernel", not yet timed on a GPU),
+"lightcone_kernel" (the same light cone as one Pallas kernel per pass, float32, 1 <= L <= 2
+and 2L+1 < n; experimental: on an H100 its forward was no faster than "lightcone" and its L=2
+backward slow to compile, as on a CPU, where Pallas interprets it; BENCHMARKS.md) or "auto"
+(see select_method; it picks neither kernel nor a closed form).
 entangler: "cz" or "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)).
 """
 
@@ -33,7 +34,8 @@ from .statevector import MAX_STATEVECTOR_QUBITS, expvals_gate_by_gate, statevect
 # The light cone's cost is n * 2^(2L+1) per sample, linear in n: 1024 qubits at L=2 is ~33k
 # amplitudes per sample; the bound only guards against absurd configs.
 MAX_QUBITS = 1024
-METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_kernel", "lightcone_kernel")
+METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_kernel", "heisenberg_fused",
+           "lightcone_kernel")
 ENTANGLERS = ("cz", "cnot")
 
 __all__ = ["expvals", "expvals_gate_by_gate", "select_method", "param_shapes", "init_params",
@@ -83,6 +85,7 @@ def expvals(x, theta, lam, *, method="auto", entangler="cz"):
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
     impl = {"lightcone": lightcone.expvals, "heisenberg": heisenberg.expvals,
             "heisenberg_kernel": functools.partial(heisenberg.expvals, impl="pallas"),
+            "heisenberg_fused": functools.partial(heisenberg.expvals, impl="pallas_fused"),
             "lightcone_kernel": lightcone_kernel.expvals}.get(method, statevector.expvals)
     out = impl(x.reshape(-1, n), theta, lam, entangler=entangler)
     return out.reshape(x.shape[:-1] + (n,))

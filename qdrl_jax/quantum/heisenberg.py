@@ -4,7 +4,8 @@ Why: the light cone (lightcone.py) still simulates a 2^(2L+1)-amplitude state pe
 the batches SAC uses its time is kernel launches, not arithmetic. Pulling Z_i back through the
 circuit as a sum of Pauli strings instead turns the whole computation into real elementwise
 arithmetic on [B, n] arrays: two elementwise maps (a per-cone table, a per-sample formula),
-which XLA fuses (impl="xla") or which run as one Pallas kernel each way (impl="pallas").
+which XLA fuses (impl="xla"), which run as one Pallas kernel each way (impl="pallas"), or which
+run composed, glue and all, as one kernel forward and one backward (impl="pallas_fused").
 
 Derivation (notation of lightcone.py: U_0 = V_0, U_j = V_j RX(lam[j-1] x) for j >= 1, D the
 CZ ring; V = RZ(t2) RY(t1) RX(t0), so U_j = RZ RY RX(t0 + lam x) on each qubit)
@@ -176,12 +177,25 @@ def _batch(L, wrap):
     return wrap(fn)
 
 
+def _cone_inputs(L):
+    """The table's inputs, in its order, as theta[j, i + o, k] for cone i: (j, o, k) each."""
+    return ([(0, b - L, k) for b in range(2 * L + 1) for k in range(3)]
+            + [(j, o, k) for j in range(1, L + 1) for o in range(-(L - j), L - j + 1) for k in (2, 1)])
+
+
+def _angle_inputs(L):
+    """The batch map's RX angles, in its order, as alpha_j at qubit i + o for cone i: (j, o) each."""
+    return [(1, o) for o in range(-(L - 1), L)] + ([(2, 0)] if L == 2 else [])
+
+
 # How the two elementwise maps (table, batch) become kernels: "xla" leaves fusion and autodiff to
 # XLA (~50 kernels forward+backward at n=17, L=2, B=256 on an H100; fastest on a CPU); "pallas"
-# makes each map and each map's VJP one Pallas kernel (9 with XLA's glue; fastest on the H100).
-# A third variant, a custom VJP returning each cotangent as one stacked array for XLA to fuse,
-# was slower than both on both backends and took 78 s to compile on the H100 (BENCHMARKS.md).
-IMPLS = {"xla": _xla, "pallas": elementwise_kernel.stacked_map}
+# makes each map and each map's VJP one Pallas kernel (9 with XLA's glue; fastest on the H100);
+# "pallas_fused" (heisenberg_fused.py) composes both maps and the glue into one kernel each way.
+# A dropped variant, a custom VJP returning each cotangent as one stacked array for XLA to fuse,
+# was slower than "xla" and "pallas" on both backends and took 78 s to compile on the H100 (BENCHMARKS.md).
+IMPLS = ("xla", "pallas", "pallas_fused")
+_WRAPS = {"xla": _xla, "pallas": elementwise_kernel.stacked_map}
 
 
 def expvals(x, theta, lam, *, entangler="cz", impl="xla"):
@@ -194,16 +208,15 @@ def expvals(x, theta, lam, *, entangler="cz", impl="xla"):
         raise ValueError(f"the Heisenberg closed form needs 1 <= L <= {MAX_LAYERS} and 2L+1 <= n (got L={L}, n={n}); "
                          "use method='lightcone'")
     if impl not in IMPLS:
-        raise ValueError(f"impl must be one of {tuple(IMPLS)}, got {impl!r}")
-    wrap = IMPLS[impl]
+        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
     dt = jnp.promote_types(jnp.result_type(x, theta, lam), jnp.float32)
     x, theta, lam = x.astype(dt), theta.astype(dt), lam.astype(dt)
-    per_cone = [_shifted(theta[0, :, k], b - L) for b in range(2 * L + 1) for k in range(3)]
-    for j in range(1, L + 1):
-        for o in range(-(L - j), L - j + 1):
-            per_cone += [_shifted(theta[j, :, 2], o), _shifted(theta[j, :, 1], o)]
-    table = _table(L, wrap)(jnp.stack(per_cone))
+    if impl == "pallas_fused":
+        from . import heisenberg_fused  # imported here: it builds on this module
+
+        return heisenberg_fused.expvals(x, theta, lam)
+    wrap = _WRAPS[impl]
+    table = _table(L, wrap)(jnp.stack([_shifted(theta[j, :, k], o) for j, o, k in _cone_inputs(L)]))
     alpha = theta[1:, :, 0][:, None, :] + lam[:, None, :] * x[None]  # [L, B, n]: RX angle of each data layer
-    offsets = [(1, o) for o in range(-(L - 1), L)] + ([(2, 0)] if L == 2 else [])
-    angles = jnp.stack([_shifted(alpha[j - 1], o) for j, o in offsets])
+    angles = jnp.stack([_shifted(alpha[j - 1], o) for j, o in _angle_inputs(L)])
     return _batch(L, wrap)(angles, table)[0]
