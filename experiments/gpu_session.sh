@@ -79,8 +79,13 @@ paper() {  # classical vs quantum, 5 seeds each (and the best seed's GIFs, where
 }
 heis() {  # the Heisenberg closed form: GPU parity (the Pallas kernels' first), then time and kernels at B=256
   # On an H100 (2026-12-14) a 70 s limit cut the whole file after 16 tests (x64 compiles are slow there).
-  timeout ${PARITY_HEIS_S:-150} python3 -m pytest -q -p no:cacheprovider tests/test_heisenberg.py \
-    -k "pallas or float32" 2>&1 | tail -3
+  # The L=2 kernels first, then float32 (the dtype SAC runs); the whole log is kept.
+  local t=tests/test_heisenberg.py
+  timeout ${PARITY_HEIS_S:-150} python3 -m pytest -q -p no:cacheprovider --durations=6 \
+    "$t::test_pallas_kernels_equal_xla_autodiff[pallas-9-2]" "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-17-2]" \
+    "$t::test_pallas_float32_matches_xla" "$t::test_float32_jit_and_vmap" \
+    "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-9-2]" "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-6-1]" \
+    > "$out/parity_heis.log" 2>&1; tail -12 "$out/parity_heis.log"
   timeout ${CIRCUIT_HEIS_S:-120} python3 experiments/bench_circuit.py --sections a --batches-a 256 \
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -12
 }
@@ -91,10 +96,11 @@ heis_bc() {  # larger batches and n, in program; then PennyLane's jax rows per c
     --kernel off --pennylane-batches 256 --out "$out/circuit_heis_pl.json" 2>&1 | quiet | tail -14
 }
 profile_heis() {  # classical against quantum with the Heisenberg closed form, same command
-  # (HEIS_METHOD=heisenberg for XLA's fusion of it; the default is its Pallas kernels, the faster on an H100)
+  # (HEIS_METHOD=heisenberg for XLA's fusion of it, heisenberg_kernel for its two-map kernels;
+  # the default is its one-kernel-each-way form)
   timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll \
-    --overrides "{\"buffer_size\": 20000, \"learning_starts\": 1024, \"circuit_method\": \"${HEIS_METHOD:-heisenberg_kernel}\"}" \
-    --out "$out/profile_${HEIS_METHOD:-heisenberg_kernel}.json" 2>&1 | quiet | tail -16
+    --overrides "{\"buffer_size\": 20000, \"learning_starts\": 1024, \"circuit_method\": \"${HEIS_METHOD:-heisenberg_fused}\"}" \
+    --out "$out/profile_${HEIS_METHOD:-heisenberg_fused}.json" 2>&1 | quiet | tail -16
 }
 qtune() {  # does the quantum actor close the 1M-step gap to classical with its own learning rates
   # tuned? circuit lr x head lr, 3 seeds each, 18 members in one program. Report here afterwards:
