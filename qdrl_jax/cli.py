@@ -144,6 +144,14 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             n_qubits = resolve_qubits(config, trainer.env.observation_size)[0]
             write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params)
     log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
+    if config.quantum:  # "auto" depends on the backend (quantum.select_method): say what runs
+        from qdrl_jax import quantum
+        from qdrl_jax.sac import resolve_qubits
+
+        method = config.circuit_method
+        if method == "auto":
+            method = quantum.select_method(resolve_qubits(config, trainer.env.observation_size)[0], config.n_layers)
+        log(f"circuit simulator: {method}" + (" (auto)" if config.circuit_method == "auto" else ""))
     log("parameters: " + "; ".join(f"{m} " + ", ".join(f"{k}={v:,}" for k, v in c.items()) for m, c in counts.items()))
 
     t0 = time.perf_counter()

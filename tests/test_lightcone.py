@@ -109,12 +109,16 @@ def test_cnot_is_rejected_and_auto_selection():
     t, l, x = jnp.zeros((3, 9, 3)), jnp.zeros((2, 9)), jnp.zeros((1, 9))
     with pytest.raises(ValueError, match="CZ"):
         Q.expvals(x, t, l, method="lightcone", entangler="cnot")
-    assert Q.select_method(17, 2, "cz") == "lightcone"
-    assert Q.select_method(6, 2, "cz") == "lightcone"
-    assert Q.select_method(5, 2, "cz") == "statevector"  # 2L+1 = n: one full state is cheaper
-    assert Q.select_method(17, 2, "cnot") == "statevector"
-    assert Q.select_method(244, 2, "cz") == "lightcone"
-    assert Q.select_method(30, 15, "cz") == "statevector"  # too big: expvals raises, not select
+    for backend in ("cpu", "gpu"):
+        closed = Q.AUTO_CLOSED_FORM.get(backend, "lightcone")
+        assert Q.select_method(17, 2, "cz", backend) == closed
+        assert Q.select_method(6, 2, "cz", backend) == closed
+        assert Q.select_method(244, 2, "cz", backend) == closed
+        assert Q.select_method(17, 3, "cz", backend) == "lightcone"  # no closed form beyond 2 layers
+        assert Q.select_method(5, 2, "cz", backend) == "statevector"  # 2L+1 = n: one full state is cheaper
+        assert Q.select_method(17, 2, "cnot", backend) == "statevector"
+        assert Q.select_method(30, 15, "cz", backend) == "statevector"  # too big: expvals raises, not select
+    assert Q.select_method(17, 2, "cz", "cpu") == "heisenberg"
     with pytest.raises(ValueError, match="entangler"):
         Q.select_method(9, 2, "iswap")
     n = Q.MAX_STATEVECTOR_QUBITS + 1

@@ -18,7 +18,7 @@ XLA's glue folded in; fewer launches than "heisenberg_kernel", not yet timed on 
 "lightcone_kernel" (the same light cone as one Pallas kernel per pass, float32, 1 <= L <= 2
 and 2L+1 < n; experimental: on an H100 its forward was no faster than "lightcone" and its L=2
 backward slow to compile, as on a CPU, where Pallas interprets it; BENCHMARKS.md) or "auto"
-(see select_method; it picks neither kernel nor a closed form).
+(select_method: the backend's fastest measured closed form, AUTO_CLOSED_FORM, where it applies).
 entangler: "cz" or "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)).
 """
 
@@ -38,17 +38,26 @@ METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_kernel"
            "lightcone_kernel")
 ENTANGLERS = ("cz", "cnot")
 
-__all__ = ["expvals", "expvals_gate_by_gate", "select_method", "param_shapes", "init_params",
+__all__ = ["expvals", "expvals_gate_by_gate", "select_method", "AUTO_CLOSED_FORM", "param_shapes", "init_params",
            "statevector_bytes", "MAX_STATEVECTOR_QUBITS", "MAX_QUBITS"]
 
 
-def select_method(n, L, entangler="cz"):
-    """What method "auto" resolves to: "lightcone" when exact and cheaper (CZ ring and
-    2L+1 < n, so every cone is a strict sub-window of the ring), else "statevector". It does
-    not check size limits (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals raises on those."""
+# What "auto" runs for a closed-form-sized circuit, per backend: measured fastest forward+backward
+# at n=17, L=2, B=256 (BENCHMARKS.md). Other backends get the light cone.
+AUTO_CLOSED_FORM = {"cpu": "heisenberg"}
+
+
+def select_method(n, L, entangler="cz", backend=None):
+    """What method "auto" resolves to on `backend` (default: jax's): with a CZ ring and 2L+1 < n
+    (every cone a strict sub-window of the ring) the backend's closed form where it has one and
+    L <= 2, else "lightcone"; otherwise "statevector". It does not check size limits
+    (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals raises on those."""
     if entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
-    return "lightcone" if entangler == "cz" and 2 * L + 1 < n else "statevector"
+    if entangler != "cz" or 2 * L + 1 >= n:
+        return "statevector"
+    closed_form = AUTO_CLOSED_FORM.get(backend or jax.default_backend())
+    return closed_form if closed_form and heisenberg.supports(n, L) else "lightcone"
 
 
 def param_shapes(n, L):
