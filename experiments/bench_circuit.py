@@ -7,12 +7,13 @@ Times forward and forward+backward (grad of the output sum w.r.t. x, theta, lam)
   (c) lightcone and heisenberg at n in {17, 64, 244}, B in {256, 4096}
   (sweep) n=17, L=2, B=256: statevector chunk sizes, lightcone group sizes
   (lanes) n=17, L=2, B in {256, 4096}: lightcone_kernel with --kernel-lanes cones per program
+  (fused_lanes) n=17, L=2, B=256: heisenberg_fused with --fused-lanes samples per program (GPU)
           (the default 128 only where section a or b has not timed it already)
 with lightcone_kernel (the Pallas light cone) beside lightcone on a GPU (--kernel on|off|auto),
 and prints each median time beside its bandwidth floor (NOTES_circuit.md counts the passes)
 measured against this device's copy bandwidth.
 
-    python experiments/bench_circuit.py [--quick] [--out PATH.json] [--no-pennylane] [--sections a,b,c,sweep,lanes]
+    python experiments/bench_circuit.py [--quick] [--out PATH.json] [--no-pennylane] [--sections a,b,c,sweep,lanes,fused_lanes]
         [--in-program K]   # time per evaluation with K of them in one program, as inside the SAC step
 """
 
@@ -277,6 +278,8 @@ def main():
     ap.add_argument("--batches-a", default=None, help="comma list: section a's batch sizes (default 1,32,256,1024)")
     ap.add_argument("--kernel-lanes", default="32,64,128",
                     help="section 'lanes': the kernel at n=17, L=2 with these cones per program")
+    ap.add_argument("--fused-lanes", default="32,64,128",
+                    help="section 'fused_lanes': heisenberg_fused at n=17, L=2, B=256 with these samples per program")
     ap.add_argument("--pennylane-batches", default=None,
                     help="comma list of section-a batch sizes that also time PennyLane (default: all)")
     ap.add_argument("--in-program", type=int, default=0, metavar="K",
@@ -345,6 +348,10 @@ def main():
                     continue
                 run_case(rows, "lanes", "lightcone_kernel", n, L, B, bw, args, label=f"lightcone_kernel/l={lanes}",
                          lanes=lanes)
+    if "fused_lanes" in sections and "heisenberg_fused" in heis:
+        for lanes in (int(v) for v in args.fused_lanes.split(",")):
+            run_case(rows, "fused_lanes", "heisenberg_fused", n, L, sweep_b, bw, args,
+                     label=f"heisenberg_fused/l={lanes}", lanes=lanes)
     if "sweep" in sections:
         for k in ([3, 5] if quick else [3, 4, 5, 6, 7]):
             run_case(rows, "sweep", "statevector", n, L, sweep_b, bw, args, label=f"statevector/k={k}", chunk=k)

@@ -86,7 +86,7 @@ heis() {  # the Heisenberg closed form: GPU parity (the Pallas kernels' first), 
     "$t::test_pallas_float32_matches_xla" "$t::test_float32_jit_and_vmap" \
     "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-9-2]" "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-6-1]" \
     > "$out/parity_heis.log" 2>&1; tail -12 "$out/parity_heis.log"
-  timeout ${CIRCUIT_HEIS_S:-120} python3 experiments/bench_circuit.py --sections a --batches-a 256 \
+  timeout ${CIRCUIT_HEIS_S:-150} python3 experiments/bench_circuit.py --sections a,fused_lanes --batches-a 256 \
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -12
 }
 heis_bc() {  # larger batches and n, in program; then PennyLane's jax rows per call (its compile is ~45 s)

@@ -151,3 +151,13 @@ def test_pallas_float32_matches_xla(impl):
                    *jax.jit(jax.grad(f, argnums=(0, 1, 2)))(theta, lam, x))
     for a, b in zip(outs[impl], outs["xla"]):
         np.testing.assert_allclose(a, b, atol=2e-5)
+
+
+def test_fused_lanes_is_checked():
+    theta, lam, x, _ = (jnp.asarray(a, jnp.float32) for a in random_inputs(9, 2, batch=4))
+    with pytest.raises(ValueError, match="power of two"):
+        H.expvals(x, theta, lam, impl="pallas_fused", lanes=3)
+    with pytest.raises(ValueError, match="pallas_fused"):
+        H.expvals(x, theta, lam, impl="xla", lanes=4)
+    np.testing.assert_allclose(H.expvals(x, theta, lam, impl="pallas_fused", lanes=2),
+                               H.expvals(x, theta, lam, impl="xla"), atol=2e-6)

@@ -198,9 +198,9 @@ IMPLS = ("xla", "pallas", "pallas_fused")
 _WRAPS = {"xla": _xla, "pallas": elementwise_kernel.stacked_map}
 
 
-def expvals(x, theta, lam, *, entangler="cz", impl="xla"):
+def expvals(x, theta, lam, *, entangler="cz", impl="xla", lanes=None):
     """<Z_i> [B, n] for x [B, n]; same contract as lightcone.expvals, for supports(n, L); impl:
-    one of IMPLS."""
+    one of IMPLS; lanes: samples per kernel program of impl="pallas_fused" (a tuning knob)."""
     if entangler != "cz":
         raise ValueError(f"the Heisenberg closed form needs the diagonal CZ ring (got entangler={entangler!r})")
     n, L = x.shape[-1], lam.shape[0]
@@ -209,12 +209,14 @@ def expvals(x, theta, lam, *, entangler="cz", impl="xla"):
                          "use method='lightcone'")
     if impl not in IMPLS:
         raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+    if lanes is not None and impl != "pallas_fused":
+        raise ValueError(f"lanes applies to impl='pallas_fused' only (got impl={impl!r})")
     dt = jnp.promote_types(jnp.result_type(x, theta, lam), jnp.float32)
     x, theta, lam = x.astype(dt), theta.astype(dt), lam.astype(dt)
     if impl == "pallas_fused":
         from . import heisenberg_fused  # imported here: it builds on this module
 
-        return heisenberg_fused.expvals(x, theta, lam)
+        return heisenberg_fused.expvals(x, theta, lam, lanes)
     wrap = _WRAPS[impl]
     table = _table(L, wrap)(jnp.stack([_shifted(theta[j, :, k], o) for j, o, k in _cone_inputs(L)]))
     alpha = theta[1:, :, 0][:, None, :] + lam[:, None, :] * x[None]  # [L, B, n]: RX angle of each data layer

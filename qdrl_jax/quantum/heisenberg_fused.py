@@ -14,6 +14,8 @@ sums are summed too). The forward leaves XLA nothing but free reshapes.
 
 On a CPU the kernels run in Pallas' interpreter."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
@@ -22,7 +24,7 @@ from jax.experimental.pallas import triton as plt
 from . import heisenberg as H
 from . import elementwise_kernel
 
-MAX_LANES = 256  # samples per program, one a lane (8 warps)
+MAX_LANES = 256  # default samples per program, one a lane (8 warps)
 
 
 def _closed_form(L):
@@ -43,9 +45,11 @@ class _Layout:
     """Where program (i, s) -- cone i, samples s * lanes ... -- finds its inputs in the flat x
     [B*n], theta [(L+1)*n*3], lam [L*n], and puts its outputs."""
 
-    def __init__(self, B, n, L):
+    def __init__(self, B, n, L, max_lanes):
+        if max_lanes < 1 or max_lanes & (max_lanes - 1):
+            raise ValueError(f"lanes must be a power of two (Triton's blocks are), got {max_lanes}")
         self.B, self.n, self.L = B, n, L
-        self.lanes = min(pl.next_power_of_2(B), MAX_LANES)
+        self.lanes = min(pl.next_power_of_2(B), max_lanes)
         self.splits = pl.cdiv(B, self.lanes)
         self.n_theta, self.n_params = (L + 1) * n * 3, (L + 1) * n * 3 + L * n
         self.row = B * n + self.splits * self.n_params  # the backward's: dx, then each split's theta, lam
@@ -76,9 +80,9 @@ def _call(kernel, lay, args, out_size, dtype):
                           interpret=elementwise_kernel._interpret())(*(a.reshape(-1) for a in args))
 
 
-def _forward(x, theta, lam):
+def _forward(lanes, x, theta, lam):
     (B, n), L = x.shape, lam.shape[0]
-    lay, (fn, x_offsets) = _Layout(B, n, L), _closed_form(L)
+    lay, (fn, x_offsets) = _Layout(B, n, L, lanes), _closed_form(L)
 
     def kernel(x_ref, th_ref, lam_ref, y_ref):
         i = pl.program_id(0)
@@ -89,9 +93,9 @@ def _forward(x, theta, lam):
     return _call(kernel, lay, (x, theta, lam), B * n, x.dtype).reshape(B, n)
 
 
-def _backward(x, theta, lam, ct):
+def _backward(lanes, x, theta, lam, ct):
     (B, n), L = x.shape, lam.shape[0]
-    lay, (fn, x_offsets) = _Layout(B, n, L), _closed_form(L)
+    lay, (fn, x_offsets) = _Layout(B, n, L, lanes), _closed_form(L)
     cone_in, angle_in = H._cone_inputs(L), H._angle_inputs(L)
     keys = [(o, j, k) for j, o, k in cone_in] + [(o, j, 0) for j, o in angle_in] + [(o, j, "lam") for j, o in angle_in]
 
@@ -123,11 +127,16 @@ def _backward(x, theta, lam, ct):
     return total[:B * n].reshape(B, n), params[:lay.n_theta].reshape(theta.shape), params[lay.n_theta:].reshape(lam.shape)
 
 
-@jax.custom_vjp
-def expvals(x, theta, lam):
-    """<Z_i> [B, n]; x, theta, lam of one float dtype, checked by heisenberg.expvals."""
-    return _forward(x, theta, lam)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _expvals(x, theta, lam, lanes):
+    return _forward(lanes, x, theta, lam)
 
 
-expvals.defvjp(lambda x, theta, lam: (_forward(x, theta, lam), (x, theta, lam)),
-               lambda res, ct: _backward(*res, ct))
+_expvals.defvjp(lambda x, theta, lam, lanes: (_forward(lanes, x, theta, lam), (x, theta, lam)),
+                lambda lanes, res, ct: _backward(lanes, *res, ct))
+
+
+def expvals(x, theta, lam, lanes=None):
+    """<Z_i> [B, n]; x, theta, lam of one float dtype, checked by heisenberg.expvals; lanes: samples
+    per program, a power of two (default MAX_LANES, read at trace time)."""
+    return _expvals(x, theta, lam, MAX_LANES if lanes is None else lanes)
