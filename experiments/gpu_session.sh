@@ -3,7 +3,7 @@
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune, qconfirm and graphs, in that order)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
-#        profile_heis qtune qconfirm graphs
+#        heis_pl profile_heis qtune qconfirm graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -87,13 +87,16 @@ heis() {  # the Heisenberg closed form: GPU parity (the Pallas kernels' first), 
     "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-9-2]" "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-6-1]" \
     > "$out/parity_heis.log" 2>&1; tail -12 "$out/parity_heis.log"
   timeout ${CIRCUIT_HEIS_S:-150} python3 experiments/bench_circuit.py --sections a,fused_lanes --batches-a 256 \
-    --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -12
+    --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
 }
-heis_bc() {  # larger batches and n, in program; then PennyLane's jax rows per call (its compile is ~45 s)
+heis_bc() {  # larger batches and n, in program; then heis_pl
   timeout ${CIRCUIT_HEIS_BC_S:-150} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \
     --kernel off --in-program 8 --out "$out/circuit_heis_bc.json" 2>&1 | quiet | tail -22
+  heis_pl
+}
+heis_pl() {  # PennyLane's jax rows against the closed forms, per call at B=256 (PennyLane's compile is ~45 s)
   timeout ${CIRCUIT_HEIS_PL_S:-150} python3 experiments/bench_circuit.py --sections a --batches-a 256 --no-gate-by-gate \
-    --kernel off --pennylane-batches 256 --out "$out/circuit_heis_pl.json" 2>&1 | quiet | tail -14
+    --kernel off --pennylane-batches 256 --out "$out/circuit_heis_pl.json" 2>&1 | quiet | tail -24
 }
 profile_heis() {  # classical against quantum with the Heisenberg closed form, same command
   # (HEIS_METHOD=heisenberg for XLA's fusion of it, heisenberg_kernel for its two-map kernels;
