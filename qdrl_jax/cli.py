@@ -13,10 +13,11 @@ import time
 import jax
 import numpy as np
 
-from qdrl_jax import networks
+from qdrl_jax import networks, quantum
 from qdrl_jax.checkpoint import Checkpointer, save_policy
 from qdrl_jax.config import ENV_DEFAULTS, Config
 from qdrl_jax.runlog import Progress, RunLog, completed_episodes, read_jsonl
+from qdrl_jax.sac import critic_qubits, resolve_qubits
 from qdrl_jax.train import make_train, with_env_defaults
 from qdrl_jax.validate import ConfigError, validate
 
@@ -91,6 +92,17 @@ def default_run_dir(config: Config) -> str:
     return os.path.join("runs", f"{config.env}-{config.kind}-{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
+def circuit_methods(config: Config, env) -> str:
+    """The simulator each circuit runs, as quantum.select_method resolves "auto" here."""
+    def method(n):
+        return quantum.select_method(n, config.n_layers) if config.circuit_method == "auto" else config.circuit_method
+
+    parts = [f"actor {method(resolve_qubits(config, env.observation_size)[0])}"] if config.quantum else []
+    if config.quantum_critic:
+        parts.append(f"critics {method(critic_qubits(config, env.observation_size, env.action_size))}")
+    return ", ".join(parts) + (" (auto)" if config.circuit_method == "auto" else "")
+
+
 def param_counts(state) -> dict:
     return {"actor": networks.count_params(state.sac.actor_params),
             "critic": networks.count_params(state.sac.critic_params)}
@@ -139,19 +151,12 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             json.dump(counts, f, indent=2)
         if config.quantum:
             from qdrl_jax.circuit_diagram import write_circuit_diagram
-            from qdrl_jax.sac import resolve_qubits
 
             n_qubits = resolve_qubits(config, trainer.env.observation_size)[0]
             write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params)
     log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
-    if config.quantum:  # "auto" depends on the backend (quantum.select_method): say what runs
-        from qdrl_jax import quantum
-        from qdrl_jax.sac import resolve_qubits
-
-        method = config.circuit_method
-        if method == "auto":
-            method = quantum.select_method(resolve_qubits(config, trainer.env.observation_size)[0], config.n_layers)
-        log(f"circuit simulator: {method}" + (" (auto)" if config.circuit_method == "auto" else ""))
+    if config.quantum or config.quantum_critic:  # "auto" depends on the backend: say what runs
+        log("circuit simulator: " + circuit_methods(config, trainer.env))
     log("parameters: " + "; ".join(f"{m} " + ", ".join(f"{k}={v:,}" for k, v in c.items()) for m, c in counts.items()))
 
     t0 = time.perf_counter()

@@ -9,13 +9,14 @@ import signal
 import subprocess
 import sys
 import time
+import types
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qdrl_jax import cli, train
+from qdrl_jax import cli, quantum, train
 from qdrl_jax.checkpoint import Checkpointer
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
@@ -65,6 +66,15 @@ def test_statevector_memory_estimate_refuses_with_numbers():
     with pytest.raises(ConfigError, match=r"needs about [\d.]+ GiB but the device has 1\.0 GiB"):
         validate(config, memory_bytes=2**30)
     validate(dataclasses.replace(config, batch_size=4, num_envs=4), memory_bytes=2**30)
+
+
+def test_run_names_the_circuit_simulator_auto_picks():
+    env = types.SimpleNamespace(observation_size=17, action_size=6)  # walker2d's sizes
+    both = dataclasses.replace(Config(), quantum=True, quantum_critic=True)
+    want = {n: quantum.select_method(n, both.n_layers) for n in (17, 17 + 6)}
+    assert cli.circuit_methods(both, env) == f"actor {want[17]}, critics {want[23]} (auto)"
+    fixed = dataclasses.replace(Config(), quantum=True, circuit_method="lightcone")
+    assert cli.circuit_methods(fixed, env) == "actor lightcone"
 
 
 def test_bad_flag_in_a_real_process_has_no_traceback(tmp_path):
