@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU measurements still owed (see BENCHMARKS.md) as named parts, run in the order given,
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
-#   bash experiments/gpu_session.sh brax quantum paper      (default: all parts below but qtune, qconfirm and graphs, in that order)
+#   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl profile_heis qtune qconfirm graphs
 # Run on the GPU machine from the repository root after the install line of
