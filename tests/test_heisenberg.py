@@ -161,3 +161,19 @@ def test_fused_lanes_is_checked():
         H.expvals(x, theta, lam, impl="xla", lanes=4)
     np.testing.assert_allclose(H.expvals(x, theta, lam, impl="pallas_fused", lanes=2),
                                H.expvals(x, theta, lam, impl="xla"), atol=2e-6)
+
+
+@pytest.mark.parametrize("impl", ["pallas", "pallas_fused"])
+def test_kernels_vmap_over_sweep_members(impl):
+    # a sweep vmaps the whole SAC over members, so theta and lam carry a member axis too
+    members = [random_inputs(9, 2, batch=5, seed=s) for s in range(3)]
+    theta, lam, x, c = (jnp.asarray(np.stack([m[k] for m in members]), jnp.float32) for k in range(4))
+
+    def grads(impl):
+        loss = lambda xx, t, l, cc: jnp.sum(H.expvals(xx, t, l, impl=impl) * cc)  # noqa: E731
+        return jax.jit(jax.vmap(jax.value_and_grad(loss, argnums=(0, 1, 2))))(x, theta, lam, c)
+
+    (v, g), (v_ref, g_ref) = grads(impl), grads("xla")
+    np.testing.assert_allclose(v, v_ref, atol=2e-5)
+    for a, b in zip(g, g_ref):
+        np.testing.assert_allclose(a, b, atol=2e-5)
