@@ -13,13 +13,13 @@ import time
 import jax
 import numpy as np
 
-from qdrl_jax import networks, quantum
+from qdrl_jax import networks
 from qdrl_jax.checkpoint import Checkpointer, save_policy
 from qdrl_jax.config import ENV_DEFAULTS, Config
 from qdrl_jax.runlog import Progress, RunLog, completed_episodes, read_jsonl
-from qdrl_jax.sac import critic_qubits, resolve_qubits
+from qdrl_jax.sac import resolve_qubits
 from qdrl_jax.train import make_train, with_env_defaults
-from qdrl_jax.validate import ConfigError, validate
+from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
 
 LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
 
@@ -92,14 +92,9 @@ def default_run_dir(config: Config) -> str:
     return os.path.join("runs", f"{config.env}-{config.kind}-{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
 
 
-def circuit_methods(config: Config, env) -> str:
+def circuit_methods(config: Config) -> str:
     """The simulator each circuit runs, as quantum.select_method resolves "auto" here."""
-    def method(n):
-        return quantum.select_method(n, config.n_layers) if config.circuit_method == "auto" else config.circuit_method
-
-    parts = [f"actor {method(resolve_qubits(config, env.observation_size)[0])}"] if config.quantum else []
-    if config.quantum_critic:
-        parts.append(f"critics {method(critic_qubits(config, env.observation_size, env.action_size))}")
+    parts = [f"{role} {circuit_method(config, n)}" for role, n in named_circuit_qubits(config)]
     return ", ".join(parts) + (" (auto)" if config.circuit_method == "auto" else "")
 
 
@@ -156,7 +151,7 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params)
     log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
     if config.quantum or config.quantum_critic:  # "auto" depends on the backend: say what runs
-        log("circuit simulator: " + circuit_methods(config, trainer.env))
+        log("circuit simulator: " + circuit_methods(config))
     log("parameters: " + "; ".join(f"{m} " + ", ".join(f"{k}={v:,}" for k, v in c.items()) for m, c in counts.items()))
 
     t0 = time.perf_counter()

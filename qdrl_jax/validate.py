@@ -56,15 +56,27 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
 
 def circuit_qubits(config: Config) -> list[int]:
     """Qubit counts of the circuits the config builds (actor and/or critic)."""
+    return [n for _, n in named_circuit_qubits(config)]
+
+
+def named_circuit_qubits(config: Config) -> list[tuple[str, int]]:
+    """("actor" | "critics", qubits) of each circuit the config builds."""
     from qdrl_jax.sac import critic_qubits, resolve_qubits
 
     obs_dim, act_dim = ENVS[config.env]
     sizes = []
     if config.quantum:
-        sizes.append(resolve_qubits(config, obs_dim)[0])
+        sizes.append(("actor", resolve_qubits(config, obs_dim)[0]))
     if config.quantum_critic:
-        sizes.append(critic_qubits(config, obs_dim, act_dim))
+        sizes.append(("critics", critic_qubits(config, obs_dim, act_dim)))
     return sizes
+
+
+def circuit_method(config: Config, n: int) -> str:
+    """The simulator a circuit of n qubits runs: config.circuit_method, "auto" resolved here."""
+    from qdrl_jax import quantum
+
+    return quantum.select_method(n, config.n_layers, "cz") if config.circuit_method == "auto" else config.circuit_method
 
 
 def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
@@ -73,9 +85,7 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
     for n in circuit_qubits(config):
         if not 1 <= n <= quantum.MAX_QUBITS:
             raise ConfigError(f"a circuit of {n} qubits is outside what the simulator supports (1..{quantum.MAX_QUBITS})")
-        method = config.circuit_method
-        if method == "auto":
-            method = quantum.select_method(n, config.n_layers, "cz")
+        method = circuit_method(config, n)
         if method == "lightcone_kernel":
             from qdrl_jax.quantum.lightcone_kernel import MAX_LAYERS, supports
 

@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import time
-import types
 
 import jax
 import jax.numpy as jnp
@@ -69,12 +68,11 @@ def test_statevector_memory_estimate_refuses_with_numbers():
 
 
 def test_run_names_the_circuit_simulator_auto_picks():
-    env = types.SimpleNamespace(observation_size=17, action_size=6)  # walker2d's sizes
-    both = dataclasses.replace(Config(), quantum=True, quantum_critic=True)
-    want = {n: quantum.select_method(n, both.n_layers) for n in (17, 17 + 6)}
-    assert cli.circuit_methods(both, env) == f"actor {want[17]}, critics {want[23]} (auto)"
+    both = dataclasses.replace(Config(), env="walker2d", quantum=True, quantum_critic=True)
+    want = {n: quantum.select_method(n, both.n_layers) for n in (17, 17 + 6)}  # walker2d's obs, obs + action
+    assert cli.circuit_methods(both) == f"actor {want[17]}, critics {want[23]} (auto)"
     fixed = dataclasses.replace(Config(), quantum=True, circuit_method="lightcone")
-    assert cli.circuit_methods(fixed, env) == "actor lightcone"
+    assert cli.circuit_methods(fixed) == "actor lightcone"
 
 
 def test_bad_flag_in_a_real_process_has_no_traceback(tmp_path):
