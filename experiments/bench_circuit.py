@@ -247,21 +247,17 @@ def write_json(args, rows, bw):
     Path(args.out).write_text(json.dumps(dict(meta=meta, results=rows), indent=1))
 
 
+SPEEDUPS = [("pennylane", "statevector"), ("statevector", "lightcone"), ("statevector", "heisenberg"),
+            ("statevector", "heisenberg_kernel"), ("statevector", "heisenberg_fused"), ("pennylane", "heisenberg"),
+            ("pennylane", "heisenberg_kernel"), ("statevector", "lightcone_kernel")]  # (slower, faster) of section a
+
+
 def summary(rows, n):
     t = {(r["method"], r["B"], r["pass_"]): r.get("time_ms") for r in rows if r["section"] == "a" and r["n"] == n}
     for B in sorted({r["B"] for r in rows if r["section"] == "a"}):
         for p in ("fwd", "fwd+bwd"):
-            s, pl, lcn, hs, hk, hf, lck = (t.get((m, B, p)) for m in ("statevector", "pennylane", "lightcone",
-                                                                       "heisenberg", "heisenberg_kernel",
-                                                                       "heisenberg_fused", "lightcone_kernel"))
-            parts = [f"pennylane/statevector = {pl / s:7.1f}x"] if s and pl else []
-            parts += [f"statevector/lightcone = {s / lcn:7.1f}x"] if s and lcn else []
-            parts += [f"statevector/heisenberg = {s / hs:7.1f}x"] if s and hs else []
-            parts += [f"statevector/heisenberg_kernel = {s / hk:7.1f}x"] if s and hk else []
-            parts += [f"statevector/heisenberg_fused = {s / hf:7.1f}x"] if s and hf else []
-            parts += [f"pennylane/heisenberg = {pl / hs:7.1f}x"] if pl and hs else []
-            parts += [f"pennylane/heisenberg_kernel = {pl / hk:7.1f}x"] if pl and hk else []
-            parts += [f"statevector/lightcone_kernel = {s / lck:7.1f}x"] if s and lck else []
+            parts = [f"{slow}/{fast} = {t[slow, B, p] / t[fast, B, p]:7.1f}x" for slow, fast in SPEEDUPS
+                     if t.get((slow, B, p)) and t.get((fast, B, p))]
             if parts:
                 print(f"  B={B:5d} {p:8}: " + ",  ".join(parts))
 
