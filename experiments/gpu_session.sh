@@ -3,7 +3,7 @@
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
-#        heis_pl profile_heis qtune qconfirm graphs
+#        heis_pl heis_quick profile_heis qtune qconfirm graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -88,6 +88,16 @@ heis() {  # the Heisenberg closed form: GPU parity (the Pallas kernels' first), 
     > "$out/parity_heis.log" 2>&1; tail -12 "$out/parity_heis.log"
   timeout ${CIRCUIT_HEIS_S:-150} python3 experiments/bench_circuit.py --sections a,fused_lanes --batches-a 256 \
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
+}
+heis_quick() {  # the owed closed-form figures in ~4 min, for a call with little device time left:
+  # float32 parity of both kernels at n=17, L=2 (no x64 compiles), section a at B=256 in program
+  # (fused statevector and every closed form in one table), then the SAC profile
+  timeout ${PARITY_QUICK_S:-60} python3 -m pytest -q -p no:cacheprovider \
+    "tests/test_heisenberg.py::test_pallas_float32_matches_xla" > "$out/parity_heis_f32.log" 2>&1
+  tail -3 "$out/parity_heis_f32.log"
+  timeout ${CIRCUIT_HEIS_S:-150} python3 experiments/bench_circuit.py --sections a --batches-a 256 \
+    --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
+  profile_heis
 }
 heis_bc() {  # larger batches and n, in program; then heis_pl
   timeout ${CIRCUIT_HEIS_BC_S:-150} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \
