@@ -89,15 +89,15 @@ heis() {  # the Heisenberg closed form: GPU parity (the Pallas kernels' first), 
   timeout ${CIRCUIT_HEIS_S:-150} python3 experiments/bench_circuit.py --sections a,fused_lanes --batches-a 256 \
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
 }
-heis_quick() {  # the owed closed-form figures in ~4 min, for a call with little device time left:
+heis_quick() {  # the owed closed-form figures within 60 + 100 + 120 s, for a call with little device time left:
   # float32 parity of both kernels at n=17, L=2 (no x64 compiles), section a at B=256 in program
   # (fused statevector and every closed form in one table), then the SAC profile
   timeout ${PARITY_QUICK_S:-60} python3 -m pytest -q -p no:cacheprovider \
     "tests/test_heisenberg.py::test_pallas_float32_matches_xla" > "$out/parity_heis_f32.log" 2>&1
   tail -3 "$out/parity_heis_f32.log"
-  timeout ${CIRCUIT_HEIS_S:-150} python3 experiments/bench_circuit.py --sections a --batches-a 256 \
+  timeout ${CIRCUIT_HEIS_S:-100} python3 experiments/bench_circuit.py --sections a --batches-a 256 \
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
-  profile_heis
+  PROFILE_S=${PROFILE_S:-120} profile_heis  # both kinds' profile took ~94 s on an H200 (light cone)
 }
 heis_bc() {  # larger batches and n, in program; then heis_pl
   timeout ${CIRCUIT_HEIS_BC_S:-150} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \
