@@ -86,7 +86,10 @@ heis() {  # the Heisenberg closed form: GPU parity (the Pallas kernels' first), 
     "$t::test_pallas_float32_matches_xla" "$t::test_float32_jit_and_vmap" \
     "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-9-2]" "$t::test_pallas_kernels_equal_xla_autodiff[pallas_fused-6-1]" \
     > "$out/parity_heis.log" 2>&1; tail -12 "$out/parity_heis.log"
-  timeout ${CIRCUIT_HEIS_S:-150} python3 experiments/bench_circuit.py --sections a,fused_lanes --batches-a 256 \
+  heis_circuit a,fused_lanes 150
+}
+heis_circuit() {  # bench sections $1 at B=256 in program, default limit $2 s (CIRCUIT_HEIS_S overrides)
+  timeout ${CIRCUIT_HEIS_S:-$2} python3 experiments/bench_circuit.py --sections $1 --batches-a 256 \
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
 }
 heis_quick() {  # the owed closed-form figures within 60 + 100 + 120 s, for a call with little device time left:
@@ -95,8 +98,7 @@ heis_quick() {  # the owed closed-form figures within 60 + 100 + 120 s, for a ca
   timeout ${PARITY_QUICK_S:-60} python3 -m pytest -q -p no:cacheprovider \
     "tests/test_heisenberg.py::test_pallas_float32_matches_xla" > "$out/parity_heis_f32.log" 2>&1
   tail -3 "$out/parity_heis_f32.log"
-  timeout ${CIRCUIT_HEIS_S:-100} python3 experiments/bench_circuit.py --sections a --batches-a 256 \
-    --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
+  heis_circuit a 100
   PROFILE_S=${PROFILE_S:-120} profile_heis  # both kinds' profile took ~94 s on an H200 (light cone)
 }
 heis_bc() {  # larger batches and n, in program; then heis_pl
