@@ -92,14 +92,15 @@ heis_circuit() {  # bench sections $1 at B=256 in program, default limit $2 s (C
   timeout ${CIRCUIT_HEIS_S:-$2} python3 experiments/bench_circuit.py --sections $1 --batches-a 256 \
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
 }
-heis_quick() {  # the owed closed-form figures within 60 + 100 + 120 s, for a call with little device time left:
+heis_quick() {  # what the closed form still owes after 2026-12-15, within 60 + 100 + 150 s:
   # float32 parity of both kernels at n=17, L=2 (no x64 compiles), section a at B=256 in program
-  # (fused statevector and every closed form in one table), then the SAC profile
+  # (fused statevector and every closed form in one table), then PennyLane per call beside them.
+  # The SAC profile needs a call of its own: profile_heis, ~330 s for both kinds on an H100.
   timeout ${PARITY_QUICK_S:-60} python3 -m pytest -q -p no:cacheprovider \
     "tests/test_heisenberg.py::test_pallas_float32_matches_xla" > "$out/parity_heis_f32.log" 2>&1
   tail -3 "$out/parity_heis_f32.log"
   heis_circuit a 100
-  PROFILE_S=${PROFILE_S:-120} profile_heis  # both kinds' profile took ~94 s on an H200 (light cone)
+  heis_pl
 }
 heis_bc() {  # larger batches and n, in program; then heis_pl
   timeout ${CIRCUIT_HEIS_BC_S:-150} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \
@@ -112,7 +113,8 @@ heis_pl() {  # PennyLane's jax rows against the closed forms, per call at B=256 
 }
 profile_heis() {  # classical against quantum with the Heisenberg closed form, same command
   # (HEIS_METHOD=heisenberg for XLA's fusion of it, heisenberg_kernel for its two-map kernels;
-  # the default is its one-kernel-each-way form)
+  # the default is its one-kernel-each-way form). On an H100 (2026-12-15) the classical kind alone
+  # took ~200 s (a 200 s limit cut the quantum one) and the quantum kind alone ~125 s.
   timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll \
     --overrides "{\"buffer_size\": 20000, \"learning_starts\": 1024, \"circuit_method\": \"${HEIS_METHOD:-heisenberg_fused}\"}" \
     --out "$out/profile_${HEIS_METHOD:-heisenberg_fused}.json" 2>&1 | quiet | tail -16
@@ -151,7 +153,17 @@ sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequentia
     --out "$out/sweep_quantum.json" 2>&1 | quiet | tail -8
 }
 
-nvidia-smi --query-gpu=name --format=csv,noheader
-for part in "${@:-parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep}"; do
-  for p in $part; do echo "== $p ($(date +%T))"; $p; done
+# The parity parts' test files import PennyLane and skip as whole modules without it ("found no
+# collectors" for each test id), and the PennyLane bench rows go missing: on 2026-12-15 a call
+# installed ../shared/device/wheels.sh's wheels alone (no termcolor) and lost both. Stop first.
+needs_pennylane=" parity heis heis_quick heis_pl circuit_a "
+parts="${*:-parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep}"
+for p in $parts; do
+  if [[ $needs_pennylane == *" $p "* ]] && ! python3 -c "import pennylane" 2>/dev/null; then
+    echo "part $p needs pennylane, which does not import here: install the wheels of experiments/gpu_wheels.sh" >&2
+    exit 2
+  fi
 done
+
+nvidia-smi --query-gpu=name --format=csv,noheader
+for p in $parts; do echo "== $p ($(date +%T))"; $p; done

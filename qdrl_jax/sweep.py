@@ -34,7 +34,7 @@ from qdrl_jax.config import ENV_DEFAULTS, VMAPPABLE, Config
 from qdrl_jax.runlog import RunLog, completed_episodes
 from qdrl_jax.sac import default_hparams
 from qdrl_jax.train import make_train, with_env_defaults
-from qdrl_jax.validate import ConfigError, validate
+from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
 
 LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
 SUMMARY_METRICS = ("final_eval_return", "avg_return", "max_return", "episodes", "forward_velocity")
@@ -217,6 +217,28 @@ class _MemberLog:
         }
 
 
+PALLAS_METHODS = frozenset({"heisenberg_kernel", "heisenberg_fused", "lightcone_kernel"})
+
+
+def shardable_circuits(config: Config, member_count: int, devices=None, log=print) -> Config:
+    """config, with "auto" resolved to the light cone where members are sharded over several devices
+    and it would otherwise pick a Pallas kernel: XLA's SPMD partitioner cannot split a kernel (one
+    opaque custom call), so it would gather the kernel's inputs and run every member's circuits
+    on every device. The light cone is plain XLA and partitions. An explicit Pallas method is
+    kept, with a warning."""
+    n_devices = len(sharding.usable_devices(member_count, devices))
+    methods = {circuit_method(config, n) for _, n in named_circuit_qubits(config)}
+    if n_devices < 2 or not methods & PALLAS_METHODS:
+        return config
+    if config.circuit_method == "auto" and methods <= PALLAS_METHODS | {"lightcone"}:
+        log(f"circuit simulator: lightcone instead of {', '.join(sorted(methods & PALLAS_METHODS))}, since "
+            f"the members are sharded over {n_devices} devices and a Pallas kernel does not partition")
+        return dataclasses.replace(config, circuit_method="lightcone")
+    log(f"warning: --circuit-method {config.circuit_method} runs Pallas kernels, which XLA does not partition "
+        f"over the {n_devices} devices: each runs every member's circuits (--circuit-method lightcone shards)")
+    return config
+
+
 def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,
               checkpoints: bool = True, command: list | None = None, log=print, progress=None,
               sweep: Sweep | None = None, devices=None) -> dict:
@@ -230,6 +252,8 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
     out_dir = config.out or os.path.join("runs", f"sweep-{config.env}-{config.kind}-{time.strftime('%Y%m%d-%H%M%S')}")
     if any(os.path.exists(os.path.join(out_dir, p)) for p in ("sweep.json", "members")):
         raise SweepError(f"{out_dir} already holds a sweep; choose another --out")
+    if sweep is None:
+        config = shardable_circuits(config, len(plan(config, dict(grid or {}), list(seeds))), devices, log)
     sweep = sweep or make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
     config = dataclasses.replace(sweep.config, out=out_dir)
     grid = {k: list(dict.fromkeys(m.swept[k] for m in sweep.members)) for k in sweep.members[0].swept}

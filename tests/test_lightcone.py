@@ -109,7 +109,7 @@ def test_cnot_is_rejected_and_auto_selection():
     t, l, x = jnp.zeros((3, 9, 3)), jnp.zeros((2, 9)), jnp.zeros((1, 9))
     with pytest.raises(ValueError, match="CZ"):
         Q.expvals(x, t, l, method="lightcone", entangler="cnot")
-    for backend in ("cpu", "gpu"):
+    for backend in ("cpu", "gpu", "tpu"):
         closed = Q.AUTO_CLOSED_FORM.get(backend, "lightcone")
         assert Q.select_method(17, 2, "cz", backend) == closed
         assert Q.select_method(6, 2, "cz", backend) == closed
@@ -119,6 +119,8 @@ def test_cnot_is_rejected_and_auto_selection():
         assert Q.select_method(17, 2, "cnot", backend) == "statevector"
         assert Q.select_method(30, 15, "cz", backend) == "statevector"  # too big: expvals raises, not select
     assert Q.select_method(17, 2, "cz", "cpu") == "heisenberg"
+    assert Q.select_method(17, 2, "cz", "gpu") == "heisenberg_fused"  # both measured fastest, exact there
+    assert Q.select_method(17, 2, "cz", "tpu") == "lightcone"  # no closed form checked on it
     with pytest.raises(ValueError, match="entangler"):
         Q.select_method(9, 2, "iswap")
     n = Q.MAX_STATEVECTOR_QUBITS + 1

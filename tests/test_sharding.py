@@ -78,3 +78,23 @@ def test_two_processes_see_one_global_mesh():
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, err[-2000:]
         assert out.split() == ["2", "4", "2", "4"]
+
+
+def test_sharded_sweeps_keep_pallas_kernels_out_of_auto(monkeypatch):
+    # XLA cannot partition a Pallas kernel, so "auto" must not pick one for members spread over
+    # devices; here the CPU's closed form stands in for the GPU's fused kernel
+    from qdrl_jax import quantum
+    from qdrl_jax.config import Config
+    from qdrl_jax.sweep import shardable_circuits
+
+    monkeypatch.setitem(quantum.AUTO_CLOSED_FORM, "cpu", "heisenberg_fused")
+    config, two, lines = Config(env="walker2d", quantum=True), [object(), object()], []
+    assert shardable_circuits(config, 4, two, lines.append).circuit_method == "lightcone"
+    assert "lightcone instead of heisenberg_fused" in lines[-1]
+    assert shardable_circuits(config, 4, two[:1], lines.append) == config  # one device: the kernel stays
+    assert shardable_circuits(config, 3, two, lines.append) == config  # 3 members use one of the two
+    explicit = Config(env="walker2d", quantum=True, circuit_method="heisenberg_kernel")
+    assert shardable_circuits(explicit, 4, two, lines.append) == explicit
+    assert lines[-1].startswith("warning: --circuit-method heisenberg_kernel")
+    monkeypatch.setitem(quantum.AUTO_CLOSED_FORM, "cpu", "heisenberg")
+    assert shardable_circuits(config, 4, two, lines.append) == config  # plain XLA partitions

@@ -12,9 +12,8 @@ method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS), "lightcon
 per-qubit backward light cone, CZ only, n <= MAX_QUBITS), "heisenberg" (the same light cone in
 closed form: Z_i pulled back as Pauli strings, real elementwise arithmetic; CZ only, 1 <= L <= 2,
 2L+1 <= n; the fastest on a CPU), "heisenberg_kernel" (the same with each elementwise map and
-its VJP as one Pallas kernel; the fastest on an H100, its L=2 GPU parity run still owed:
-BENCHMARKS.md), "heisenberg_fused" (the same as one Pallas kernel forward and one backward,
-XLA's glue folded in; fewer launches than "heisenberg_kernel", not yet timed on a GPU),
+its VJP as one Pallas kernel), "heisenberg_fused" (the same as one Pallas kernel forward and
+one backward, XLA's glue folded in; the fastest forward+backward on an H100: BENCHMARKS.md),
 "lightcone_kernel" (the same light cone as one Pallas kernel per pass, float32, 1 <= L <= 2
 and 2L+1 < n; experimental: on an H100 its forward was no faster than "lightcone" and its L=2
 backward slow to compile, as on a CPU, where Pallas interprets it; BENCHMARKS.md) or "auto"
@@ -43,8 +42,9 @@ __all__ = ["expvals", "expvals_gate_by_gate", "select_method", "AUTO_CLOSED_FORM
 
 
 # What "auto" runs for a closed-form-sized circuit, per backend: measured fastest forward+backward
-# at n=17, L=2, B=256 (BENCHMARKS.md). Other backends get the light cone.
-AUTO_CLOSED_FORM = {"cpu": "heisenberg"}
+# at n=17, L=2, B=256, once exact against a reference on that backend (BENCHMARKS.md; "gpu" is
+# jax's name for CUDA). Other backends get the light cone.
+AUTO_CLOSED_FORM = {"cpu": "heisenberg", "gpu": "heisenberg_fused"}
 
 
 def select_method(n, L, entangler="cz", backend=None):
