@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qdrl_jax import networks, sharding, stats
+from qdrl_jax import networks, quantum, sharding, stats
 from qdrl_jax.config import ENV_DEFAULTS, VMAPPABLE, Config
 from qdrl_jax.runlog import RunLog, completed_episodes
 from qdrl_jax.sac import default_hparams
@@ -217,9 +217,6 @@ class _MemberLog:
         }
 
 
-PALLAS_METHODS = frozenset({"heisenberg_kernel", "heisenberg_fused", "lightcone_kernel"})
-
-
 def shardable_circuits(config: Config, member_count: int, devices=None, log=print) -> Config:
     """config, with "auto" resolved to the light cone where members are sharded over several devices
     and it would otherwise pick a Pallas kernel: XLA's SPMD partitioner cannot split a kernel (one
@@ -228,10 +225,10 @@ def shardable_circuits(config: Config, member_count: int, devices=None, log=prin
     kept, with a warning."""
     n_devices = len(sharding.usable_devices(member_count, devices))
     methods = {circuit_method(config, n) for _, n in named_circuit_qubits(config)}
-    if n_devices < 2 or not methods & PALLAS_METHODS:
+    if n_devices < 2 or not methods & quantum.PALLAS_METHODS:
         return config
-    if config.circuit_method == "auto" and methods <= PALLAS_METHODS | {"lightcone"}:
-        log(f"circuit simulator: lightcone instead of {', '.join(sorted(methods & PALLAS_METHODS))}, since "
+    if config.circuit_method == "auto" and methods <= quantum.PALLAS_METHODS | {"lightcone"}:
+        log(f"circuit simulator: lightcone instead of {', '.join(sorted(methods & quantum.PALLAS_METHODS))}, since "
             f"the members are sharded over {n_devices} devices and a Pallas kernel does not partition")
         return dataclasses.replace(config, circuit_method="lightcone")
     log(f"warning: --circuit-method {config.circuit_method} runs Pallas kernels, which XLA does not partition "
@@ -254,7 +251,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         raise SweepError(f"{out_dir} already holds a sweep; choose another --out")
     if sweep is None:
         config = shardable_circuits(config, len(plan(config, dict(grid or {}), list(seeds))), devices, log)
-    sweep = sweep or make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
+        sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
     config = dataclasses.replace(sweep.config, out=out_dir)
     grid = {k: list(dict.fromkeys(m.swept[k] for m in sweep.members)) for k in sweep.members[0].swept}
     seeds = list(dict.fromkeys(m.seed for m in sweep.members))

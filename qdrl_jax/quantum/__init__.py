@@ -36,9 +36,11 @@ MAX_QUBITS = 1024
 METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_kernel", "heisenberg_fused",
            "lightcone_kernel")
 ENTANGLERS = ("cz", "cnot")
+# Methods that run as Pallas kernels: opaque custom calls on a GPU, which XLA cannot partition.
+PALLAS_METHODS = frozenset({"heisenberg_kernel", "heisenberg_fused", "lightcone_kernel"})
 
-__all__ = ["expvals", "expvals_gate_by_gate", "select_method", "AUTO_CLOSED_FORM", "param_shapes", "init_params",
-           "statevector_bytes", "MAX_STATEVECTOR_QUBITS", "MAX_QUBITS"]
+__all__ = ["expvals", "expvals_gate_by_gate", "select_method", "AUTO_CLOSED_FORM", "PALLAS_METHODS", "param_shapes",
+           "init_params", "statevector_bytes", "MAX_STATEVECTOR_QUBITS", "MAX_QUBITS"]
 
 
 # What "auto" runs for a closed-form-sized circuit, per backend: measured fastest forward+backward
