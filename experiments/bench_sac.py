@@ -171,17 +171,23 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
             return jax.lax.scan(body, 0.0, (batches, keys))[0]
         return time_fn(run, state.sac) / g
 
-    def actor_grad(s, batch, key):
-        obs = batch.obs
+    def leaf_sum(tree):  # every leaf, so that XLA cannot drop the gradients of the others
+        return sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(tree))
 
+    def actor_grad(s, batch, key):
         def loss(p):
-            mean, log_std = sac.actor.apply(p, obs)
+            mean, log_std = sac.actor.apply(p, batch.obs)
             return jnp.sum(mean) + jnp.sum(log_std)
-        return jnp.sum(jax.tree_util.tree_leaves(jax.grad(loss)(s.actor_params))[0])
+        return leaf_sum(jax.grad(loss)(s.actor_params))
 
     def critic_grad(s, batch, key):
         loss = lambda p: jnp.sum(sac.critic.apply(p, batch.obs, batch.action))  # noqa: E731
-        return jnp.sum(jax.tree_util.tree_leaves(jax.grad(loss)(s.critic_params))[0])
+        return leaf_sum(jax.grad(loss)(s.critic_params))
+
+    def actor_update(s, batch, key):  # the actor's share of an update, as sac.update runs it
+        eps = jax.random.normal(key, (2,) + batch.action.shape, batch.action.dtype)
+        params, _, loss = sac.actor_update(s, batch, eps[0], eps[1])
+        return leaf_sum(params) + loss
 
     def pass_kernels(loss_of):
         batch, key = jax.tree_util.tree_map(lambda x: x[0], batches), keys[0]
@@ -202,15 +208,17 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
         "kernels_per_update": kernel_count(one_update.compile()),
         "actor_fwd_bwd_per_update_s": one_loss(actor_grad),
         "critic_fwd_bwd_per_update_s": one_loss(critic_grad),
+        "actor_update_per_update_s": one_loss(actor_update),
         "actor_fwd_bwd_kernels": pass_kernels(actor_grad),
         "critic_fwd_bwd_kernels": pass_kernels(critic_grad),
+        "actor_update_kernels": pass_kernels(actor_update),
     }
 
 
 def mode_profile(args) -> dict:
     overrides = json.loads(args.overrides)
     # Each unroll compiles a whole chunk (~1 min on a GPU): never the same one twice.
-    unrolls = tuple(dict.fromkeys(int(u) for u in args.unrolls.split(",")))
+    unrolls = tuple(dict.fromkeys(int(u) for u in args.unrolls.split(",") if u))
     kinds = [k for k in args.kinds.split(",") if k]
     if set(kinds) - {"classical", "quantum"}:
         raise SystemExit("--kinds takes classical and/or quantum")
@@ -238,7 +246,7 @@ def main() -> None:
     parser.add_argument("--evals", type=int, default=10)
     parser.add_argument("--seconds", type=float, default=float("inf"), help="training-time budget (quantum)")
     parser.add_argument("--overrides", default="{}", help="JSON dict of Config overrides")
-    parser.add_argument("--unrolls", default="1,8", help="update_unroll values timed by profile")
+    parser.add_argument("--unrolls", default="1,8", help="update_unroll values whose full step profile times (empty: none)")
     parser.add_argument("--kinds", default="classical,quantum", help="actor kinds profiled, in this order")
     parser.add_argument("--out", default="bench_out/sac.json")
     args = parser.parse_args()

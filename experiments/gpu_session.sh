@@ -3,7 +3,7 @@
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
-#        heis_pl heis_quick profile_heis qtune qconfirm graphs
+#        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -99,6 +99,9 @@ heis_quick() {  # what the closed form still owes after 2026-12-15, within 60 + 
   timeout ${PARITY_QUICK_S:-60} python3 -m pytest -q -p no:cacheprovider \
     "tests/test_heisenberg.py::test_pallas_float32_matches_xla" > "$out/parity_heis_f32.log" 2>&1
   tail -3 "$out/parity_heis_f32.log"
+  pl_ratio
+}
+pl_ratio() {  # issue 8's PennyLane target on one card (~250 s): section a in program, then PennyLane per call
   heis_circuit a 100
   heis_pl
 }
@@ -114,8 +117,9 @@ heis_pl() {  # PennyLane's jax rows against the closed forms, per call at B=256 
 profile_heis() {  # classical against quantum with the Heisenberg closed form, same command
   # (HEIS_METHOD=heisenberg for XLA's fusion of it, heisenberg_kernel for its two-map kernels;
   # the default is its one-kernel-each-way form). On an H100 (2026-12-15) the classical kind alone
-  # took ~200 s (a 200 s limit cut the quantum one) and the quantum kind alone ~125 s.
-  timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls $unroll \
+  # took ~200 s (a 200 s limit cut the quantum one) and the quantum kind alone ~125 s, each
+  # with a minute of it compiling the full step: PROFILE_UNROLLS= (empty) skips that row.
+  timeout ${PROFILE_S:-330} python3 experiments/bench_sac.py profile --unrolls "${PROFILE_UNROLLS-$unroll}" \
     --overrides "{\"buffer_size\": 20000, \"learning_starts\": 1024, \"circuit_method\": \"${HEIS_METHOD:-heisenberg_fused}\"}" \
     --out "$out/profile_${HEIS_METHOD:-heisenberg_fused}.json" 2>&1 | quiet | tail -16
 }
@@ -156,7 +160,7 @@ sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequentia
 # The parity parts' test files import PennyLane and skip as whole modules without it ("found no
 # collectors" for each test id), and the PennyLane bench rows go missing: on 2026-12-15 a call
 # installed ../shared/device/wheels.sh's wheels alone (no termcolor) and lost both. Stop first.
-needs_pennylane=" parity heis heis_quick heis_pl circuit_a "
+needs_pennylane=" parity heis heis_quick heis_pl pl_ratio circuit_a "
 parts="${*:-parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep}"
 for p in $parts; do
   if [[ $needs_pennylane == *" $p "* ]] && ! python3 -c "import pennylane" 2>/dev/null; then

@@ -37,11 +37,16 @@ class SAC(NamedTuple):
     deterministic_policy: Callable  # (state, obs) -> tanh(mean), for evaluation
     update: Callable  # (state, batch, key) -> (state, metrics)
     update_many: Callable  # (state, batches [G, B, ...], key, unroll) -> (state, mean metrics)
+    actor_update: Callable  # (state, batch, eps_actor, eps_next) -> (actor params, actor opt, loss)
     actor: Any
     critic: Any
 
 
 METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
+
+
+def weighted_mean(weight, x):
+    return jnp.sum(weight * x) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
 def default_hparams(config: Config) -> dict[str, jax.Array]:
@@ -129,48 +134,66 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
     def normalize_batch(state, batch: Transition) -> Transition:
         return batch.replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
 
+    def policy_pass(actor_params, obs, next_obs, eps_actor, eps_next):
+        """Actions and log-probs for obs and next_obs, with the vjp that pulls the obs half back.
+
+        One actor pass over [obs; next_obs] serves both the target (next half, no gradient) and
+        the actor loss (obs half): actor params do not change between the two, and at these batch
+        sizes a pass costs its kernel launches, not its rows.
+        """
+        b = obs.shape[0]
+        (both_action, both_logp), policy_vjp = jax.vjp(
+            lambda p: networks.tanh_gaussian(*distribution(p, jnp.concatenate([obs, next_obs])),
+                                             jnp.concatenate([eps_actor, eps_next])),
+            actor_params)
+        return (both_action[:b], both_logp[:b]), (both_action[b:], both_logp[b:]), policy_vjp
+
+    def actor_step(state: SACState, critic_params, obs, weight, pass_out):
+        """The actor's gradient step against the given critics, from a policy_pass."""
+        (action, logp), (next_action, next_logp), policy_vjp = pass_out
+        alpha = jnp.exp(state.log_alpha)
+
+        def actor_loss(action, logp):
+            return weighted_mean(weight, alpha * logp - jnp.min(critic.apply(critic_params, obs, action), axis=0))
+
+        a_loss, (d_action, d_logp) = jax.value_and_grad(actor_loss, argnums=(0, 1))(action, logp)
+        (a_grad,) = policy_vjp((jnp.concatenate([d_action, jnp.zeros_like(next_action)]),
+                                jnp.concatenate([d_logp, jnp.zeros_like(next_logp)])))
+        a_updates, actor_opt = actor_tx(state.hparams, state.actor_params).update(
+            a_grad, state.actor_opt, state.actor_params)
+        return optax.apply_updates(state.actor_params, a_updates), actor_opt, a_loss
+
+    def actor_update(state: SACState, batch: Transition, eps_actor, eps_next):
+        """The actor's share of an update alone (its pass, loss and optimiser step), for profiling."""
+        out = policy_pass(state.actor_params, batch.obs, batch.next_obs, eps_actor, eps_next)
+        return actor_step(state, state.critic_params, batch.obs, batch.valid, out)
+
     def update_normalized(state: SACState, batch: Transition, eps_next, eps_actor):
         """One SAC update on an already normalised batch, with the policy noise given."""
         hp = state.hparams
         obs, next_obs = batch.obs, batch.next_obs
         weight = batch.valid
-        wmean = lambda x: jnp.sum(weight * x) / jnp.maximum(jnp.sum(weight), 1.0)  # noqa: E731
         alpha = jnp.exp(state.log_alpha)
 
-        # One actor pass over [obs; next_obs] serves both the target (next half, no gradient) and
-        # the actor loss (obs half, pulled back through the vjp): actor params do not change
-        # between the two, and at these batch sizes a pass costs its kernel launches, not its rows.
-        b = obs.shape[0]
-        (both_action, both_logp), policy_vjp = jax.vjp(
-            lambda p: networks.tanh_gaussian(*distribution(p, jnp.concatenate([obs, next_obs])),
-                                             jnp.concatenate([eps_actor, eps_next])),
-            state.actor_params)
-        action, logp, next_action, next_logp = both_action[:b], both_logp[:b], both_action[b:], both_logp[b:]
+        pass_out = policy_pass(state.actor_params, obs, next_obs, eps_actor, eps_next)
+        (_, logp), (next_action, next_logp), _ = pass_out
         next_q = jnp.min(critic.apply(state.target_critic_params, next_obs, next_action), axis=0)
         bootstrap = hp["gamma"] * (1.0 - batch.terminated) * (next_q - alpha * next_logp)
         target = jax.lax.stop_gradient(hp["reward_scale"] * batch.reward + bootstrap)
 
         def critic_loss(params):
             q = critic.apply(params, obs, batch.action)
-            return 0.5 * wmean(jnp.sum((q - target) ** 2, axis=0)), jnp.mean(q)
+            return 0.5 * weighted_mean(weight, jnp.sum((q - target) ** 2, axis=0)), jnp.mean(q)
 
         (c_loss, q_mean), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(state.critic_params)
         c_updates, critic_opt = critic_tx(hp).update(c_grad, state.critic_opt, state.critic_params)
         critic_params = optax.apply_updates(state.critic_params, c_updates)
 
         # The actor loss sees the updated critics (as in CleanRL and SB3).
-        def actor_loss(action, logp):
-            return wmean(alpha * logp - jnp.min(critic.apply(critic_params, obs, action), axis=0))
-
-        a_loss, (d_action, d_logp) = jax.value_and_grad(actor_loss, argnums=(0, 1))(action, logp)
-        (a_grad,) = policy_vjp((jnp.concatenate([d_action, jnp.zeros_like(next_action)]),
-                                jnp.concatenate([d_logp, jnp.zeros_like(next_logp)])))
-        tx = actor_tx(hp, state.actor_params)
-        a_updates, actor_opt = tx.update(a_grad, state.actor_opt, state.actor_params)
-        actor_params = optax.apply_updates(state.actor_params, a_updates)
+        actor_params, actor_opt, a_loss = actor_step(state, critic_params, obs, weight, pass_out)
 
         entropy_gap = jax.lax.stop_gradient(logp + target_entropy)
-        alpha_loss_fn = lambda la: -wmean(la * entropy_gap)  # noqa: E731
+        alpha_loss_fn = lambda la: -weighted_mean(weight, la * entropy_gap)  # noqa: E731
         al_loss, al_grad = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
         al_updates, alpha_opt = alpha_tx(hp).update(al_grad, state.alpha_opt)
         log_alpha = state.log_alpha + al_updates
@@ -183,7 +206,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         )
         metrics = {
             "critic_loss": c_loss, "actor_loss": a_loss, "alpha_loss": al_loss,
-            "alpha": jnp.exp(log_alpha), "entropy": -wmean(logp), "q_mean": q_mean,
+            "alpha": jnp.exp(log_alpha), "entropy": -weighted_mean(weight, logp), "q_mean": q_mean,
         }
         return new_state, metrics
 
@@ -214,4 +237,4 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         return update_many(state, one, key)
 
     return SAC(init=init, policy=policy, deterministic_policy=deterministic_policy,
-               update=update, update_many=update_many, actor=actor, critic=critic)
+               update=update, update_many=update_many, actor_update=actor_update, actor=actor, critic=critic)
