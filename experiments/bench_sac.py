@@ -155,43 +155,45 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     sac, g, steps = trainer.sac, config.updates_per_step, config.steps_per_chunk
     batches = replay.sample(state.buffer, jax.random.PRNGKey(1), (g, config.batch_size))
-    keys = jax.random.split(jax.random.PRNGKey(2), g)
+    key = jax.random.PRNGKey(2)
+    # The policy noise of every update, drawn up front as update_many draws it: [g, 2, B, A].
+    noise = jax.random.normal(key, (g, 2) + batches.action.shape[1:], batches.action.dtype)
 
     @jax.jit
     def updates(sac_state):
-        return sac.update_many(sac_state, batches, keys[0])[0]
+        return sac.update_many(sac_state, batches, key)[0]
 
-    one_update = jax.jit(sac.update).lower(state.sac, jax.tree_util.tree_map(lambda x: x[0], batches), keys[0])
+    one_update = jax.jit(sac.update).lower(state.sac, jax.tree_util.tree_map(lambda x: x[0], batches), key)
 
     def one_loss(loss_of):
         @jax.jit
         def run(sac_state):
-            def body(carry, bk):
-                return carry + loss_of(sac_state, *bk), None
-            return jax.lax.scan(body, 0.0, (batches, keys))[0]
+            def body(carry, xs):
+                return carry + loss_of(sac_state, *xs), None
+            return jax.lax.scan(body, 0.0, (batches, noise))[0]
         return time_fn(run, state.sac) / g
 
     def leaf_sum(tree):  # every leaf, so that XLA cannot drop the gradients of the others
         return sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(tree))
 
-    def actor_grad(s, batch, key):
+    def actor_grad(s, batch, eps):
         def loss(p):
             mean, log_std = sac.actor.apply(p, batch.obs)
             return jnp.sum(mean) + jnp.sum(log_std)
         return leaf_sum(jax.grad(loss)(s.actor_params))
 
-    def critic_grad(s, batch, key):
+    def critic_grad(s, batch, eps):
         loss = lambda p: jnp.sum(sac.critic.apply(p, batch.obs, batch.action))  # noqa: E731
         return leaf_sum(jax.grad(loss)(s.critic_params))
 
-    def actor_update(s, batch, key):  # the actor's share of an update, as sac.update runs it
-        eps = jax.random.normal(key, (2,) + batch.action.shape, batch.action.dtype)
+    def actor_update(s, batch, eps):  # the actor's share of an update, built from what sac.update runs
+        # (on the raw batch: normalising it would not change the work)
         params, _, loss = sac.actor_update(s, batch, eps[0], eps[1])
         return leaf_sum(params) + loss
 
     def pass_kernels(loss_of):
-        batch, key = jax.tree_util.tree_map(lambda x: x[0], batches), keys[0]
-        return kernel_count(jax.jit(loss_of).lower(state.sac, batch, key).compile())
+        batch, eps = jax.tree_util.tree_map(lambda x: x[0], (batches, noise))
+        return kernel_count(jax.jit(loss_of).lower(state.sac, batch, eps).compile())
 
     env_step = jax.jit(lambda es, a: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es, None,
                                                   length=steps)[0])

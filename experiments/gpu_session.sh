@@ -92,7 +92,8 @@ heis_circuit() {  # bench sections $1 at B=256 in program, default limit $2 s (C
   timeout ${CIRCUIT_HEIS_S:-$2} python3 experiments/bench_circuit.py --sections $1 --batches-a 256 \
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
 }
-heis_quick() {  # what the closed form still owes after 2026-12-15, within 60 + 100 + 150 s:
+heis_quick() {  # what the closed form owed after 2026-12-15, within 60 + 100 + 150 s (the float32
+  # parity passed on an H200 on 2026-12-16; pl_ratio is what is left):
   # float32 parity of both kernels at n=17, L=2 (no x64 compiles), section a at B=256 in program
   # (fused statevector and every closed form in one table), then PennyLane per call beside them.
   # The SAC profile needs a call of its own: profile_heis, ~330 s for both kinds on an H100.

@@ -37,7 +37,7 @@ class SAC(NamedTuple):
     deterministic_policy: Callable  # (state, obs) -> tanh(mean), for evaluation
     update: Callable  # (state, batch, key) -> (state, metrics)
     update_many: Callable  # (state, batches [G, B, ...], key, unroll) -> (state, mean metrics)
-    actor_update: Callable  # (state, batch, eps_actor, eps_next) -> (actor params, actor opt, loss)
+    actor_update: Callable  # (state, batch, eps_next, eps_actor) -> (actor params, actor opt, loss)
     actor: Any
     critic: Any
 
@@ -163,8 +163,9 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
             a_grad, state.actor_opt, state.actor_params)
         return optax.apply_updates(state.actor_params, a_updates), actor_opt, a_loss
 
-    def actor_update(state: SACState, batch: Transition, eps_actor, eps_next):
-        """The actor's share of an update alone (its pass, loss and optimiser step), for profiling."""
+    def actor_update(state: SACState, batch: Transition, eps_next, eps_actor):
+        """The actor's share of an update alone (its pass, loss and optimiser step) against the
+        state's critics, on a batch normalised as update_normalized takes it; for profiling."""
         out = policy_pass(state.actor_params, batch.obs, batch.next_obs, eps_actor, eps_next)
         return actor_step(state, state.critic_params, batch.obs, batch.valid, out)
 

@@ -75,7 +75,7 @@ def test_update_matches_direct_equations():
             np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(new_state.log_alpha, log_alpha_ref, rtol=1e-6, atol=1e-7)
     # The actor's share alone (what bench_sac.py profile times), against the critics it sees:
-    actor_alone, _, _ = sac.actor_update(state.replace(critic_params=critic_ref), one, noise[1, 0], noise[0, 0])
+    actor_alone, _, _ = sac.actor_update(state.replace(critic_params=critic_ref), one, noise[0, 0], noise[1, 0])
     for g, w in zip(jax.tree_util.tree_leaves(actor_alone), jax.tree_util.tree_leaves(actor_ref)):
         np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
     moved = sum(float(jnp.abs(a - b).sum()) for a, b in zip(jax.tree_util.tree_leaves(new_state.actor_params),
