@@ -31,6 +31,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from optax.tree_utils import tree_sum
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from hlo_kernels import kernel_count  # noqa: E402  (experiments/, the script's own folder)
@@ -218,11 +219,8 @@ def in_program(f, k):
     """k evaluations of f, on k different batches, unrolled into one program: the time per
     evaluation then excludes the per-call dispatch and loop overheads that a jitted call pays
     once but a circuit fused into the SAC step does not."""
-    def total(out):
-        return sum(jnp.sum(o) for o in jax.tree_util.tree_leaves(out))
-
     def run(xs, theta, lam):
-        return jax.lax.scan(lambda acc, x: (acc + total(f(x, theta, lam)), None), jnp.float32(0), xs,
+        return jax.lax.scan(lambda acc, x: (acc + tree_sum(f(x, theta, lam)), None), jnp.float32(0), xs,
                             unroll=True)[0]
     return run
 

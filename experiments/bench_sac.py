@@ -22,6 +22,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from optax.tree_utils import tree_sum
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -173,23 +174,20 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
             return jax.lax.scan(body, 0.0, (batches, noise))[0]
         return time_fn(run, state.sac) / g
 
-    def leaf_sum(tree):  # every leaf, so that XLA cannot drop the gradients of the others
-        return sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(tree))
-
     def actor_grad(s, batch, eps):
         def loss(p):
             mean, log_std = sac.actor.apply(p, batch.obs)
             return jnp.sum(mean) + jnp.sum(log_std)
-        return leaf_sum(jax.grad(loss)(s.actor_params))
+        return tree_sum(jax.grad(loss)(s.actor_params))  # every leaf: XLA may drop unused ones
 
     def critic_grad(s, batch, eps):
         loss = lambda p: jnp.sum(sac.critic.apply(p, batch.obs, batch.action))  # noqa: E731
-        return leaf_sum(jax.grad(loss)(s.critic_params))
+        return tree_sum(jax.grad(loss)(s.critic_params))
 
     def actor_update(s, batch, eps):  # the actor's share of an update, built from what sac.update runs
         # (on the raw batch: normalising it would not change the work)
         params, _, loss = sac.actor_update(s, batch, eps[0], eps[1])
-        return leaf_sum(params) + loss
+        return tree_sum(params) + loss
 
     def pass_kernels(loss_of):
         batch, eps = jax.tree_util.tree_map(lambda x: x[0], (batches, noise))

@@ -134,7 +134,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
     def normalize_batch(state, batch: Transition) -> Transition:
         return batch.replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
 
-    def policy_pass(actor_params, obs, next_obs, eps_actor, eps_next):
+    def policy_pass(actor_params, obs, next_obs, eps_next, eps_actor):
         """Actions and log-probs for obs and next_obs, with the vjp that pulls the obs half back.
 
         One actor pass over [obs; next_obs] serves both the target (next half, no gradient) and
@@ -166,7 +166,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
     def actor_update(state: SACState, batch: Transition, eps_next, eps_actor):
         """The actor's share of an update alone (its pass, loss and optimiser step) against the
         state's critics, on a batch normalised as update_normalized takes it; for profiling."""
-        out = policy_pass(state.actor_params, batch.obs, batch.next_obs, eps_actor, eps_next)
+        out = policy_pass(state.actor_params, batch.obs, batch.next_obs, eps_next, eps_actor)
         return actor_step(state, state.critic_params, batch.obs, batch.valid, out)
 
     def update_normalized(state: SACState, batch: Transition, eps_next, eps_actor):
@@ -176,7 +176,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         weight = batch.valid
         alpha = jnp.exp(state.log_alpha)
 
-        pass_out = policy_pass(state.actor_params, obs, next_obs, eps_actor, eps_next)
+        pass_out = policy_pass(state.actor_params, obs, next_obs, eps_next, eps_actor)
         (_, logp), (next_action, next_logp), _ = pass_out
         next_q = jnp.min(critic.apply(state.target_critic_params, next_obs, next_action), axis=0)
         bootstrap = hp["gamma"] * (1.0 - batch.terminated) * (next_q - alpha * next_logp)
