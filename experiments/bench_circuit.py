@@ -247,7 +247,8 @@ def write_json(args, rows, bw):
 
 SPEEDUPS = [("pennylane", "statevector"), ("statevector", "lightcone"), ("statevector", "heisenberg"),
             ("statevector", "heisenberg_kernel"), ("statevector", "heisenberg_fused"), ("pennylane", "heisenberg"),
-            ("pennylane", "heisenberg_kernel"), ("statevector", "lightcone_kernel")]  # (slower, faster) of section a
+            ("pennylane", "heisenberg_kernel"), ("pennylane", "heisenberg_fused"), ("pennylane", "lightcone"),
+            ("statevector", "lightcone_kernel")]  # (slower, faster) of section a
 
 
 def summary(rows, n):
@@ -279,6 +280,8 @@ def main():
     ap.add_argument("--in-program", type=int, default=0, metavar="K",
                     help="time K evaluations unrolled in one compiled program and report the time per "
                          "evaluation (not for PennyLane); default 0: one jitted call per evaluation")
+    ap.add_argument("--cone-ns", default=None,
+                    help="comma list: section c's register sizes (default 17,64,244; 17 repeats sections a and b)")
     ap.add_argument("--mem-budget", type=float, default=64 * 2**30, help="bytes, if the device does not report it")
     args = ap.parse_args()
     quick = args.quick
@@ -301,6 +304,8 @@ def main():
         batches_a = [int(b) for b in args.batches_a.split(",")]
     big_b = 32 if quick else 4096
     cone_ns, cone_bs = ([8, 32], [8, 64]) if quick else ([17, 64, 244], [256, 4096])
+    if args.cone_ns:
+        cone_ns = [int(v) for v in args.cone_ns.split(",")]
     sweep_b = 8 if quick else 256
 
     dev = jax.devices()[0]

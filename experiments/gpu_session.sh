@@ -93,7 +93,7 @@ heis_circuit() {  # bench sections $1 at B=256 in program, default limit $2 s (C
     --no-gate-by-gate --no-pennylane --kernel off --in-program 8 --out "$out/circuit_heis.json" 2>&1 | quiet | tail -30
 }
 heis_quick() {  # what the closed form owed after 2026-12-15, within 60 + 100 + 150 s (the float32
-  # parity passed on an H200 on 2026-12-16; pl_ratio is what is left):
+  # parity passed on an H200 on 2026-12-16, and pl_ratio ran there the same day):
   # float32 parity of both kernels at n=17, L=2 (no x64 compiles), section a at B=256 in program
   # (fused statevector and every closed form in one table), then PennyLane per call beside them.
   # The SAC profile needs a call of its own: profile_heis, ~330 s for both kinds on an H100.
@@ -102,13 +102,14 @@ heis_quick() {  # what the closed form owed after 2026-12-15, within 60 + 100 + 
   tail -3 "$out/parity_heis_f32.log"
   pl_ratio
 }
-pl_ratio() {  # issue 8's PennyLane target on one card (~250 s): section a in program, then PennyLane per call
+pl_ratio() {  # issue 8's PennyLane target on one card: section a in program, then PennyLane per call
+  # (190 s on an H200, 2026-12-16)
   heis_circuit a 100
   heis_pl
 }
-heis_bc() {  # larger batches and n, in program; then heis_pl
-  timeout ${CIRCUIT_HEIS_BC_S:-150} python3 experiments/bench_circuit.py --sections b,c --no-gate-by-gate --no-pennylane \
-    --kernel off --in-program 8 --out "$out/circuit_heis_bc.json" 2>&1 | quiet | tail -22
+heis_bc() {  # B=4096 and n in {64, 244}, in program (n=17 is section b's); then heis_pl
+  timeout ${CIRCUIT_HEIS_BC_S:-300} python3 experiments/bench_circuit.py --sections b,c --cone-ns 64,244 --no-gate-by-gate --no-pennylane \
+    --kernel off --in-program 8 --out "$out/circuit_heis_bc.json" 2>&1 | quiet | tail -46
   heis_pl
 }
 heis_pl() {  # PennyLane's jax rows against the closed forms, per call at B=256 (PennyLane's compile is ~45 s)

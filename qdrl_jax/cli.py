@@ -16,6 +16,7 @@ import numpy as np
 from qdrl_jax import networks
 from qdrl_jax.checkpoint import Checkpointer, save_policy
 from qdrl_jax.config import ENV_DEFAULTS, Config
+from qdrl_jax.precision import use_training_precision
 from qdrl_jax.runlog import Progress, RunLog, completed_episodes, read_jsonl
 from qdrl_jax.sac import resolve_qubits
 from qdrl_jax.train import make_train, with_env_defaults
@@ -264,6 +265,7 @@ def run_cli(argv=None) -> int:
         else:
             config = with_env_defaults(Config(), overrides)
         validate(config)
+        print(f"float32 matmul precision: {use_training_precision()}")
         summary = run(config, resume=args.resume)
     except (UsageError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -31,6 +31,7 @@ import numpy as np
 
 from qdrl_jax import networks, quantum, sharding, stats
 from qdrl_jax.config import ENV_DEFAULTS, VMAPPABLE, Config
+from qdrl_jax.precision import use_training_precision
 from qdrl_jax.runlog import RunLog, completed_episodes
 from qdrl_jax.sac import default_hparams
 from qdrl_jax.train import make_train, with_env_defaults
@@ -516,6 +517,7 @@ def main(argv=None) -> int:
     try:
         config, grid, seeds, args = parse_args(argv)
         devices = jax.devices()[:args.devices] if args.devices else None
+        print(f"float32 matmul precision: {use_training_precision()}")
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
                   command=["python", "-m", "qdrl_jax.sweep", *argv], devices=devices)
     except SweepError as err:

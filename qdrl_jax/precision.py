@@ -1,0 +1,25 @@
+"""The float32 matmul precision the training CLIs run at.
+
+On NVIDIA GPUs XLA's default float32 matmul is TF32-like (a 10-bit mantissa): a circuit
+contraction differed from PennyLane by 4e-3 under it. The circuit's own contractions ask for
+HIGHEST themselves; the MLP actor, the critics and the quantum head follow the process default,
+which the CLIs set to "highest" unless ``JAX_DEFAULT_MATMUL_PRECISION`` chooses one. On an H200
+relaxing it made 32 SAC updates 14% faster (BENCHMARKS.md, "What precision=highest costs the
+update"), but nobody has checked that SAC learns as well under it. CPUs compute float32 matmuls
+in float32 either way.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+ENV_VAR = "JAX_DEFAULT_MATMUL_PRECISION"
+
+
+def use_training_precision() -> str:
+    """Make "highest" the process default unless the user chose a precision; return the one in effect."""
+    if not os.environ.get(ENV_VAR):
+        jax.config.update("jax_default_matmul_precision", "highest")
+    return jax.config.jax_default_matmul_precision or "default"
