@@ -281,7 +281,7 @@ def main():
                     help="time K evaluations unrolled in one compiled program and report the time per "
                          "evaluation (not for PennyLane); default 0: one jitted call per evaluation")
     ap.add_argument("--cone-ns", default=None,
-                    help="comma list: section c's register sizes (default 17,64,244; 17 repeats sections a and b)")
+                    help="comma list: section c's register sizes (default 17,64,244, --quick 8,32; 17 repeats sections a and b)")
     ap.add_argument("--mem-budget", type=float, default=64 * 2**30, help="bytes, if the device does not report it")
     args = ap.parse_args()
     quick = args.quick
