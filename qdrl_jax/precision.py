@@ -11,15 +11,17 @@ in float32 either way.
 
 from __future__ import annotations
 
-import os
-
 import jax
 
 ENV_VAR = "JAX_DEFAULT_MATMUL_PRECISION"
 
 
 def use_training_precision() -> str:
-    """Make "highest" the process default unless the user chose a precision; return the one in effect."""
-    if not os.environ.get(ENV_VAR):
+    """Make "highest" the process default unless the user chose a precision; return the one in effect.
+
+    jax parses ``JAX_DEFAULT_MATMUL_PRECISION`` into its config at import, so the config alone
+    tells whether a choice was made, by that variable or by a caller's ``jax.config.update``.
+    """
+    if jax.config.jax_default_matmul_precision is None:
         jax.config.update("jax_default_matmul_precision", "highest")
-    return jax.config.jax_default_matmul_precision or "default"
+    return jax.config.jax_default_matmul_precision

@@ -9,6 +9,7 @@ import jax
 import numpy as np
 import pytest
 
+from qdrl_jax import precision
 from qdrl_jax.checkpoint import Checkpointer
 from qdrl_jax.cli import run, run_cli
 from qdrl_jax.config import Config
@@ -83,8 +84,6 @@ def test_existing_run_dir_is_not_overwritten(tmp_path, capsys):
 
 def test_training_clis_default_to_highest_matmul_precision(monkeypatch):
     """On a GPU the process default is TF32-like; training must not inherit it unasked."""
-    from qdrl_jax import precision
-
     before = jax.config.jax_default_matmul_precision
     try:
         monkeypatch.delenv(precision.ENV_VAR, raising=False)
