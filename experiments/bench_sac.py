@@ -27,7 +27,7 @@ from optax.tree_utils import tree_sum
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from hlo_kernels import kernel_count  # noqa: E402  (experiments/, the script's own folder)
-from qdrl_jax import replay  # noqa: E402
+from qdrl_jax import graphs, replay  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
 
@@ -44,10 +44,11 @@ def train_ours(config: Config, eval_every_steps: int, seconds: float = float("in
     trainer = make_train(config)
     key = jax.random.PRNGKey(config.seed)
     t0 = time.perf_counter()
-    state = jax.block_until_ready(jax.jit(trainer.init)(key))
+    options = graphs.compiler_options(config.gpu_graphs)  # as the CLI compiles them
+    state = jax.block_until_ready(jax.jit(trainer.init, compiler_options=options)(key))
     prefill_s = time.perf_counter() - t0
-    chunk = jax.jit(trainer.chunk, donate_argnums=0).lower(state).compile()
-    evaluate = jax.jit(trainer.evaluate)
+    chunk = jax.jit(trainer.chunk, donate_argnums=0, compiler_options=options).lower(state).compile()
+    evaluate = jax.jit(trainer.evaluate, compiler_options=options)
     compile_s = time.perf_counter() - t0 - prefill_s
     curve, train_s, next_eval = [], 0.0, eval_every_steps
     start_steps = int(state.env_steps)

@@ -13,7 +13,7 @@ import time
 import jax
 import numpy as np
 
-from qdrl_jax import networks
+from qdrl_jax import graphs, networks
 from qdrl_jax.checkpoint import Checkpointer, save_policy
 from qdrl_jax.config import ENV_DEFAULTS, Config
 from qdrl_jax.precision import use_training_precision
@@ -117,9 +117,10 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
     key = jax.random.PRNGKey(config.seed)
     k_train, k_eval = jax.random.split(key)
     t_start = time.perf_counter()
-    init_fn = jax.jit(trainer.init)
-    chunk_fn = jax.jit(trainer.chunk, donate_argnums=0)
-    eval_fn = jax.jit(trainer.evaluate)
+    options = graphs.compiler_options(config.gpu_graphs)
+    init_fn = jax.jit(trainer.init, compiler_options=options)
+    chunk_fn = jax.jit(trainer.chunk, donate_argnums=0, compiler_options=options)
+    eval_fn = jax.jit(trainer.evaluate, compiler_options=options)
     checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"), config.max_checkpoints)
 
     if resume and checkpoints.latest_step() is not None:

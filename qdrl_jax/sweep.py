@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qdrl_jax import networks, quantum, sharding, stats
+from qdrl_jax import graphs, networks, quantum, sharding, stats
 from qdrl_jax.config import ENV_DEFAULTS, VMAPPABLE, Config
 from qdrl_jax.precision import use_training_precision
 from qdrl_jax.runlog import RunLog, completed_episodes
@@ -126,8 +126,10 @@ def segment_fn(trainer, length: int, masked: bool = True):
 
 def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,
                compiler_options: dict | None = None) -> Sweep:
-    """The members' compiled functions; ``compiler_options`` go to every jax.jit (tests use
-    ``{"xla_backend_optimization_level": 0}`` to halve XLA:CPU compile times)."""
+    """The members' compiled functions; ``compiler_options`` go to every jax.jit after the
+    config's GPU graph options (tests use ``{"xla_backend_optimization_level": 0}`` to halve
+    XLA:CPU compile times)."""
+    compiler_options = {**graphs.compiler_options(config.gpu_graphs), **(compiler_options or {})}
     members = plan(config, dict(grid or {}), list(seeds))
     trainer = make_train(config)
     n = trainer.num_chunks

@@ -1,0 +1,178 @@
+"""How XLA's command-buffer scheduling (and the pipelined step) change the training step's time.
+
+  python experiments/bench_step_flags.py [--variants base,conc,...] [--steps 64] [--repeats 3]
+
+XLA runs a GPU program's kernels as CUDA graphs ("command buffers"). By default (scheduling
+mode LHS) each command waits for the one before it, so independent kernels never overlap; mode
+CONCURRENT builds the graph from the kernels' buffer dependencies instead. Each variant below
+runs in its own process (XLA_FLAGS is read once, at start-up), compiles one chunk of training
+steps at brax's notebook config (128 envs, batch 128, 32 updates per step) and times it. The
+params after one chunk from the same start are compared with those of the first variant of the
+same step kind (actor, pipelined or not), and so are the updates alone and the env step alone
+on fixed inputs; each variant also reruns its chunk from the same start ("rerun same"): a
+scheduling flag must not change a bit. Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+CONCURRENT = "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
+WHILE_GRAPHS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+UNROLL_GRAPHS = "--xla_gpu_command_buffer_unroll_loops=true"
+
+# name: (XLA flags, Config overrides). gpu_graphs=False leaves the flags alone in charge;
+# "graphs" variants are the product's path: qdrl_jax.graphs' options, passed to jax.jit.
+OFF = {"gpu_graphs": False}
+VARIANTS = {
+    "base": ("", OFF),
+    "graphs": ("", {"gpu_graphs": True}),
+    "graphs-pipe": ("", {"gpu_graphs": True, "pipeline": True}),
+    "conc-while-unroll": (f"{CONCURRENT} {WHILE_GRAPHS} {UNROLL_GRAPHS}", OFF),
+    "q-base": ("", {**OFF, "quantum": True}),
+    "q-graphs": ("", {"gpu_graphs": True, "quantum": True}),
+    "q-graphs-pipe": ("", {"gpu_graphs": True, "quantum": True, "pipeline": True}),
+    "conc": (CONCURRENT, OFF),
+    "regions": ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS", OFF),
+    "conc-while": (f"{CONCURRENT} {WHILE_GRAPHS}", OFF),
+    "base-pipe": ("", {**OFF, "pipeline": True}),
+    "conc-pipe": (CONCURRENT, {**OFF, "pipeline": True}),
+    "conc-while-pipe": (f"{CONCURRENT} {WHILE_GRAPHS}", {**OFF, "pipeline": True}),
+    "conc-while-unroll-pipe": (f"{CONCURRENT} {WHILE_GRAPHS} {UNROLL_GRAPHS}", {**OFF, "pipeline": True}),
+}
+
+BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
+                   alpha_lr=6e-4, gamma=0.997, reward_scale=5.0, buffer_size=20_000, learning_starts=1024)
+
+
+def child(name: str, steps: int, repeats: int, params_file: str) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from qdrl_jax import graphs, replay, train
+    from qdrl_jax.config import Config
+
+    config = Config(env="walker2d", steps_per_chunk=steps, total_steps=10**9, **BRAX_CONFIG, **VARIANTS[name][1])
+    options = graphs.compiler_options(config.gpu_graphs)
+    trainer = train.make_train(config)
+    state = jax.block_until_ready(jax.jit(trainer.init, compiler_options=options)(jax.random.PRNGKey(0)))
+    t0 = time.perf_counter()
+    chunk = jax.jit(trainer.chunk, compiler_options=options).lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    first, _ = jax.block_until_ready(chunk(state))
+    again, _ = chunk(state)
+    # The two parts alone, on fixed inputs: are they deterministic here, and across variants?
+    key = jax.random.PRNGKey(1)
+    batches = replay.sample(state.buffer, key, (config.updates_per_step, config.batch_size))
+    updates = jax.jit(lambda s: trainer.sac.update_many(s, batches, key)[0], compiler_options=options)(state.sac)
+    env_steps = jax.jit(lambda e: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, jnp.zeros(
+        (config.num_envs, trainer.env.action_size))), None), e, None, length=8)[0], compiler_options=options)
+    envs_after = env_steps(state.env_state)
+    times, s = [], first
+    for _ in range(repeats):
+        t = time.perf_counter()
+        s, out = chunk(s)
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t)
+    def params(s):
+        return jax.tree_util.tree_leaves((s.actor_params, s.critic_params))
+
+    leaves = params(first.sac)
+    np.savez(params_file, *[np.asarray(x) for x in leaves])
+    np.savez(params_file.replace(".npz", "_parts.npz"), *[np.asarray(x) for x in params(updates)],
+             np.asarray(envs_after.obs))
+    repeat_diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(leaves, params(again.sac)))
+    step_s = float(np.median(times)) / steps
+    stats = jax.devices()[0].memory_stats() or {}
+    return {"variant": name, "flags": VARIANTS[name][0], "overrides": VARIANTS[name][1], "step_ms": step_s * 1e3,
+            "sps": config.num_envs / step_s, "compile_s": compile_s, "times_s": times,
+            "repeat_max_abs_diff": repeat_diff, "peak_gib": stats.get("peak_bytes_in_use", 0) / 2**30, "device": jax.devices()[0].device_kind,
+            "jax": jax.__version__}
+
+
+def max_abs_diff(file_a: str, file_b: str) -> float:
+    import numpy as np
+
+    a, b = np.load(file_a), np.load(file_b)
+    return max(float(np.max(np.abs(a[k] - b[k]))) for k in a.files)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"from: {', '.join(VARIANTS)}")
+    parser.add_argument("--steps", type=int, default=64, help="training steps per timed chunk")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--timeout", type=float, default=150, help="seconds per variant")
+    parser.add_argument("--log-dir", default="", help="where each variant's stdout+stderr goes (default: --out's folder)")
+    parser.add_argument("--out", default="bench_out/step_flags.json")
+    parser.add_argument("--child", default="", help=argparse.SUPPRESS)
+    parser.add_argument("--params-file", default="", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        print("ROW " + json.dumps(child(args.child, args.steps, args.repeats, args.params_file)), flush=True)
+        return 0
+    names = [n for n in args.variants.split(",") if n]
+    unknown = sorted(set(names) - set(VARIANTS))
+    if unknown:
+        parser.error(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    log_dir = args.log_dir or out_dir
+    os.makedirs(log_dir, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix="step_flags_")
+    rows, first_of_kind, first_of_actor = [], {}, {}
+    for name in names:
+        flags, overrides = VARIANTS[name]
+        env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
+        params_file = os.path.join(tmp, f"{name}.npz")
+        cmd = [sys.executable, os.path.abspath(__file__), "--child", name, "--steps", str(args.steps),
+               "--repeats", str(args.repeats), "--params-file", params_file]
+        log = os.path.join(log_dir, f"step_flags_{name}.log")
+        t0 = time.perf_counter()
+        try:
+            with open(log, "w") as f:
+                proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, stderr=f, text=True, timeout=args.timeout)
+            lines = [line for line in proc.stdout.splitlines() if line.startswith("ROW ")]
+            row = json.loads(lines[-1][4:]) if lines else {"variant": name, "error": f"exit {proc.returncode}, see {log}"}
+        except subprocess.TimeoutExpired:
+            row = {"variant": name, "error": f"cut at {args.timeout:.0f} s"}
+        row["wall_s"] = time.perf_counter() - t0
+        if "step_ms" in row:
+            kind = (bool(overrides.get("pipeline")), bool(overrides.get("quantum")))
+            if kind in first_of_kind:
+                ref = first_of_kind[kind]
+                row["params_max_abs_diff"] = {ref: max_abs_diff(params_file, os.path.join(tmp, f"{ref}.npz"))}
+            else:
+                first_of_kind[kind] = name
+            ref = first_of_actor.setdefault(kind[1], name)  # the parts do not depend on the pipeline
+            if ref != name:
+                parts = lambda n: os.path.join(tmp, f"{n}_parts.npz")  # noqa: E731
+                row["parts_max_abs_diff"] = {ref: max_abs_diff(parts(name), parts(ref))}
+        rows.append(row)
+        print(json.dumps({k: v for k, v in row.items() if k != "times_s"}), flush=True)
+        with open(args.out, "w") as f:  # after every variant, so a time limit keeps what finished
+            json.dump({"rows": rows}, f, indent=1)
+    base = next((r for r in rows if "step_ms" in r), None)
+    print(f"\n{'variant':<24} {'ms/step':>9} {'env steps/s':>12} {'vs first':>9} {'compile s':>10} {'peak GiB':>9}"
+          "  rerun same  params after a chunk; updates and env alone")
+    for r in rows:
+        if "step_ms" not in r:
+            print(f"{r['variant']:<24} {r['error']}")
+            continue
+        same = "; ".join(", ".join(f"{'same' if d == 0 else f'{d:.1e}'} vs {k}" for k, d in r.get(key, {}).items()) or "-"
+                         for key in ("params_max_abs_diff", "parts_max_abs_diff"))
+        rerun = "yes" if r["repeat_max_abs_diff"] == 0 else f"{r['repeat_max_abs_diff']:.1e}"
+        print(f"{r['variant']:<24} {r['step_ms']:>9.3f} {r['sps']:>12,.0f} {r['sps'] / base['sps']:>8.2f}x "
+              f"{r['compile_s']:>10.1f} {r['peak_gib']:>9.2f}  {rerun:>10}  {same}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
