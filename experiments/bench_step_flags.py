@@ -1,16 +1,15 @@
-"""How XLA's command-buffer scheduling (and the pipelined step) change the training step's time.
+"""How XLA's command-buffer scheduling changes the training step's time.
 
-  python experiments/bench_step_flags.py [--variants base,conc,...] [--steps 64] [--repeats 3]
+  python experiments/bench_step_flags.py [--variants base,graphs,...] [--steps 64] [--repeats 3]
 
 XLA runs a GPU program's kernels as CUDA graphs ("command buffers"). By default (scheduling
 mode LHS) each command waits for the one before it, so independent kernels never overlap; mode
-CONCURRENT builds the graph from the kernels' buffer dependencies instead. Each variant below
-runs in its own process (XLA_FLAGS is read once, at start-up), compiles one chunk of training
-steps at brax's notebook config (128 envs, batch 128, 32 updates per step) and times it. The
-params after one chunk from the same start are compared with those of the first variant of the
-same step kind (actor, pipelined or not), and so are the updates alone and the env step alone
-on fixed inputs; each variant also reruns its chunk from the same start ("rerun same"): a
-scheduling flag must not change a bit. Prints a table and writes JSON.
+CONCURRENT builds the graph from the kernels' buffer dependencies instead (qdrl_jax/graphs.py).
+Each variant runs in its own process (XLA_FLAGS is read once, at start-up), compiles one chunk
+of training steps at brax's notebook config (128 envs, batch 128, 32 updates per step) and
+times it. Three results are compared bit for bit, with a rerun in the same process and with the
+first variant of the same actor: the params after one chunk, after 32 updates alone on fixed
+batches, and the observations after 8 env steps alone. Prints a table and writes JSON.
 """
 
 from __future__ import annotations
@@ -33,20 +32,15 @@ OFF = {"gpu_graphs": False}
 VARIANTS = {
     "base": ("", OFF),
     "graphs": ("", {"gpu_graphs": True}),
-    "graphs-pipe": ("", {"gpu_graphs": True, "pipeline": True}),
     "conc-while-unroll": (f"{CONCURRENT} {WHILE_GRAPHS} {UNROLL_GRAPHS}", OFF),
     "q-base": ("", {**OFF, "quantum": True}),
     "q-graphs": ("", {"gpu_graphs": True, "quantum": True}),
-    "q-graphs-pipe": ("", {"gpu_graphs": True, "quantum": True, "pipeline": True}),
     "conc": (CONCURRENT, OFF),
     "regions": ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS", OFF),
     "conc-while": (f"{CONCURRENT} {WHILE_GRAPHS}", OFF),
-    "base-pipe": ("", {**OFF, "pipeline": True}),
-    "conc-pipe": (CONCURRENT, {**OFF, "pipeline": True}),
-    "conc-while-pipe": (f"{CONCURRENT} {WHILE_GRAPHS}", {**OFF, "pipeline": True}),
-    "conc-while-unroll-pipe": (f"{CONCURRENT} {WHILE_GRAPHS} {UNROLL_GRAPHS}", {**OFF, "pipeline": True}),
 }
 
+PARTS = ("chunk", "updates", "env")
 BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
                    alpha_lr=6e-4, gamma=0.997, reward_scale=5.0, buffer_size=20_000, learning_starts=1024)
 
@@ -68,33 +62,35 @@ def child(name: str, steps: int, repeats: int, params_file: str) -> dict:
     chunk = jax.jit(trainer.chunk, compiler_options=options).lower(state).compile()
     compile_s = time.perf_counter() - t0
     first, _ = jax.block_until_ready(chunk(state))
-    again, _ = chunk(state)
-    # The two parts alone, on fixed inputs: are they deterministic here, and across variants?
     key = jax.random.PRNGKey(1)
     batches = replay.sample(state.buffer, key, (config.updates_per_step, config.batch_size))
-    updates = jax.jit(lambda s: trainer.sac.update_many(s, batches, key)[0], compiler_options=options)(state.sac)
+    updates = jax.jit(lambda s: trainer.sac.update_many(s, batches, key)[0], compiler_options=options)
     env_steps = jax.jit(lambda e: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, jnp.zeros(
         (config.num_envs, trainer.env.action_size))), None), e, None, length=8)[0], compiler_options=options)
-    envs_after = env_steps(state.env_state)
+
+    def params(s):
+        return [np.asarray(x) for x in jax.tree_util.tree_leaves((s.actor_params, s.critic_params))]
+
+    results = {  # part: (first run, rerun)
+        "chunk": (params(first.sac), params(chunk(state)[0].sac)),
+        "updates": (params(updates(state.sac)), params(updates(state.sac))),
+        "env": ([np.asarray(env_steps(state.env_state).obs)], [np.asarray(env_steps(state.env_state).obs)]),
+    }
     times, s = [], first
     for _ in range(repeats):
         t = time.perf_counter()
         s, out = chunk(s)
         jax.block_until_ready(out)
         times.append(time.perf_counter() - t)
-    def params(s):
-        return jax.tree_util.tree_leaves((s.actor_params, s.critic_params))
-
-    leaves = params(first.sac)
-    np.savez(params_file, *[np.asarray(x) for x in leaves])
-    np.savez(params_file.replace(".npz", "_parts.npz"), *[np.asarray(x) for x in params(updates)],
-             np.asarray(envs_after.obs))
-    repeat_diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(leaves, params(again.sac)))
+    rerun_diff = {}
+    for part, (run, rerun) in results.items():
+        np.savez(f"{params_file}.{part}.npz", *run)
+        rerun_diff[part] = max(float(np.max(np.abs(a - b))) for a, b in zip(run, rerun))
     step_s = float(np.median(times)) / steps
     stats = jax.devices()[0].memory_stats() or {}
     return {"variant": name, "flags": VARIANTS[name][0], "overrides": VARIANTS[name][1], "step_ms": step_s * 1e3,
             "sps": config.num_envs / step_s, "compile_s": compile_s, "times_s": times,
-            "repeat_max_abs_diff": repeat_diff, "peak_gib": stats.get("peak_bytes_in_use", 0) / 2**30, "device": jax.devices()[0].device_kind,
+            "rerun_max_abs_diff": rerun_diff, "peak_gib": stats.get("peak_bytes_in_use", 0) / 2**30, "device": jax.devices()[0].device_kind,
             "jax": jax.__version__}
 
 
@@ -127,11 +123,11 @@ def main(argv=None) -> int:
     log_dir = args.log_dir or out_dir
     os.makedirs(log_dir, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix="step_flags_")
-    rows, first_of_kind, first_of_actor = [], {}, {}
+    rows, first_of_actor = [], {}
     for name in names:
         flags, overrides = VARIANTS[name]
         env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
-        params_file = os.path.join(tmp, f"{name}.npz")
+        params_file = os.path.join(tmp, name)
         cmd = [sys.executable, os.path.abspath(__file__), "--child", name, "--steps", str(args.steps),
                "--repeats", str(args.repeats), "--params-file", params_file]
         log = os.path.join(log_dir, f"step_flags_{name}.log")
@@ -145,32 +141,26 @@ def main(argv=None) -> int:
             row = {"variant": name, "error": f"cut at {args.timeout:.0f} s"}
         row["wall_s"] = time.perf_counter() - t0
         if "step_ms" in row:
-            kind = (bool(overrides.get("pipeline")), bool(overrides.get("quantum")))
-            if kind in first_of_kind:
-                ref = first_of_kind[kind]
-                row["params_max_abs_diff"] = {ref: max_abs_diff(params_file, os.path.join(tmp, f"{ref}.npz"))}
-            else:
-                first_of_kind[kind] = name
-            ref = first_of_actor.setdefault(kind[1], name)  # the parts do not depend on the pipeline
+            ref = first_of_actor.setdefault(bool(overrides.get("quantum")), name)
             if ref != name:
-                parts = lambda n: os.path.join(tmp, f"{n}_parts.npz")  # noqa: E731
-                row["parts_max_abs_diff"] = {ref: max_abs_diff(parts(name), parts(ref))}
+                row["vs"] = ref
+                row["vs_max_abs_diff"] = {part: max_abs_diff(f"{params_file}.{part}.npz", os.path.join(tmp, f"{ref}.{part}.npz"))
+                                          for part in PARTS}
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "times_s"}), flush=True)
         with open(args.out, "w") as f:  # after every variant, so a time limit keeps what finished
             json.dump({"rows": rows}, f, indent=1)
     base = next((r for r in rows if "step_ms" in r), None)
-    print(f"\n{'variant':<24} {'ms/step':>9} {'env steps/s':>12} {'vs first':>9} {'compile s':>10} {'peak GiB':>9}"
-          "  rerun same  params after a chunk; updates and env alone")
+    print(f"\n{'variant':<20} {'ms/step':>9} {'env steps/s':>12} {'vs first':>9} {'compile s':>10} {'peak GiB':>9}"
+          "  max |diff| (chunk, updates, env): rerun; first variant of the actor")
     for r in rows:
         if "step_ms" not in r:
             print(f"{r['variant']:<24} {r['error']}")
             continue
-        same = "; ".join(", ".join(f"{'same' if d == 0 else f'{d:.1e}'} vs {k}" for k, d in r.get(key, {}).items()) or "-"
-                         for key in ("params_max_abs_diff", "parts_max_abs_diff"))
-        rerun = "yes" if r["repeat_max_abs_diff"] == 0 else f"{r['repeat_max_abs_diff']:.1e}"
-        print(f"{r['variant']:<24} {r['step_ms']:>9.3f} {r['sps']:>12,.0f} {r['sps'] / base['sps']:>8.2f}x "
-              f"{r['compile_s']:>10.1f} {r['peak_gib']:>9.2f}  {rerun:>10}  {same}")
+        diffs = lambda d: ", ".join(f"{d[p]:.1e}" if d[p] else "0" for p in PARTS)  # noqa: E731
+        versus = f"; {diffs(r['vs_max_abs_diff'])} vs {r['vs']}" if "vs" in r else ""
+        print(f"{r['variant']:<20} {r['step_ms']:>9.3f} {r['sps']:>12,.0f} {r['sps'] / base['sps']:>8.2f}x "
+              f"{r['compile_s']:>10.1f} {r['peak_gib']:>9.2f}  {diffs(r['rerun_max_abs_diff'])}{versus}")
     return 0
 
 

@@ -40,7 +40,6 @@ class Config:
     batch_size: int = _f(128, "replay minibatch size per gradient update")
     updates_per_step: int = _f(32, "gradient updates per vectorised env step")
     update_unroll: int = _f(1, "gradient updates unrolled per loop iteration (16: no faster on an H100, BENCHMARKS.md)")
-    pipeline: bool = _f(False, "act with the params from before the step's updates and sample before its insert, so the env step and the updates are independent")
     gpu_graphs: bool = _f(True, "on a GPU, compile to concurrent CUDA graphs (qdrl_jax/graphs.py); off: XLA's defaults")
     buffer_size: int = _f(1_000_000, "replay capacity in transitions")
     learning_starts: int = _f(8192, "random-action transitions collected before the first update")

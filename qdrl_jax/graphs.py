@@ -2,23 +2,27 @@
 
 XLA:GPU records a program's kernels into CUDA graphs ("command buffers"). With its defaults
 each command waits for the one before it (scheduling mode LHS), and while loops stay on the
-host, cutting the graph at every loop. A SAC step at brax's notebook config is ~2,600 tiny
-kernels, so launch latency, not arithmetic, sets its time, and the twin critics, the target and
-the actor pass, or the env step and the updates of a pipelined step, are independent work that
-could run side by side. CONCURRENT mode builds each graph from the kernels' buffer dependencies
-instead, WHILE/CONDITIONAL keep loops inside the graph, and loops of known length are unrolled
-into it. BENCHMARKS.md ("Concurrent CUDA graphs") measures each part.
+host, cutting the graph at every loop. A training step at brax's notebook config is thousands
+of tiny kernels (81 per SAC update, 32 updates, then the env step), so launch latency, not
+arithmetic, sets its time, while much of the work is independent: the twin critics, the target
+and the actor pass within an update, and parts of the physics. CONCURRENT mode builds each
+graph from the kernels' buffer dependencies instead, WHILE and CONDITIONAL keep loops inside the
+graph, and loops of known length are unrolled into it. On an H100 this made the walker2d step
+1.35x faster for the MLP actor and 1.36x for the quantum one (BENCHMARKS.md, "Concurrent CUDA
+graphs"). Off a GPU the options would do nothing, so none are passed.
 
-Scheduling changes the order of GPU work, never what is computed: the training step has no
-cross-kernel reductions whose order the mode could change. Off a GPU these options do nothing,
-so none are passed.
+Scheduling reorders GPU work; it is not meant to change what is computed. That cannot be
+checked bit for bit on a GPU: there a chunk of training steps rerun from the same state differs
+already under XLA's defaults. The evidence is learning: 1M steps under these options reached
+the returns of earlier runs (BENCHMARKS.md).
 """
 
 from __future__ import annotations
 
 import jax
 
-# XLA's default command types (xla/debug_options_flags.cc), plus loops and conditionals.
+# XLA's default command types plus loops and conditionals: the value replaces the default list
+# (tests/test_graphs.py checks it against this jaxlib's defaults).
 COMMAND_TYPES = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION,WHILE,CONDITIONAL"
 
 CONCURRENT_GRAPHS = {

@@ -90,9 +90,8 @@ def make_train(config: Config) -> Trainer:
             next_obs=next_state.final_obs, terminated=next_state.terminated, valid=next_state.valid,
         )
 
-    def collect(state: TrainState, action, next_env=None) -> tuple[TrainState, Any]:
-        if next_env is None:
-            next_env = v_step(state.env_state, action)
+    def collect(state: TrainState, action) -> tuple[TrainState, Any]:
+        next_env = v_step(state.env_state, action)
         buffer = replay.insert(state.buffer, transition(state.env_state, action, next_env))
         stats = state.sac.obs_stats
         if config.normalize_observations:
@@ -131,24 +130,15 @@ def make_train(config: Config) -> Trainer:
     def train_step(state: TrainState, _):
         rng, k_act, k_upd = jax.random.split(state.rng, 3)
         action = sac.policy(state.sac, state.env_state.obs, k_act)
-        k_sample, k_loss = jax.random.split(k_upd)
-        if config.pipeline:
-            # Neither half reads the other's output, so a GPU may run them side by side.
-            batches = replay.sample(state.buffer, k_sample, (config.updates_per_step, config.batch_size))
-            next_env = v_step(state.env_state, action)
-            sac_state, losses = sac.update_many(state.sac, batches, k_loss, config.update_unroll)
-            state, episodes = collect(state.replace(sac=sac_state, rng=rng), action, next_env)
-            return count_episodes(state, episodes), (episodes, losses)
         state, episodes = collect(state.replace(rng=rng), action)
-        state = count_episodes(state, episodes)
+        finished = jnp.where(episodes["done"] > 0, episodes["return"], -jnp.inf)
+        state = state.replace(episodes=state.episodes + jnp.sum(episodes["done"]).astype(jnp.int32),
+                              best_return=jnp.maximum(state.best_return, jnp.max(finished)))
+
+        k_sample, k_loss = jax.random.split(k_upd)
         batches = replay.sample(state.buffer, k_sample, (config.updates_per_step, config.batch_size))
         sac_state, losses = sac.update_many(state.sac, batches, k_loss, config.update_unroll)
         return state.replace(sac=sac_state), (episodes, losses)
-
-    def count_episodes(state: TrainState, episodes) -> TrainState:
-        finished = jnp.where(episodes["done"] > 0, episodes["return"], -jnp.inf)
-        return state.replace(episodes=state.episodes + jnp.sum(episodes["done"]).astype(jnp.int32),
-                             best_return=jnp.maximum(state.best_return, jnp.max(finished)))
 
     def chunk(state: TrainState):
         state, (episodes, losses) = jax.lax.scan(train_step, state, None, length=config.steps_per_chunk)
