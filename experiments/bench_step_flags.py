@@ -7,7 +7,7 @@ mode LHS) each command waits for the one before it, so independent kernels never
 CONCURRENT builds the graph from the kernels' buffer dependencies instead (qdrl_jax/graphs.py).
 Each variant runs in its own process (XLA_FLAGS is read once, at start-up), compiles one chunk
 of training steps at brax's notebook config (128 envs, batch 128, 32 updates per step) and
-times it. Three results are compared bit for bit, with a rerun in the same process and with the
+times it (--env humanoid: its own defaults). Three results are compared bit for bit, with a rerun in the same process and with the
 first variant of the same actor: the params after one chunk, after 32 updates alone on fixed
 batches, and the observations after 8 env steps alone. Prints a table and writes JSON.
 """
@@ -41,11 +41,12 @@ VARIANTS = {
 }
 
 PARTS = ("chunk", "updates", "env")
+SMALL_REPLAY = dict(buffer_size=20_000, learning_starts=1024)  # the update's work does not depend on either
 BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
-                   alpha_lr=6e-4, gamma=0.997, reward_scale=5.0, buffer_size=20_000, learning_starts=1024)
+                   alpha_lr=6e-4, gamma=0.997, reward_scale=5.0, **SMALL_REPLAY)
 
 
-def child(name: str, steps: int, repeats: int, params_file: str) -> dict:
+def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -54,7 +55,9 @@ def child(name: str, steps: int, repeats: int, params_file: str) -> dict:
     from qdrl_jax import graphs, replay, train
     from qdrl_jax.config import Config
 
-    config = Config(env="walker2d", steps_per_chunk=steps, total_steps=10**9, **BRAX_CONFIG, **VARIANTS[name][1])
+    settings = BRAX_CONFIG if env_name == "walker2d" else SMALL_REPLAY  # other envs: their defaults
+    config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
+                                                **settings, **VARIANTS[name][1]})
     options = graphs.compiler_options(config.gpu_graphs)
     trainer = train.make_train(config)
     state = jax.block_until_ready(jax.jit(trainer.init, compiler_options=options)(jax.random.PRNGKey(0)))
@@ -88,7 +91,7 @@ def child(name: str, steps: int, repeats: int, params_file: str) -> dict:
         rerun_diff[part] = max(float(np.max(np.abs(a - b))) for a, b in zip(run, rerun))
     step_s = float(np.median(times)) / steps
     stats = jax.devices()[0].memory_stats() or {}
-    return {"variant": name, "flags": VARIANTS[name][0], "overrides": VARIANTS[name][1], "step_ms": step_s * 1e3,
+    return {"variant": name, "env": env_name, "flags": VARIANTS[name][0], "overrides": VARIANTS[name][1], "step_ms": step_s * 1e3,
             "sps": config.num_envs / step_s, "compile_s": compile_s, "times_s": times,
             "rerun_max_abs_diff": rerun_diff, "peak_gib": stats.get("peak_bytes_in_use", 0) / 2**30, "device": jax.devices()[0].device_kind,
             "jax": jax.__version__}
@@ -104,6 +107,8 @@ def max_abs_diff(file_a: str, file_b: str) -> float:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variants", default=",".join(VARIANTS), help=f"from: {', '.join(VARIANTS)}")
+    parser.add_argument("--env", default="walker2d", choices=["walker2d", "humanoid"],
+                        help="walker2d at brax's notebook config; humanoid at its defaults (20k replay for both)")
     parser.add_argument("--steps", type=int, default=64, help="training steps per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--timeout", type=float, default=150, help="seconds per variant")
@@ -113,7 +118,7 @@ def main(argv=None) -> int:
     parser.add_argument("--params-file", default="", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        print("ROW " + json.dumps(child(args.child, args.steps, args.repeats, args.params_file)), flush=True)
+        print("ROW " + json.dumps(child(args.child, args.env, args.steps, args.repeats, args.params_file)), flush=True)
         return 0
     names = [n for n in args.variants.split(",") if n]
     unknown = sorted(set(names) - set(VARIANTS))
@@ -128,9 +133,9 @@ def main(argv=None) -> int:
         flags, overrides = VARIANTS[name]
         env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
         params_file = os.path.join(tmp, name)
-        cmd = [sys.executable, os.path.abspath(__file__), "--child", name, "--steps", str(args.steps),
+        cmd = [sys.executable, os.path.abspath(__file__), "--child", name, "--env", args.env, "--steps", str(args.steps),
                "--repeats", str(args.repeats), "--params-file", params_file]
-        log = os.path.join(log_dir, f"step_flags_{name}.log")
+        log = os.path.join(log_dir, f"step_flags_{args.env}_{name}.log")
         t0 = time.perf_counter()
         try:
             with open(log, "w") as f:

@@ -3,7 +3,7 @@
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
-#        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs
+#        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags brax_flags
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -151,6 +151,19 @@ graphs() {  # does running loops inside CUDA graphs cut the 128-env walker step?
     XLA_FLAGS="$flags" timeout 90 python3 experiments/bench_envs.py --parts throughput --envs walker2d \
       --num-envs 128,1024 --out "$out/envs_graphs${flags:+_on}.json" 2>&1 | quiet | tail -4
   done
+}
+step_flags() {  # concurrent CUDA graphs (qdrl_jax/graphs.py) against XLA's defaults, both actors, then
+  # humanoid; each variant also reports which of chunk, updates and env step reruns bit-identically
+  timeout ${STEP_FLAGS_S:-420} python3 experiments/bench_step_flags.py --variants base,graphs,q-base,q-graphs \
+    --timeout 130 --out "$out/step_flags.json" 2>&1 | quiet | tail -7
+  timeout ${STEP_FLAGS_HUMANOID_S:-170} python3 experiments/bench_step_flags.py --env humanoid --variants base,graphs \
+    --timeout 80 --out "$out/step_flags_humanoid.json" 2>&1 | quiet | tail -4
+}
+brax_flags() {  # brax's trainer under the graph settings, as XLA flags (ours gets them either way):
+  # does it gain as much? At 215 s (H100, 2026-12-16) the limit cut brax before its first epoch.
+  XLA_FLAGS="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_command_buffer_unroll_loops=true" \
+    timeout ${BRAX_FLAGS_S:-570} python3 experiments/bench_sac.py brax --steps 300000 --evals 3 \
+    --out "$out/brax_flags.json" > "$out/brax_flags.log" 2>&1; quiet < "$out/brax_flags.log" | tail -12
 }
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
   # 90 s and 170 s both cut it before the first side (init + compile + 3 segments) ended; each
