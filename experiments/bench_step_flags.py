@@ -42,8 +42,6 @@ VARIANTS = {
 
 PARTS = ("chunk", "updates", "env")
 SMALL_REPLAY = dict(buffer_size=20_000, learning_starts=1024)  # the update's work does not depend on either
-BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
-                   alpha_lr=6e-4, gamma=0.997, reward_scale=5.0, **SMALL_REPLAY)
 
 
 def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) -> dict:
@@ -51,11 +49,14 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) 
     import jax.numpy as jnp
     import numpy as np
 
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from bench_sac import BRAX_CONFIG  # (experiments/, the script's own folder)
     from qdrl_jax import graphs, replay, train
     from qdrl_jax.config import Config
 
-    settings = BRAX_CONFIG if env_name == "walker2d" else SMALL_REPLAY  # other envs: their defaults
+    # walker2d: brax's notebook config; other envs: their defaults. A small replay for both.
+    settings = {**BRAX_CONFIG, **SMALL_REPLAY} if env_name == "walker2d" else SMALL_REPLAY
     config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
                                                 **settings, **VARIANTS[name][1]})
     options = graphs.compiler_options(config.gpu_graphs)
