@@ -35,6 +35,13 @@ VARIANTS = {
     "conc-while-unroll": (f"{CONCURRENT} {WHILE_GRAPHS} {UNROLL_GRAPHS}", OFF),
     "q-base": ("", {**OFF, "quantum": True}),
     "q-graphs": ("", {"gpu_graphs": True, "quantum": True}),
+    # Split-K gemms add a reduction kernel each; under concurrent graphs their extra CTAs may not pay.
+    # (jaxlib 0.11.2 knows neither --xla_gpu_experimental_enable_split_k_rewrite nor
+    # --xla_gpu_enable_split_k_autotuning, though its binary holds both names.)
+    "graphs-split-k-1": ("--xla_gpu_experimental_force_split_k=1", {"gpu_graphs": True}),
+    # brax's update order: the actor steps against the critics from before the critic step.
+    "graphs-brax-order": ("", {"gpu_graphs": True, "actor_uses_updated_critics": False}),
+    "q-graphs-brax-order": ("", {"gpu_graphs": True, "quantum": True, "actor_uses_updated_critics": False}),
     "conc": (CONCURRENT, OFF),
     "regions": ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS", OFF),
     "conc-while": (f"{CONCURRENT} {WHILE_GRAPHS}", OFF),
@@ -61,10 +68,13 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) 
                                                 **settings, **VARIANTS[name][1]})
     options = graphs.compiler_options(config.gpu_graphs)
     trainer = train.make_train(config)
+    t0 = time.perf_counter()
     state = jax.block_until_ready(jax.jit(trainer.init, compiler_options=options)(jax.random.PRNGKey(0)))
+    print(f"init and prefill {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)  # where a cut came
     t0 = time.perf_counter()
     chunk = jax.jit(trainer.chunk, compiler_options=options).lower(state).compile()
     compile_s = time.perf_counter() - t0
+    print(f"chunk compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
     first, _ = jax.block_until_ready(chunk(state))
     key = jax.random.PRNGKey(1)
     batches = replay.sample(state.buffer, key, (config.updates_per_step, config.batch_size))

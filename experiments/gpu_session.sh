@@ -3,7 +3,7 @@
 # each under its own time limit so that a device call of under 10 minutes keeps what finished:
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
-#        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags brax_flags
+#        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -156,8 +156,11 @@ step_flags() {  # concurrent CUDA graphs (qdrl_jax/graphs.py) against XLA's defa
   # humanoid; each variant also reports which of chunk, updates and env step reruns bit-identically
   timeout ${STEP_FLAGS_S:-420} python3 experiments/bench_step_flags.py --variants base,graphs,q-base,q-graphs \
     --timeout 130 --out "$out/step_flags.json" 2>&1 | quiet | tail -7
-  timeout ${STEP_FLAGS_HUMANOID_S:-170} python3 experiments/bench_step_flags.py --env humanoid --variants base,graphs \
-    --timeout 80 --out "$out/step_flags_humanoid.json" 2>&1 | quiet | tail -4
+  step_flags_humanoid
+}
+step_flags_humanoid() {  # at 118 s (H200, 2026-12-16) the graphs variant was cut; XLA's defaults took 105 s
+  timeout ${STEP_FLAGS_HUMANOID_S:-500} python3 experiments/bench_step_flags.py --env humanoid --variants graphs,base \
+    --timeout 240 --out "$out/step_flags_humanoid.json" --log-dir "$out" 2>&1 | quiet | tail -4
 }
 brax_flags() {  # brax's trainer under the graph settings, as XLA flags (ours gets them either way):
   # does it gain as much? At 215 s (H100, 2026-12-16) the limit cut brax before its first epoch.

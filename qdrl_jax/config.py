@@ -47,6 +47,9 @@ class Config:
     tau: float = _f(0.005, "Polyak rate of the target critics")
     reward_scale: float = _f(5.0, "reward multiplier in the critic target")
     init_alpha: float = _f(1.0, "initial entropy temperature (auto-tuned to target entropy -|A|)")
+    actor_uses_updated_critics: bool = _f(True, "actor loss against the critics after this update's critic step "
+                                                "(CleanRL, SB3); off: those before it, as brax's sac.train (on an "
+                                                "H200 7%% slower, though the two steps could overlap; BENCHMARKS.md)")
     actor_lr: float = _f(6e-4, "classical actor learning rate")
     critic_lr: float = _f(6e-4, "critic learning rate")
     alpha_lr: float = _f(6e-4, "entropy temperature learning rate")

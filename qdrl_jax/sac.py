@@ -190,8 +190,10 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         c_updates, critic_opt = critic_tx(hp).update(c_grad, state.critic_opt, state.critic_params)
         critic_params = optax.apply_updates(state.critic_params, c_updates)
 
-        # The actor loss sees the updated critics (as in CleanRL and SB3).
-        actor_params, actor_opt, a_loss = actor_step(state, critic_params, obs, weight, pass_out)
+        # Updated critics: CleanRL and SB3. The critics from before the step (brax) leave the actor's
+        # step independent of the critics'; concurrent CUDA graphs still ran that slower (BENCHMARKS.md).
+        actor_critics = critic_params if config.actor_uses_updated_critics else state.critic_params
+        actor_params, actor_opt, a_loss = actor_step(state, actor_critics, obs, weight, pass_out)
 
         entropy_gap = jax.lax.stop_gradient(logp + target_entropy)
         alpha_loss_fn = lambda la: -weighted_mean(weight, la * entropy_gap)  # noqa: E731

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from qdrl_jax import networks, replay
 from qdrl_jax.config import Config
@@ -22,7 +23,8 @@ OBS, ACT, B = 5, 2, 16
 
 
 def reference_update(sac, config, state, batch, eps_next, eps_actor):
-    """CleanRL-style SAC step: critic on the min target, then actor on the updated critic, then alpha."""
+    """SAC step: critic on the min target, then actor (on the updated critics, as CleanRL, or on
+    those before the step, as brax), then alpha."""
     hp = state.hparams
     lo, hi = config.log_std_min, config.log_std_max
 
@@ -42,10 +44,11 @@ def reference_update(sac, config, state, batch, eps_next, eps_actor):
     c_grad = jax.grad(critic_loss)(state.critic_params)
     c_upd, _ = optax.adam(hp["critic_lr"]).update(c_grad, state.critic_opt, state.critic_params)
     critic_params = optax.apply_updates(state.critic_params, c_upd)
+    actor_critics = critic_params if config.actor_uses_updated_critics else state.critic_params
 
     def actor_loss(p):
         a, logp = networks.tanh_gaussian(*dist(p, obs), eps_actor)
-        return jnp.mean(alpha * logp - jnp.min(sac.critic.apply(critic_params, obs, a), axis=0)), logp
+        return jnp.mean(alpha * logp - jnp.min(sac.critic.apply(actor_critics, obs, a), axis=0)), logp
 
     a_grad, logp = jax.grad(actor_loss, has_aux=True)(state.actor_params)
     a_upd, _ = optax.adam(hp["actor_lr"]).update(a_grad, state.actor_opt, state.actor_params)
@@ -55,9 +58,10 @@ def reference_update(sac, config, state, batch, eps_next, eps_actor):
     return actor_params, critic_params, state.log_alpha + al_upd
 
 
-def test_update_matches_direct_equations():
+@pytest.mark.parametrize("updated_critics", [True, False])
+def test_update_matches_direct_equations(updated_critics):
     config = dataclasses.replace(with_env_defaults(Config(), {"env": "point"}), normalize_observations=False,
-                                 hidden=(32, 32))
+                                 hidden=(32, 32), actor_uses_updated_critics=updated_critics)
     sac = make_sac(config, OBS, ACT)
     state = sac.init(jax.random.PRNGKey(0))
     keys = jax.random.split(jax.random.PRNGKey(1), 6)
@@ -75,9 +79,25 @@ def test_update_matches_direct_equations():
             np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(new_state.log_alpha, log_alpha_ref, rtol=1e-6, atol=1e-7)
     # The actor's share alone (what bench_sac.py profile times), against the critics it sees:
-    actor_alone, _, _ = sac.actor_update(state.replace(critic_params=critic_ref), one, noise[0, 0], noise[1, 0])
+    seen = critic_ref if updated_critics else state.critic_params
+    actor_alone, _, _ = sac.actor_update(state.replace(critic_params=seen), one, noise[0, 0], noise[1, 0])
     for g, w in zip(jax.tree_util.tree_leaves(actor_alone), jax.tree_util.tree_leaves(actor_ref)):
         np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
     moved = sum(float(jnp.abs(a - b).sum()) for a, b in zip(jax.tree_util.tree_leaves(new_state.actor_params),
                                                            jax.tree_util.tree_leaves(state.actor_params)))
     assert moved > 1e-4  # the comparison is not vacuous
+
+
+def test_update_orders_differ():
+    """The two orders are different updates (so the parametrised test above checks both)."""
+    base = dataclasses.replace(with_env_defaults(Config(), {"env": "point"}), hidden=(32, 32))
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
+    batch = replay.Transition(
+        obs=jax.random.normal(keys[0], (1, B, OBS)), action=jnp.zeros((1, B, ACT)), reward=jnp.ones((1, B)),
+        next_obs=jax.random.normal(keys[1], (1, B, OBS)), terminated=jnp.zeros((1, B)), valid=jnp.ones((1, B)))
+    actors = []
+    for updated in (True, False):
+        sac = make_sac(dataclasses.replace(base, actor_uses_updated_critics=updated), OBS, ACT)
+        actors.append(sac.update_many(sac.init(jax.random.PRNGKey(0)), batch, keys[1])[0].actor_params)
+    gap = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(*map(jax.tree_util.tree_leaves, actors)))
+    assert gap > 1e-6
