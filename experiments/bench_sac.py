@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -158,22 +159,25 @@ def profile_config(quantum: bool, overrides: dict) -> Config:
 def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
     """Seconds per vectorised env step spent in each part of the fused step."""
     config = profile_config(quantum, overrides)
+    # Every part compiles as the CLI compiles the step (concurrent CUDA graphs on a GPU, unless
+    # the overrides turn gpu_graphs off), so that the parts add up to the step users run.
+    jit = functools.partial(jax.jit, compiler_options=graphs.compiler_options(config.gpu_graphs))
     trainer = make_train(config)
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    state = jit(trainer.init)(jax.random.PRNGKey(0))
     sac, g, steps = trainer.sac, config.updates_per_step, config.steps_per_chunk
     batches = replay.sample(state.buffer, jax.random.PRNGKey(1), (g, config.batch_size))
     key = jax.random.PRNGKey(2)
     # The policy noise of every update, drawn up front as update_many draws it: [g, 2, B, A].
     noise = jax.random.normal(key, (g, 2) + batches.action.shape[1:], batches.action.dtype)
 
-    @jax.jit
+    @jit
     def updates(sac_state):
         return sac.update_many(sac_state, batches, key)[0]
 
-    one_update = jax.jit(sac.update).lower(state.sac, jax.tree_util.tree_map(lambda x: x[0], batches), key)
+    one_update = jit(sac.update).lower(state.sac, jax.tree_util.tree_map(lambda x: x[0], batches), key)
 
     def one_loss(loss_of):
-        @jax.jit
+        @jit
         def run(sac_state):
             def body(carry, xs):
                 return carry + loss_of(sac_state, *xs), None
@@ -197,17 +201,18 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
 
     def pass_kernels(loss_of):
         batch, eps = jax.tree_util.tree_map(lambda x: x[0], (batches, noise))
-        return kernel_count(jax.jit(loss_of).lower(state.sac, batch, eps).compile())
+        return kernel_count(jit(loss_of).lower(state.sac, batch, eps).compile())
 
-    env_step = jax.jit(lambda es, a: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es, None,
+    env_step = jit(lambda es, a: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es, None,
                                                   length=steps)[0])
     actions = jnp.zeros((config.num_envs, trainer.env.action_size))
     chunk_times = {}
     for unroll in unrolls:
         variant = make_train(dataclasses.replace(config, update_unroll=unroll))
-        chunk_times[f"full_step_unroll{unroll}_s"] = time_fn(jax.jit(variant.chunk), state, repeats=3) / steps
+        chunk_times[f"full_step_unroll{unroll}_s"] = time_fn(jit(variant.chunk), state, repeats=3) / steps
     return {
         "kind": config.kind,
+        "gpu_graphs": config.gpu_graphs,
         **chunk_times,
         "env_step_s": time_fn(env_step, state.env_state, actions) / steps,
         "sac_updates_per_env_step_s": time_fn(updates, state.sac),
@@ -237,8 +242,10 @@ def mode_profile(args) -> dict:
 
 
 def print_profile(rows: list, overrides: dict) -> None:
-    keys = list(dict.fromkeys(k for r in rows for k in r if k != "kind"))
-    print(f"\nper-part time per env step, walker2d, brax config {overrides or ''} ({device_name()}), ms")
+    keys = list(dict.fromkeys(k for r in rows for k in r if k not in ("kind", "gpu_graphs")))
+    graphs_on = ", ".join(f"{r['kind']} {'on' if r['gpu_graphs'] else 'off'}" for r in rows)
+    print(f"\nper-part time per env step, walker2d, brax config {overrides or ''} ({device_name()}; "
+          f"gpu_graphs: {graphs_on}, used on GPUs only), ms")
     print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
     for k in keys:
         scale, fmt = (1, ">12d") if "kernels" in k else (1e3, ">12.3f")
