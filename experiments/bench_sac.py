@@ -159,7 +159,7 @@ def profile_config(quantum: bool, overrides: dict) -> Config:
 def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
     """Seconds per vectorised env step spent in each part of the fused step."""
     config = profile_config(quantum, overrides)
-    # Every part compiles as the CLI compiles the step (concurrent CUDA graphs on a GPU, unless
+    # Every timed part compiles as the CLI compiles the step (concurrent CUDA graphs on a GPU, unless
     # the overrides turn gpu_graphs off), so that the parts add up to the step users run.
     jit = functools.partial(jax.jit, compiler_options=graphs.compiler_options(config.gpu_graphs))
     trainer = make_train(config)
@@ -174,7 +174,9 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
     def updates(sac_state):
         return sac.update_many(sac_state, batches, key)[0]
 
-    one_update = jit(sac.update).lower(state.sac, jax.tree_util.tree_map(lambda x: x[0], batches), key)
+    # Kernel counts come from XLA's default compile, comparable with the earlier ones whatever
+    # the command buffers do to the optimised HLO.
+    one_update = jax.jit(sac.update).lower(state.sac, jax.tree_util.tree_map(lambda x: x[0], batches), key)
 
     def one_loss(loss_of):
         @jit
@@ -201,7 +203,7 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
 
     def pass_kernels(loss_of):
         batch, eps = jax.tree_util.tree_map(lambda x: x[0], (batches, noise))
-        return kernel_count(jit(loss_of).lower(state.sac, batch, eps).compile())
+        return kernel_count(jax.jit(loss_of).lower(state.sac, batch, eps).compile())
 
     env_step = jit(lambda es, a: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es, None,
                                                   length=steps)[0])

@@ -35,7 +35,7 @@ VARIANTS = {
     "conc-while-unroll": (f"{CONCURRENT} {WHILE_GRAPHS} {UNROLL_GRAPHS}", OFF),
     "q-base": ("", {**OFF, "quantum": True}),
     "q-graphs": ("", {"gpu_graphs": True, "quantum": True}),
-    # Split-K gemms add a reduction kernel each; without them the step was 13% slower (H200, BENCHMARKS.md).
+    # Split-K gemms add a reduction kernel each; without them the step took 13% longer (H200, BENCHMARKS.md).
     # (jaxlib 0.11.2 knows neither --xla_gpu_experimental_enable_split_k_rewrite nor
     # --xla_gpu_enable_split_k_autotuning, though its binary holds both names.)
     "graphs-split-k-1": ("--xla_gpu_experimental_force_split_k=1", {"gpu_graphs": True}),

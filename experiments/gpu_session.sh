@@ -152,15 +152,14 @@ graphs() {  # does running loops inside CUDA graphs cut the 128-env walker step?
       --num-envs 128,1024 --out "$out/envs_graphs${flags:+_on}.json" 2>&1 | quiet | tail -4
   done
 }
-step_flags() {  # concurrent CUDA graphs (qdrl_jax/graphs.py) against XLA's defaults, both actors, then
-  # humanoid; each variant also reports which of chunk, updates and env step reruns bit-identically
+step_flags() {  # concurrent CUDA graphs (qdrl_jax/graphs.py) against XLA's defaults, both actors (humanoid:
+  # step_flags_humanoid, a call of its own); each variant reports which of chunk, updates and env step reruns bit-identically
   timeout ${STEP_FLAGS_S:-420} python3 experiments/bench_step_flags.py --variants base,graphs,q-base,q-graphs \
     --timeout 130 --out "$out/step_flags.json" 2>&1 | quiet | tail -7
-  step_flags_humanoid
 }
 step_flags_humanoid() {  # at 118 s (H200, 2026-12-16) the graphs variant was cut; XLA's defaults took 105 s
   timeout ${STEP_FLAGS_HUMANOID_S:-500} python3 experiments/bench_step_flags.py --env humanoid --variants graphs,base \
-    --timeout 240 --out "$out/step_flags_humanoid.json" --log-dir "$out" 2>&1 | quiet | tail -4
+    --timeout 240 --out "$out/step_flags_humanoid.json" 2>&1 | quiet | tail -4
 }
 brax_flags() {  # brax's trainer under the graph settings, as XLA flags (ours gets them either way):
   # does it gain as much? At 215 s (H100, 2026-12-16) the limit cut brax before its first epoch.

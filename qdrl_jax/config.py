@@ -49,7 +49,7 @@ class Config:
     init_alpha: float = _f(1.0, "initial entropy temperature (auto-tuned to target entropy -|A|)")
     actor_uses_updated_critics: bool = _f(True, "actor loss against the critics after this update's critic step "
                                                 "(CleanRL, SB3); off: those before it, as brax's sac.train (on an "
-                                                "H200 7%% slower, though the two steps could overlap; BENCHMARKS.md)")
+                                                "H200 its step took 8%% longer, though the two could overlap; BENCHMARKS.md)")
     actor_lr: float = _f(6e-4, "classical actor learning rate")
     critic_lr: float = _f(6e-4, "critic learning rate")
     alpha_lr: float = _f(6e-4, "entropy temperature learning rate")

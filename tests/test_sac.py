@@ -51,11 +51,11 @@ def reference_update(sac, config, state, batch, eps_next, eps_actor):
         return jnp.mean(alpha * logp - jnp.min(sac.critic.apply(actor_critics, obs, a), axis=0)), logp
 
     a_grad, logp = jax.grad(actor_loss, has_aux=True)(state.actor_params)
-    a_upd, _ = optax.adam(hp["actor_lr"]).update(a_grad, state.actor_opt, state.actor_params)
+    a_upd, actor_opt = optax.adam(hp["actor_lr"]).update(a_grad, state.actor_opt, state.actor_params)
     actor_params = optax.apply_updates(state.actor_params, a_upd)
     al_grad = -jnp.mean(logp - ACT)  # d/d(log alpha) of -mean(log_alpha * (logp + target_entropy))
     al_upd, _ = optax.adam(hp["alpha_lr"]).update(al_grad, state.alpha_opt)
-    return actor_params, critic_params, state.log_alpha + al_upd
+    return actor_params, actor_opt, critic_params, state.log_alpha + al_upd
 
 
 @pytest.mark.parametrize("updated_critics", [True, False])
@@ -73,8 +73,12 @@ def test_update_matches_direct_equations(updated_critics):
     # update_many draws its noise as normal(key, (2, G, B, A)): [0] for the target, [1] for the actor.
     noise = jax.random.normal(keys[5], (2, 1, B, ACT))
     one = jax.tree_util.tree_map(lambda x: x[0], batch)
-    actor_ref, critic_ref, log_alpha_ref = reference_update(sac, config, state, one, noise[0, 0], noise[1, 0])
-    for got, want in ((new_state.actor_params, actor_ref), (new_state.critic_params, critic_ref)):
+    actor_ref, actor_opt_ref, critic_ref, log_alpha_ref = reference_update(sac, config, state, one, noise[0, 0],
+                                                                          noise[1, 0])
+    # Adam's first moments hold the gradients themselves (a first step moves params by about
+    # lr * sign(gradient), which would hide most of a wrong gradient).
+    for got, want in ((new_state.actor_params, actor_ref), (new_state.critic_params, critic_ref),
+                      (new_state.actor_opt, actor_opt_ref)):
         for g, w in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
             np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(new_state.log_alpha, log_alpha_ref, rtol=1e-6, atol=1e-7)
@@ -89,7 +93,7 @@ def test_update_matches_direct_equations(updated_critics):
 
 
 def test_update_orders_differ():
-    """The two orders are different updates (so the parametrised test above checks both)."""
+    """The two orders are different updates: their actor gradients (Adam's first moments) differ."""
     base = dataclasses.replace(with_env_defaults(Config(), {"env": "point"}), hidden=(32, 32))
     keys = jax.random.split(jax.random.PRNGKey(2), 2)
     batch = replay.Transition(
@@ -98,6 +102,6 @@ def test_update_orders_differ():
     actors = []
     for updated in (True, False):
         sac = make_sac(dataclasses.replace(base, actor_uses_updated_critics=updated), OBS, ACT)
-        actors.append(sac.update_many(sac.init(jax.random.PRNGKey(0)), batch, keys[1])[0].actor_params)
-    gap = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(*map(jax.tree_util.tree_leaves, actors)))
-    assert gap > 1e-6
+        actors.append(sac.update_many(sac.init(jax.random.PRNGKey(0)), batch, keys[1])[0].actor_opt[0].mu)
+    gaps = [float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(*map(jax.tree_util.tree_leaves, actors))]
+    assert min(gaps) > 1e-3  # every leaf's gradient moves, far beyond float32 rounding
