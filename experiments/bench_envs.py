@@ -35,6 +35,7 @@ SOLVER_VARIANTS = {
     "xml": XML_SOLVER,
     "tuned": {},
     "tuned_explicit_damping": dict(euler_damping=False),
+    "tuned_ls3": dict(ls_iterations=3),  # one line-search step less: near, not equal (BENCHMARKS.md)
 }
 
 

@@ -26,8 +26,8 @@ CONCURRENT = "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
 WHILE_GRAPHS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 UNROLL_GRAPHS = "--xla_gpu_command_buffer_unroll_loops=true"
 
-# name: (XLA flags, Config overrides). gpu_graphs=False leaves the flags alone in charge;
-# "graphs" variants are the product's path: qdrl_jax.graphs' options, passed to jax.jit.
+# name: (XLA flags, Config overrides[, envs.make options]). gpu_graphs=False leaves the flags alone
+# in charge; "graphs" variants are the product's path: qdrl_jax.graphs' options, passed to jax.jit.
 OFF = {"gpu_graphs": False}
 VARIANTS = {
     "base": ("", OFF),
@@ -45,10 +45,36 @@ VARIANTS = {
     "conc": (CONCURRENT, OFF),
     "regions": ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS", OFF),
     "conc-while": (f"{CONCURRENT} {WHILE_GRAPHS}", OFF),
+    # The env's share: 3 line-search steps instead of 4 (as close to the XML's 50 on the CPU), and no
+    # auto-reset at all (a bound on what the reset costs; not a usable setting).
+    "graphs-ls3": ("", {"gpu_graphs": True}, {"ls_iterations": 3}),
+    "graphs-no-reset": ("", {"gpu_graphs": True}, {"auto_reset": "off"}),
+    # MJX's Newton while loop as a loop of fixed length (same physics): the while loop's carried
+    # buffers are copied at every trip (about 500 copy kernels per env step, trace_step.py).
+    "graphs-fixed-solver": ("", {"gpu_graphs": True}, {"solver_loop": "fixed"}),
 }
 
 PARTS = ("chunk", "updates", "env")
 SMALL_REPLAY = dict(buffer_size=20_000, learning_starts=1024)  # the update's work does not depend on either
+
+
+def build(name: str, env_name: str, steps: int):
+    """(config, jit compiler options, trainer) of a variant, its XLA flags aside (read at start-up)."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from bench_sac import BRAX_CONFIG  # (experiments/, the script's own folder)
+    from qdrl_jax import envs, graphs, train
+    from qdrl_jax.config import Config
+
+    env_options = VARIANTS[name][2] if len(VARIANTS[name]) > 2 else {}
+    if env_options:  # train.make_env calls envs.make through the module
+        make = envs.make
+        envs.make = lambda env, **kw: make(env, **{**kw, **env_options})
+    # walker2d: brax's notebook config; other envs: their defaults. A small replay for both.
+    settings = {**BRAX_CONFIG, **SMALL_REPLAY} if env_name == "walker2d" else SMALL_REPLAY
+    config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
+                                                **settings, **VARIANTS[name][1]})
+    return config, graphs.compiler_options(config.gpu_graphs), train.make_train(config)
 
 
 def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) -> dict:
@@ -56,18 +82,9 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) 
     import jax.numpy as jnp
     import numpy as np
 
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from bench_sac import BRAX_CONFIG  # (experiments/, the script's own folder)
-    from qdrl_jax import graphs, replay, train
-    from qdrl_jax.config import Config
+    from qdrl_jax import replay
 
-    # walker2d: brax's notebook config; other envs: their defaults. A small replay for both.
-    settings = {**BRAX_CONFIG, **SMALL_REPLAY} if env_name == "walker2d" else SMALL_REPLAY
-    config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
-                                                **settings, **VARIANTS[name][1]})
-    options = graphs.compiler_options(config.gpu_graphs)
-    trainer = train.make_train(config)
+    config, options, trainer = build(name, env_name, steps)
     t0 = time.perf_counter()
     state = jax.block_until_ready(jax.jit(trainer.init, compiler_options=options)(jax.random.PRNGKey(0)))
     print(f"init and prefill {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)  # where a cut came
@@ -102,7 +119,8 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) 
         rerun_diff[part] = max(float(np.max(np.abs(a - b))) for a, b in zip(run, rerun))
     step_s = float(np.median(times)) / steps
     stats = jax.devices()[0].memory_stats() or {}
-    return {"variant": name, "env": env_name, "flags": VARIANTS[name][0], "overrides": VARIANTS[name][1], "step_ms": step_s * 1e3,
+    return {"variant": name, "env": env_name, "flags": VARIANTS[name][0], "overrides": VARIANTS[name][1],
+            "env_options": VARIANTS[name][2] if len(VARIANTS[name]) > 2 else {}, "step_ms": step_s * 1e3,
             "sps": config.num_envs / step_s, "compile_s": compile_s, "times_s": times,
             "rerun_max_abs_diff": rerun_diff, "peak_gib": stats.get("peak_bytes_in_use", 0) / 2**30, "device": jax.devices()[0].device_kind,
             "jax": jax.__version__}
@@ -141,7 +159,7 @@ def main(argv=None) -> int:
     tmp = tempfile.mkdtemp(prefix="step_flags_")
     rows, first_of_actor = [], {}
     for name in names:
-        flags, overrides = VARIANTS[name]
+        flags, overrides = VARIANTS[name][:2]
         env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
         params_file = os.path.join(tmp, name)
         cmd = [sys.executable, os.path.abspath(__file__), "--child", name, "--env", args.env, "--steps", str(args.steps),

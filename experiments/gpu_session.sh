@@ -4,6 +4,7 @@
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
+#        trace fixed_solver
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -166,6 +167,14 @@ brax_flags() {  # brax's trainer under the graph settings, as XLA flags (ours ge
   XLA_FLAGS="--xla_gpu_command_buffer_scheduling_mode=CONCURRENT --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_command_buffer_unroll_loops=true" \
     timeout ${BRAX_FLAGS_S:-570} python3 experiments/bench_sac.py brax --steps 300000 --evals 3 \
     --out "$out/brax_flags.json" > "$out/brax_flags.log" 2>&1; quiet < "$out/brax_flags.log" | tail -12
+}
+trace() {  # kernel time by kind under the graphs (H200, 2026-12-16: ~130 s with its compiles)
+  timeout ${TRACE_S:-240} python3 experiments/trace_step.py --variant graphs --steps 8 --out "$out/trace" \
+    > "$out/trace.log" 2>&1; quiet < "$out/trace.log" | tail -40
+}
+fixed_solver() {  # MJX's Newton loop of fixed length (same physics): does the env step lose its copies?
+  timeout ${FIXED_SOLVER_S:-330} python3 experiments/bench_step_flags.py --variants graphs,graphs-fixed-solver \
+    --timeout 150 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -4
 }
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
   # 90 s and 170 s both cut it before the first side (init + compile + 3 segments) ended; each

@@ -37,22 +37,29 @@ ls_iterations      4 (XML:   4 (brax)  line-search steps per Newton iteration; M
                                        linear in it
 euler_damping      True      False     implicit joint damping in the Euler step
                    (XML)     (brax)    (False: explicit, one factorisation less)
+solver_loop        "while"   "while"   "while": MJX's Newton loop as it is;
+                                       "fixed": the same iterations as a loop of
+                                       solver_iterations trips (same physics, a
+                                       program XLA can unroll; solver_loop.py)
 auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
                                        kinematics; "full": brax's pipeline_init
                                        (a whole mjx.forward); "off": never reset
                                        physics (benchmarks only)
 =================  ========  ========  ===========================================
 
-Walker2d solver evidence.  The line search converges within 2 steps, so
-capping it at 4 reproduces the XML settings' physics to f32 rounding: over
-4800 random-action transitions with contacts (`bench_envs.py` physics part,
-32 envs x 150 steps, CPU) the largest one-step differences were 6e-8 in qpos
-and 2e-6 in qvel, and the rollouts' statistics agree to 1e-9.  Against
+Walker2d solver evidence.  The line search almost always converges within 2
+steps, so capping it at 4 reproduces the XML settings' physics to f32
+rounding: over 4800 random-action transitions with contacts (`bench_envs.py`
+physics part, 32 envs x 150 steps, CPU) the largest one-step differences were
+6e-8 in qpos and 2e-6 in qvel (over 51,200, its default 256 x 200: 1.2e-7 and
+4.4e-5), and the rollouts' statistics agree to 1e-9.  Against
 converged f64 CPU MuJoCo (300 contact states) both give a median relative
 error of 2e-6 in the per-step qvel change (p99 9e-5).  Newton iterations
 cannot be cut: 3 gives p99 13%, 2 gives 57%.  euler_damping=False changes the
 per-step qvel change by 0.4% (p99 1.2%) with similar rollout statistics; it
-is there if speed needs it.
+is there if speed needs it.  ls_iterations=3 is near but not equal (largest
+one-step qvel difference 4e-3 against 4e-5 for 4) and made the H200's training step
+slower, so 4 stays (BENCHMARKS.md).
 
 Why "fast" is exact: `mjx.step` recomputes every derived field from qpos,
 qvel, ctrl, act and qacc_warmstart, and `pipeline_init` leaves qacc_warmstart
@@ -64,6 +71,7 @@ pipeline_state are stale (finite) until the next step.  Under vmap the reset
 is evaluated every step (a select), so its cost is what matters.
 """
 
+import contextlib
 import functools
 from typing import Any
 
@@ -75,6 +83,8 @@ from brax.base import Motion, Transform
 from brax.envs.base import State as BraxState
 from mujoco import mjx
 
+from qdrl_jax import solver_loop
+
 NAMES = ("walker2d", "humanoid")
 
 _DEFAULTS = {
@@ -82,6 +92,7 @@ _DEFAULTS = {
     "humanoid": dict(reset_noise_scale=1e-2, solver_iterations=1, ls_iterations=4, euler_damping=False),
 }
 _AUTO_RESET = ("fast", "full", "off")
+_SOLVER_LOOPS = ("while", "fixed")
 
 # Gymnasium Walker2d-v4 constants.
 _WALKER_HEALTHY_Z = (0.8, 2.0)
@@ -146,9 +157,12 @@ class Env:
     """Single-env MJX task; `reset` and `step` are pure and jit/vmap-able."""
 
     def __init__(self, name, *, reset_noise_scale, solver_iterations, ls_iterations, euler_damping,
-                 episode_length=1000, auto_reset="fast"):
+                 episode_length=1000, auto_reset="fast", solver_loop="while"):
         if auto_reset not in _AUTO_RESET:
             raise ValueError(f"auto_reset must be one of {_AUTO_RESET}, got {auto_reset!r}")
+        if solver_loop not in _SOLVER_LOOPS:
+            raise ValueError(f"solver_loop must be one of {_SOLVER_LOOPS}, got {solver_loop!r}")
+        self.solver_loop = solver_loop
         self.name = name
         self.episode_length = int(episode_length)
         self.auto_reset = auto_reset
@@ -176,6 +190,12 @@ class Env:
 
     def _physics(self, ps0, action):
         """-> (next pipeline_state, obs, reward, fell, forward velocity)."""
+        # With one iteration MJX runs no loop, so there is nothing to fix.
+        fixed = self.solver_loop == "fixed" and self.solver["solver_iterations"] > 1
+        with solver_loop.fixed_newton_loop(self.solver["solver_iterations"]) if fixed else contextlib.nullcontext():
+            return self._task_step(ps0, action)
+
+    def _task_step(self, ps0, action):
         if self.name == "walker2d":
             ps1 = self._brax.pipeline_step(ps0, action)
             x_vel = (ps1.qpos[0] - ps0.qpos[0]) / self.dt
@@ -281,7 +301,7 @@ def make(name: str, **options) -> Env:
     """Builds `name` (one of NAMES) with the options in this module's docstring table."""
     if name not in NAMES:
         raise ValueError(f"unknown env {name!r}; valid names: {', '.join(NAMES)}")
-    unknown = set(options) - set(_DEFAULTS[name]) - {"episode_length", "auto_reset"}
+    unknown = set(options) - set(_DEFAULTS[name]) - {"episode_length", "auto_reset", "solver_loop"}
     if unknown:
         raise ValueError(f"unknown options {sorted(unknown)} for {name}")
     return Env(name, **{**_DEFAULTS[name], **options})

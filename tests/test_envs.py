@@ -191,6 +191,42 @@ def test_walker_mjx_matches_cpu_mujoco_with_contacts(walker):
         np.testing.assert_allclose(ours.qvel, data.qvel, atol=1e-2)
 
 
+def test_fixed_solver_loop_steps_identically(walker):
+    """solver_loop="fixed" (MJX's Newton while loop as 4 guarded trips) gives the while loop's
+    physics bit for bit under vmap, from contact states, and leaves no while loop in the step."""
+    with pytest.raises(ValueError, match="solver_loop"):
+        envs.make("walker2d", solver_loop="unrolled")
+    fixed = envs.make("walker2d", episode_length=EPISODE_LENGTH, solver_loop="fixed")
+    steps = {"while": jax.vmap(walker.env.step), "fixed": jax.vmap(fixed.step)}
+    ref = copy.deepcopy(walker.env.sys.mj_model)
+    starts = [walker.reset_to(q, qd) for q, qd in _contact_states(ref, 8)]
+    state = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *starts)
+    actions = jnp.asarray(_actions(3 * 8, 6, seed=3).reshape(3, 8, 6))
+
+    def rollouts(state):
+        def body(states, a):
+            states = {k: steps[k](states[k], a) for k in steps}
+            return states, {k: (s.pipeline_state.qpos, s.pipeline_state.qvel, s.pipeline_state.qacc) for k, s in states.items()}
+        return jax.lax.scan(body, {"while": state, "fixed": state}, actions)[1]
+
+    out = _compile(rollouts, state)(state)
+    for a, b in zip(out["while"], out["fixed"]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    step_jaxpr = lambda s: str(jax.make_jaxpr(s)(state, actions[0]))  # noqa: E731
+    assert "while[" in step_jaxpr(steps["while"]) and "while[" not in step_jaxpr(steps["fixed"])
+
+
+def test_fixed_solver_loop_refuses_to_replace_nothing():
+    from qdrl_jax import solver_loop
+
+    with pytest.raises(ValueError, match="at least 1"):
+        with solver_loop.fixed_newton_loop(0):
+            pass
+    with pytest.raises(RuntimeError, match="no jax.lax.while_loop"):
+        with solver_loop.fixed_newton_loop(4):
+            jax.make_jaxpr(jnp.sin)(1.0)
+
+
 # -- Humanoid: brax's definition ------------------------------------------------
 
 def _com_x(model, pipeline_state):

@@ -1,0 +1,67 @@
+"""MJX's Newton solver as a loop of fixed length, for the env option solver_loop="fixed".
+
+`mjx.solve` iterates with `jax.lax.while_loop` until converged or `opt.iterations` is reached.
+Under vmap a while loop runs until every env's condition is false, and each env keeps only the
+iterations its own condition allowed. A scan of `opt.iterations` trips that applies the body
+where the condition holds computes the same per-env result, because the condition already caps
+the count at `opt.iterations`. What changes is the program: a loop of known length, which XLA
+can unroll into one CUDA graph, instead of a data-dependent loop whose carried buffers are
+copied at every trip. With 128 walker2d envs the while loop ran all 4 trips in 795 of 800
+solves (random actions, CPU, experiments/newton_trips.py), so the fixed loop does almost no
+work that the while loop would have skipped.
+
+The loop is swapped in while the env's step is traced, through the name `jax` in MJX's solver
+module only: nothing else sees it, and an MJX whose solve no longer calls `jax.lax.while_loop`
+makes `fixed_newton_loop` raise rather than silently change nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import jax
+import jax.numpy as jnp
+from mujoco.mjx._src import solver as mjx_solver
+
+
+class _Lax:
+    def __init__(self, trips: int, calls: list):
+        self._trips, self._calls = trips, calls
+
+    def __getattr__(self, name):
+        return getattr(jax.lax, name)
+
+    def while_loop(self, cond, body, init):
+        self._calls.append(1)
+
+        def trip(carry, _):
+            keep = cond(carry)
+            stepped = body(carry)
+            return jax.tree_util.tree_map(lambda new, old: jnp.where(keep, new, old), stepped, carry), None
+
+        return jax.lax.scan(trip, init, None, length=self._trips)[0]
+
+
+class _Jax:
+    def __init__(self, lax: _Lax):
+        self.lax = lax
+
+    def __getattr__(self, name):
+        return getattr(jax, name)
+
+
+@contextlib.contextmanager
+def fixed_newton_loop(trips: int):
+    """Within the block, tracing mjx.step runs the Newton solve as `trips` guarded iterations."""
+    if trips < 1:
+        raise ValueError(f"trips must be at least 1, got {trips}")
+    calls: list = []
+    real = mjx_solver.jax
+    mjx_solver.jax = _Jax(_Lax(trips, calls))
+    try:
+        yield
+    finally:
+        mjx_solver.jax = real
+    if not calls:
+        raise RuntimeError("mjx's solver traced no jax.lax.while_loop: solver_loop='fixed' has nothing to replace "
+                           "(with opt.iterations == 1 MJX runs no loop; use solver_loop='while')")

@@ -1,0 +1,54 @@
+"""experiments/trace_step.py's arithmetic on made-up kernel events (the tracing itself needs a GPU)."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(ROOT, "experiments"))
+trace_step = pytest.importorskip("trace_step")
+
+
+def _event(name, start, dur, stream="Stream #1"):
+    return {"stream": stream, "name": name, "start_ns": float(start), "dur_ns": float(dur)}
+
+
+def test_busy_time_counts_overlaps_once():
+    events = [_event("a", 0, 10), _event("b", 5, 10, "Stream #2"), _event("c", 6, 2), _event("d", 20, 5)]
+    assert trace_step.busy_ns(events) == 20.0  # [0, 15) and [20, 25)
+    assert trace_step.busy_ns([]) == 0.0
+
+
+def test_kinds_follow_xla_and_library_names():
+    assert trace_step.kind("gemm_fusion_dot_104") == "Triton gemm"
+    assert trace_step.kind("void potrf_cta_lower_batch<float, float, 16>(int)") == "cuBLAS/cuSOLVER"
+    assert trace_step.kind("memcpy32_post") == "copy/memset"
+    assert trace_step.kind("loop_add_fusion_12") == "loop_add_fusion"
+    assert trace_step.kind("input_reduce_fusion") == "input_reduce_fusion"
+    assert trace_step.kind("wrapped_transpose_1") == "other"
+
+
+def test_summary_is_per_step_and_sums_to_the_events():
+    events = [_event("gemm_fusion_dot_1", 1000 * i, 400) for i in range(4)]
+    events += [_event("loop_add_fusion", 1000 * i + 200, 300, "Stream #2") for i in range(4)]
+    r = trace_step.summarize(events, per=2, top=5)
+    assert r["kernels_per_step"] == 4 and r["streams"] == 2
+    assert r["kernel_sum_ms_per_step"] == pytest.approx(4 * 700 / 2 / 1e6)
+    assert r["busy_ms_per_step"] == pytest.approx(4 * 500 / 2 / 1e6)  # each pair spans [0, 500)
+    assert r["traced_wall_ms_per_step"] == pytest.approx(3500 / 2 / 1e6)
+    assert r["by_kind"]["Triton gemm"] == {"count_per_step": 2.0, "total_ms_per_step": pytest.approx(800 / 1e6)}
+    assert [k["name"] for k in r["largest"]] == ["gemm_fusion_dot_1", "loop_add_fusion"]
+
+
+def test_from_events_prints_every_program(tmp_path, capsys):
+    path = tmp_path / "events.json.gz"
+    with gzip.open(path, "wt") as f:
+        json.dump({"chunk": [_event("memcpy32_post", 0, 1000)], "env": []}, f)
+    assert trace_step.main(["--from-events", str(path), "--steps", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "copy/memset" in out and "env      no GPU kernels" in out
