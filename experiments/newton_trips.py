@@ -36,7 +36,7 @@ def main(argv=None) -> int:
 
         def while_loop(self, cond, body, init):
             out = jax.lax.while_loop(cond, body, init)
-            jax.debug.callback(lambda k: counts.append(np.asarray(k)), out.solver_niter)
+            jax.debug.callback(lambda k: counts.append(np.asarray(k)), out.solver_niter, ordered=True)
             return out
 
     class Jax:
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
         jax.block_until_ready(jax.jit(rollout)(state, jax.random.PRNGKey(4)))
     finally:
         mjx_solver.jax = real
-    per_env = np.asarray(counts).reshape(-1, n)  # vmap calls the callback once per env, in order
+    per_env = np.asarray(counts).reshape(-1, n)  # vmap calls it once per env; ordered keeps the order
     trips = per_env.max(axis=1)
     hist = np.bincount(trips, minlength=env.solver["solver_iterations"] + 1)
     print(f"walker2d {env.solver}, {n} envs x {args.steps} steps: {len(trips)} solves")

@@ -7,13 +7,14 @@ Builds one of bench_step_flags.py's variants (its XLA flags are not set here: ru
 them), compiles three programs and traces one run of each: a chunk of --steps training steps, the
 env step alone (--steps vectorised steps) and the 32 updates alone (--steps times). For each it
 prints, per training step: the summed length of its kernels, GPU busy time (the union of kernel
-intervals over all streams, i.e. overlapping kernels count once), kernels launched and their
-median length, the kernel time by kind, then the largest kernels by total time. It writes the
+intervals over all of the trace's lines, so overlapping kernels count once), kernels launched and
+their median length, the kernel time by kind, then the largest kernels by total time. It writes the
 summary as JSON, every kernel event (stream, name, start, length) as gzipped JSON, and each
 program's optimised HLO, so that kernel names can be traced back to the jax code.
 
-Tracing slows the launches down: on an H200 a chunk's traced wall time was 4.4x its untimed
-one (BENCHMARKS.md), so only the kernels' own lengths, not the gaps between them, are read here.
+Tracing slows the launches down: on an H200 a chunk's traced wall time was 4.4x its untraced
+one (BENCHMARKS.md), so only the kernels' own lengths, not the gaps between them, are read here
+(whether tracing lengthens the kernels too is not measured). "Kernels" include the copies.
 """
 
 from __future__ import annotations
@@ -91,7 +92,8 @@ def summarize(events: list[dict], per: int, top: int) -> dict:
     largest = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]
     durations = sorted(e["dur_ns"] for e in events)
     return {
-        "kernels": len(events), "kernels_per_step": len(events) / per, "streams": len({e["stream"] for e in events}),
+        # Under CUDA graphs the profiler gives graph nodes lines of their own: not streams.
+        "kernels": len(events), "kernels_per_step": len(events) / per, "trace_lines": len({e["stream"] for e in events}),
         "traced_wall_ms_per_step": wall / per / 1e6, "busy_ms_per_step": busy_ns(events) / per / 1e6,
         "kernel_sum_ms_per_step": sum(durations) / per / 1e6,
         "busy_fraction": busy_ns(events) / wall if wall else 0.0,
@@ -134,28 +136,30 @@ def main(argv=None) -> int:
     batches = replay.sample(state.buffer, key, (args.steps, config.updates_per_step, config.batch_size))
     zeros = jnp.zeros((config.num_envs, trainer.env.action_size))
 
-    def updates(sac_state):  # the chunk's updates, without its env steps
+    def updates(sac_state, batches, key):  # the chunk's updates, without its env steps
         return jax.lax.scan(lambda s, b: (trainer.sac.update_many(s, b, key)[0], None), sac_state, batches)[0]
 
-    def env_steps(env_state):
-        return jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, zeros), None), env_state, None,
+    def env_steps(env_state, actions):
+        return jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, actions), None), env_state, None,
                             length=args.steps)[0]
 
-    programs = {"chunk": (trainer.chunk, state), "env": (env_steps, state.env_state), "updates": (updates, state.sac)}
+    # Arguments, not closures, so that the batches do not become constants of the program.
+    programs = {"chunk": (trainer.chunk, (state,)), "env": (env_steps, (state.env_state, zeros)),
+                "updates": (updates, (state.sac, batches, key))}
     report = {"variant": args.variant, "env": args.env, "steps": args.steps, "device": jax.devices()[0].device_kind,
               "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""), "programs": {}}
     all_events = {}
-    for name, (fn, arg) in programs.items():
+    for name, (fn, fn_args) in programs.items():
         t0 = time.perf_counter()
-        compiled = jax.jit(fn, compiler_options=options).lower(arg).compile()
+        compiled = jax.jit(fn, compiler_options=options).lower(*fn_args).compile()
         print(f"{name}: compiled in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
         with gzip.open(os.path.join(args.out, f"{name}_hlo.txt.gz"), "wt") as f:
             f.write(compiled.as_text())
-        jax.block_until_ready(compiled(arg))  # warm: the first run also builds the CUDA graphs
+        jax.block_until_ready(compiled(*fn_args))  # warm: the first run also builds the CUDA graphs
         trace_dir = tempfile.mkdtemp(prefix=f"trace_{name}_")
         t0 = time.perf_counter()
         with jax.profiler.trace(trace_dir):
-            jax.block_until_ready(compiled(arg))
+            jax.block_until_ready(compiled(*fn_args))
         host_ms = (time.perf_counter() - t0) * 1e3
         events = gpu_events(trace_dir)
         all_events[name] = events
@@ -171,7 +175,7 @@ def main(argv=None) -> int:
 
 
 def print_report(title: str, report: dict, top: int) -> None:
-    print(f"{title}: per training step (chunk), per env step (env), per 32 updates (updates)")
+    print(f"{title}: per training step, i.e. a chunk's step, its env step alone, its updates alone")
     print(f"{'program':<8} {'kernel ms':>9} {'busy ms':>8} {'kernels':>8} {'median µs':>10} {'traced wall ms':>15}")
     for name, r in report["programs"].items():
         if not r.get("kernels"):

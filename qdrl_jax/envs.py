@@ -40,7 +40,10 @@ euler_damping      True      False     implicit joint damping in the Euler step
 solver_loop        "while"   "while"   "while": MJX's Newton loop as it is;
                                        "fixed": the same iterations as a loop of
                                        solver_iterations trips (same physics, a
-                                       program XLA can unroll; solver_loop.py)
+                                       program XLA can unroll; solver_loop.py).
+                                       Only in the step's physics: not in
+                                       pipeline_init (auto_reset "full"), and
+                                       with 1 iteration there is no loop to fix
 auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
                                        kinematics; "full": brax's pipeline_init
                                        (a whole mjx.forward); "off": never reset
@@ -52,14 +55,15 @@ steps, so capping it at 4 reproduces the XML settings' physics to f32
 rounding: over 4800 random-action transitions with contacts (`bench_envs.py`
 physics part, 32 envs x 150 steps, CPU) the largest one-step differences were
 6e-8 in qpos and 2e-6 in qvel (over 51,200, its default 256 x 200: 1.2e-7 and
-4.4e-5), and the rollouts' statistics agree to 1e-9.  Against
+4.4e-5; `python experiments/bench_envs.py --parts physics --envs walker2d`),
+and the rollouts' statistics agree to 1e-9.  Against
 converged f64 CPU MuJoCo (300 contact states) both give a median relative
 error of 2e-6 in the per-step qvel change (p99 9e-5).  Newton iterations
 cannot be cut: 3 gives p99 13%, 2 gives 57%.  euler_damping=False changes the
 per-step qvel change by 0.4% (p99 1.2%) with similar rollout statistics; it
 is there if speed needs it.  ls_iterations=3 is near but not equal (largest
-one-step qvel difference 4e-3 against 4e-5 for 4) and made the H200's training step
-slower, so 4 stays (BENCHMARKS.md).
+one-step qvel difference 4e-3 against 4e-5 for 4, same command, variant
+tuned_ls3) and made the H200's training step slower, so 4 stays (BENCHMARKS.md).
 
 Why "fast" is exact: `mjx.step` recomputes every derived field from qpos,
 qvel, ctrl, act and qacc_warmstart, and `pipeline_init` leaves qacc_warmstart
@@ -83,7 +87,7 @@ from brax.base import Motion, Transform
 from brax.envs.base import State as BraxState
 from mujoco import mjx
 
-from qdrl_jax import solver_loop
+from qdrl_jax.solver_loop import fixed_newton_loop
 
 NAMES = ("walker2d", "humanoid")
 
@@ -192,7 +196,7 @@ class Env:
         """-> (next pipeline_state, obs, reward, fell, forward velocity)."""
         # With one iteration MJX runs no loop, so there is nothing to fix.
         fixed = self.solver_loop == "fixed" and self.solver["solver_iterations"] > 1
-        with solver_loop.fixed_newton_loop(self.solver["solver_iterations"]) if fixed else contextlib.nullcontext():
+        with fixed_newton_loop(self.solver["solver_iterations"]) if fixed else contextlib.nullcontext():
             return self._task_step(ps0, action)
 
     def _task_step(self, ps0, action):

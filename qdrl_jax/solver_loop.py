@@ -12,7 +12,11 @@ work that the while loop would have skipped.
 
 The loop is swapped in while the env's step is traced, through the name `jax` in MJX's solver
 module only: nothing else sees it, and an MJX whose solve no longer calls `jax.lax.while_loop`
-makes `fixed_newton_loop` raise rather than silently change nothing.
+makes `fixed_newton_loop` raise rather than silently change nothing. `trips` must be at least
+`opt.iterations`, or iterations are lost: the env passes its own `solver_iterations`, which is
+what it wrote into `opt.iterations`. The swap is a module global, so trace from one thread.
+Trips past an env's convergence still run the body (its results are discarded), so
+`jax_debug_nans` can flag a NaN there that the while loop would never have computed.
 """
 
 from __future__ import annotations
@@ -53,11 +57,11 @@ class _Jax:
 @contextlib.contextmanager
 def fixed_newton_loop(trips: int):
     """Within the block, tracing mjx.step runs the Newton solve as `trips` guarded iterations."""
-    if trips < 1:
+    if int(trips) < 1:
         raise ValueError(f"trips must be at least 1, got {trips}")
     calls: list = []
     real = mjx_solver.jax
-    mjx_solver.jax = _Jax(_Lax(trips, calls))
+    mjx_solver.jax = _Jax(_Lax(int(trips), calls))
     try:
         yield
     finally:

@@ -193,30 +193,50 @@ def test_walker_mjx_matches_cpu_mujoco_with_contacts(walker):
 
 def test_fixed_solver_loop_steps_identically(walker):
     """solver_loop="fixed" (MJX's Newton while loop as 4 guarded trips) gives the while loop's
-    physics bit for bit under vmap, from contact states, and leaves no while loop in the step."""
+    physics bit for bit from contact states, and leaves no while loop in the step (on the CPU, at
+    XLA optimisation level 0 as compiled here; not checked on a GPU). The batched case, where
+    envs stop at different trips, is the next test's."""
     with pytest.raises(ValueError, match="solver_loop"):
         envs.make("walker2d", solver_loop="unrolled")
-    fixed = envs.make("walker2d", episode_length=EPISODE_LENGTH, solver_loop="fixed")
-    steps = {"while": jax.vmap(walker.env.step), "fixed": jax.vmap(fixed.step)}
+    fixed_env = envs.make("walker2d", episode_length=EPISODE_LENGTH, solver_loop="fixed")
+    start = walker.reset_to(walker.env.sys.init_q, np.zeros(9))  # (resets do not run the step's loop)
+    fixed_step = _compile(fixed_env.step, start, jnp.zeros(6))
     ref = copy.deepcopy(walker.env.sys.mj_model)
-    starts = [walker.reset_to(q, qd) for q, qd in _contact_states(ref, 8)]
-    state = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *starts)
-    actions = jnp.asarray(_actions(3 * 8, 6, seed=3).reshape(3, 8, 6))
+    for i, (qpos, qvel) in enumerate(_contact_states(ref, 4)):
+        states = {"while": walker.reset_to(qpos, qvel), "fixed": walker.reset_to(qpos, qvel)}
+        for action in jnp.asarray(_actions(3, 6, seed=i)):
+            states = {"while": walker.step(states["while"], action), "fixed": fixed_step(states["fixed"], action)}
+            for name in ("qpos", "qvel", "qacc"):
+                np.testing.assert_array_equal(np.asarray(getattr(states["fixed"].pipeline_state, name)),
+                                              np.asarray(getattr(states["while"].pipeline_state, name)))
+    state = states["while"]
+    step_jaxpr = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(6)))  # noqa: E731
+    assert "while[" in step_jaxpr(walker.env) and "while[" not in step_jaxpr(fixed_env)
 
-    def rollouts(state):
-        def body(states, a):
-            states = {k: steps[k](states[k], a) for k in steps}
-            return states, {k: (s.pipeline_state.qpos, s.pipeline_state.qvel, s.pipeline_state.qacc) for k, s in states.items()}
-        return jax.lax.scan(body, {"while": state, "fixed": state}, actions)[1]
 
-    out = _compile(rollouts, state)(state)
-    for a, b in zip(out["while"], out["fixed"]):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    step_jaxpr = lambda s: str(jax.make_jaxpr(s)(state, actions[0]))  # noqa: E731
-    assert "while[" in step_jaxpr(steps["while"]) and "while[" not in step_jaxpr(steps["fixed"])
+def test_fixed_loop_equals_while_loop_where_envs_stop_at_different_trips():
+    """The walker test above has nearly every env use all 4 trips; here each element stops
+    at its own count (0 to 5), batched and unbatched, and the swap is undone afterwards."""
+    from mujoco.mjx._src import solver as mjx_solver
+
+    from qdrl_jax import solver_loop
+
+    def loop(lax, limit):  # counts to `limit`, doubling a float on the way
+        return lax.while_loop(lambda c: c[0] < limit, lambda c: (c[0] + 1, c[1] * 2.0 + c[0]), (jnp.int32(0), 1.5))
+
+    limits = jnp.array([0, 1, 3, 5, 2], jnp.int32)
+    want = [jax.vmap(lambda k: loop(jax.lax, k))(limits), loop(jax.lax, jnp.int32(3))]
+    with solver_loop.fixed_newton_loop(5):
+        got = [jax.vmap(lambda k: loop(mjx_solver.jax.lax, k))(limits), loop(mjx_solver.jax.lax, jnp.int32(3))]
+    assert mjx_solver.jax is jax
+    for w, g in zip(want, got):
+        for a, b in zip(w, g):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_fixed_solver_loop_refuses_to_replace_nothing():
+    from mujoco.mjx._src import solver as mjx_solver
+
     from qdrl_jax import solver_loop
 
     with pytest.raises(ValueError, match="at least 1"):
@@ -225,6 +245,7 @@ def test_fixed_solver_loop_refuses_to_replace_nothing():
     with pytest.raises(RuntimeError, match="no jax.lax.while_loop"):
         with solver_loop.fixed_newton_loop(4):
             jax.make_jaxpr(jnp.sin)(1.0)
+    assert mjx_solver.jax is jax
 
 
 # -- Humanoid: brax's definition ------------------------------------------------

@@ -37,7 +37,7 @@ def test_summary_is_per_step_and_sums_to_the_events():
     events = [_event("gemm_fusion_dot_1", 1000 * i, 400) for i in range(4)]
     events += [_event("loop_add_fusion", 1000 * i + 200, 300, "Stream #2") for i in range(4)]
     r = trace_step.summarize(events, per=2, top=5)
-    assert r["kernels_per_step"] == 4 and r["streams"] == 2
+    assert r["kernels_per_step"] == 4 and r["trace_lines"] == 2
     assert r["kernel_sum_ms_per_step"] == pytest.approx(4 * 700 / 2 / 1e6)
     assert r["busy_ms_per_step"] == pytest.approx(4 * 500 / 2 / 1e6)  # each pair spans [0, 500)
     assert r["traced_wall_ms_per_step"] == pytest.approx(3500 / 2 / 1e6)
