@@ -45,8 +45,9 @@ VARIANTS = {
     "conc": (CONCURRENT, OFF),
     "regions": ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS", OFF),
     "conc-while": (f"{CONCURRENT} {WHILE_GRAPHS}", OFF),
-    # The env's share: 3 line-search steps instead of 4 (as close to the XML's 50 on the CPU), and no
-    # auto-reset at all (a bound on what the reset costs; not a usable setting).
+    # The env's share: 3 line-search steps instead of 4 (near the XML's 50 on the CPU, not equal), and
+    # no auto-reset at all (meant as a bound on the reset's cost; not a usable setting). On an H200
+    # both made the step 24% longer, unexplained (BENCHMARKS.md).
     "graphs-ls3": ("", {"gpu_graphs": True}, {"ls_iterations": 3}),
     "graphs-no-reset": ("", {"gpu_graphs": True}, {"auto_reset": "off"}),
     # MJX's Newton while loop as a loop of fixed length (same physics): the while loop's carried
