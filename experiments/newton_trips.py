@@ -15,9 +15,9 @@ import json
 
 import jax
 import numpy as np
-from mujoco.mjx._src import solver as mjx_solver
 
 from qdrl_jax import envs
+from qdrl_jax.solver_loop import solver_while_loop
 
 
 def main(argv=None) -> int:
@@ -30,20 +30,10 @@ def main(argv=None) -> int:
     n = args.num_envs
     counts = []
 
-    class Lax:  # jax.lax, with the solver loop's per-env iteration counts sent to the host
-        def __getattr__(self, name):
-            return getattr(jax.lax, name)
-
-        def while_loop(self, cond, body, init):
-            out = jax.lax.while_loop(cond, body, init)
-            jax.debug.callback(lambda k: counts.append(np.asarray(k)), out.solver_niter, ordered=True)
-            return out
-
-    class Jax:
-        lax = Lax()
-
-        def __getattr__(self, name):
-            return getattr(jax, name)
+    def recorded_while_loop(cond, body, init):  # the solve's per-env iteration counts, sent to the host
+        out = jax.lax.while_loop(cond, body, init)
+        jax.debug.callback(lambda k: counts.append(np.asarray(k)), out.solver_niter, ordered=True)
+        return out
 
     def rollout(state, key):
         def body(s, k):
@@ -52,11 +42,8 @@ def main(argv=None) -> int:
         return jax.lax.scan(body, state, jax.random.split(key, args.steps))[0]
 
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), n))
-    real, mjx_solver.jax = mjx_solver.jax, Jax()
-    try:
+    with solver_while_loop(recorded_while_loop):
         jax.block_until_ready(jax.jit(rollout)(state, jax.random.PRNGKey(4)))
-    finally:
-        mjx_solver.jax = real
     per_env = np.asarray(counts).reshape(-1, n)  # vmap calls it once per env; ordered keeps the order
     trips = per_env.max(axis=1)
     hist = np.bincount(trips, minlength=env.solver["solver_iterations"] + 1)

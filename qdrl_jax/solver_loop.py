@@ -29,21 +29,11 @@ from mujoco.mjx._src import solver as mjx_solver
 
 
 class _Lax:
-    def __init__(self, trips: int, calls: list):
-        self._trips, self._calls = trips, calls
+    def __init__(self, while_loop):
+        self.while_loop = while_loop
 
     def __getattr__(self, name):
         return getattr(jax.lax, name)
-
-    def while_loop(self, cond, body, init):
-        self._calls.append(1)
-
-        def trip(carry, _):
-            keep = cond(carry)
-            stepped = body(carry)
-            return jax.tree_util.tree_map(lambda new, old: jnp.where(keep, new, old), stepped, carry), None
-
-        return jax.lax.scan(trip, init, None, length=self._trips)[0]
 
 
 class _Jax:
@@ -55,17 +45,36 @@ class _Jax:
 
 
 @contextlib.contextmanager
+def solver_while_loop(replacement):
+    """Within the block, MJX's solver module calls `replacement(cond, body, init)` where it calls
+    `jax.lax.while_loop`; every other name it reaches through `jax` is jax's own."""
+    real = mjx_solver.jax
+    mjx_solver.jax = _Jax(_Lax(replacement))
+    try:
+        yield
+    finally:
+        mjx_solver.jax = real
+
+
+@contextlib.contextmanager
 def fixed_newton_loop(trips: int):
     """Within the block, tracing mjx.step runs the Newton solve as `trips` guarded iterations."""
     if int(trips) < 1:
         raise ValueError(f"trips must be at least 1, got {trips}")
     calls: list = []
-    real = mjx_solver.jax
-    mjx_solver.jax = _Jax(_Lax(int(trips), calls))
-    try:
+
+    def guarded_scan(cond, body, init):
+        calls.append(1)
+
+        def trip(carry, _):
+            keep = cond(carry)
+            stepped = body(carry)
+            return jax.tree_util.tree_map(lambda new, old: jnp.where(keep, new, old), stepped, carry), None
+
+        return jax.lax.scan(trip, init, None, length=int(trips))[0]
+
+    with solver_while_loop(guarded_scan):
         yield
-    finally:
-        mjx_solver.jax = real
     if not calls:
         raise RuntimeError("mjx's solver traced no jax.lax.while_loop: solver_loop='fixed' has nothing to replace "
                            "(with opt.iterations == 1 MJX runs no loop; use solver_loop='while')")
