@@ -7,12 +7,14 @@
 Each mode prints a table and writes JSON to --out. SPS counts env transitions (summed over
 envs) per second of training, compile and evaluation time excluded. brax mode saves its JSON
 after our run and again at each of brax's evaluations, so a time limit that cuts brax's run
-still leaves the ratio at the steps it reached ("complete": false).
+still leaves the ratio at the steps it reached ("complete": false). --env-options (JSON) passes
+envs.make options to our trainer's envs only, e.g. '{"solver_loop": "fixed"}'.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
@@ -28,13 +30,25 @@ from optax.tree_utils import tree_sum
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from hlo_kernels import kernel_count  # noqa: E402  (experiments/, the script's own folder)
-from qdrl_jax import graphs, replay  # noqa: E402
+from qdrl_jax import envs, graphs, replay  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
 
 # brax's training-notebook SAC settings (issue 4), shared by both trainers.
 BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
                    alpha_lr=6e-4, gamma=0.997, reward_scale=5.0, learning_starts=8192, buffer_size=1_000_000)
+
+
+@contextlib.contextmanager
+def env_options_for_ours(options: dict):
+    """Within the block, every env our trainer builds gets `options` (train.make_env calls envs.make
+    through the module); brax's trainer builds its env outside the block."""
+    make = envs.make
+    envs.make = lambda name, **kw: make(name, **{**kw, **options})
+    try:
+        yield
+    finally:
+        envs.make = make
 
 
 def device_name() -> str:
@@ -115,8 +129,11 @@ def mode_brax(args) -> dict:
     # --overrides reach ours only, for implementation knobs such as update_unroll.
     config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "total_steps": args.steps,
                                           "eval_episodes": 16, **json.loads(args.overrides)})
-    ours = train_ours(config, args.steps // args.evals)
-    result = {"ours": ours, "brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config)}
+    env_options = json.loads(args.env_options)
+    with env_options_for_ours(env_options):
+        ours = train_ours(config, args.steps // args.evals)
+    result = {"ours": ours, "brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config),
+              "ours_env_options": env_options}
     write_json(args, result)
 
     def partial(theirs):  # saved at every brax eval: a time limit then leaves a same-command ratio
@@ -261,6 +278,8 @@ def main() -> None:
     parser.add_argument("--evals", type=int, default=10)
     parser.add_argument("--seconds", type=float, default=float("inf"), help="training-time budget (quantum)")
     parser.add_argument("--overrides", default="{}", help="JSON dict of Config overrides")
+    parser.add_argument("--env-options", default="{}",
+                        help="JSON dict of envs.make options for our trainer's envs (brax mode; brax's env keeps its own)")
     parser.add_argument("--unrolls", default="1,8", help="update_unroll values whose full step profile times (empty: none)")
     parser.add_argument("--kinds", default="classical,quantum", help="actor kinds profiled, in this order")
     parser.add_argument("--out", default="bench_out/sac.json")

@@ -63,19 +63,18 @@ def build(name: str, env_name: str, steps: int):
     """(config, jit compiler options, trainer) of a variant, its XLA flags aside (read at start-up)."""
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from bench_sac import BRAX_CONFIG  # (experiments/, the script's own folder)
-    from qdrl_jax import envs, graphs, train
+    from bench_sac import BRAX_CONFIG, env_options_for_ours  # (experiments/, the script's own folder)
+    from qdrl_jax import graphs, train
     from qdrl_jax.config import Config
 
     env_options = VARIANTS[name][2] if len(VARIANTS[name]) > 2 else {}
-    if env_options:  # train.make_env calls envs.make through the module
-        make = envs.make
-        envs.make = lambda env, **kw: make(env, **{**kw, **env_options})
     # walker2d: brax's notebook config; other envs: their defaults. A small replay for both.
     settings = {**BRAX_CONFIG, **SMALL_REPLAY} if env_name == "walker2d" else SMALL_REPLAY
     config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
                                                 **settings, **VARIANTS[name][1]})
-    return config, graphs.compiler_options(config.gpu_graphs), train.make_train(config)
+    with env_options_for_ours(env_options):  # make_train builds its envs
+        trainer = train.make_train(config)
+    return config, graphs.compiler_options(config.gpu_graphs), trainer
 
 
 def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) -> dict:

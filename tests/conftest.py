@@ -5,3 +5,17 @@ import os
 # XLA:CPU at backend optimisation level 0 compiles about twice as fast and computes the same
 # HLO; the suite is dominated by compiling MJX and circuit gradients, not by running them.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+# The suite's slowest files, slowest first (seconds summed over each file's tests, from
+# `.venv/bin/python -m pytest -q -n 2 --dist loadfile --durations=0` on this 2-core machine,
+# 2026-12-16: 241, 231, 172, 136, 129, 120, 104, 79 of 1,399 in all). `make test` passes
+# --no-loadscope-reorder, so xdist hands files out in collection order: longest first, and the
+# short files fill in at the end, instead of xdist's order by test count, which left one worker
+# running the longest file while the other sat idle.
+_SLOWEST_FIRST = ("test_train_walker.py", "test_heisenberg.py", "test_train.py", "test_envs.py",
+                  "test_reliability.py", "test_lightcone_kernel.py", "test_render.py", "test_sharding.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file stays in order
