@@ -53,6 +53,8 @@ VARIANTS = {
     # MJX's Newton while loop as a loop of fixed length (same physics): the while loop's carried
     # buffers are copied at every trip (about 500 copy kernels per env step, trace_step.py).
     "graphs-fixed-solver": ("", {"gpu_graphs": True}, {"solver_loop": "fixed"}),
+    # ... and inlined, with each trip's line search: the trace's copies were mostly the line search's.
+    "graphs-unrolled-solver": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled"}),
 }
 
 PARTS = ("chunk", "updates", "env")

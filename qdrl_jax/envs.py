@@ -40,10 +40,13 @@ euler_damping      True      False     implicit joint damping in the Euler step
 solver_loop        "while"   "while"   "while": MJX's Newton loop as it is;
                                        "fixed": the same iterations as a loop of
                                        solver_iterations trips (same physics, a
-                                       program XLA can unroll; solver_loop.py).
-                                       Only in the step's physics: not in
-                                       pipeline_init (auto_reset "full"), and
-                                       with 1 iteration there is no loop to fix
+                                       program XLA can unroll; solver_loop.py);
+                                       "unrolled": those trips and each one's
+                                       line search inlined (same physics, no
+                                       solver loop left). Only in the step's
+                                       physics: not in pipeline_init (auto_reset
+                                       "full"), and with 1 iteration there is
+                                       no loop to fix
 auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
                                        kinematics; "full": brax's pipeline_init
                                        (a whole mjx.forward); "off": never reset
@@ -96,7 +99,7 @@ _DEFAULTS = {
     "humanoid": dict(reset_noise_scale=1e-2, solver_iterations=1, ls_iterations=4, euler_damping=False),
 }
 _AUTO_RESET = ("fast", "full", "off")
-_SOLVER_LOOPS = ("while", "fixed")
+_SOLVER_LOOPS = ("while", "fixed", "unrolled")
 
 # Gymnasium Walker2d-v4 constants.
 _WALKER_HEALTHY_Z = (0.8, 2.0)
@@ -195,8 +198,9 @@ class Env:
     def _physics(self, ps0, action):
         """-> (next pipeline_state, obs, reward, fell, forward velocity)."""
         # With one iteration MJX runs no loop, so there is nothing to fix.
-        fixed = self.solver_loop == "fixed" and self.solver["solver_iterations"] > 1
-        with fixed_newton_loop(self.solver["solver_iterations"]) if fixed else contextlib.nullcontext():
+        fixed = self.solver_loop != "while" and self.solver["solver_iterations"] > 1
+        with (fixed_newton_loop(self.solver["solver_iterations"], unroll=self.solver_loop == "unrolled")
+              if fixed else contextlib.nullcontext()):
             return self._task_step(ps0, action)
 
     def _task_step(self, ps0, action):

@@ -22,6 +22,7 @@ Trips past an env's convergence still run the body (its results are discarded), 
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +30,8 @@ from mujoco.mjx._src import solver as mjx_solver
 
 
 class _Lax:
-    def __init__(self, while_loop):
-        self.while_loop = while_loop
+    def __init__(self, **replacements):
+        self.__dict__.update(replacements)
 
     def __getattr__(self, name):
         return getattr(jax.lax, name)
@@ -45,11 +46,12 @@ class _Jax:
 
 
 @contextlib.contextmanager
-def solver_while_loop(replacement):
+def solver_while_loop(replacement, **lax_replacements):
     """Within the block, MJX's solver module calls `replacement(cond, body, init)` where it calls
-    `jax.lax.while_loop`; every other name it reaches through `jax` is jax's own."""
+    `jax.lax.while_loop` (and each `jax.lax` name in `lax_replacements` in place of jax's); every
+    other name it reaches through `jax` is jax's own."""
     real = mjx_solver.jax
-    mjx_solver.jax = _Jax(_Lax(replacement))
+    mjx_solver.jax = _Jax(_Lax(while_loop=replacement, **lax_replacements))
     try:
         yield
     finally:
@@ -57,8 +59,14 @@ def solver_while_loop(replacement):
 
 
 @contextlib.contextmanager
-def fixed_newton_loop(trips: int):
-    """Within the block, tracing mjx.step runs the Newton solve as `trips` guarded iterations."""
+def fixed_newton_loop(trips: int, unroll: bool = False):
+    """Within the block, tracing mjx.step runs the Newton solve as `trips` guarded iterations.
+
+    unroll=True also inlines every trip, of the Newton loop and of the line search inside it
+    (MJX's `_while_loop_scan`, the solver module's only `jax.lax.scan`): the solver becomes
+    straight-line code, with no loop whose carried buffers are copied from trip to trip. In the
+    H200 trace those copies were mostly the line search's, about 6 x 4 x 4 per frame, not the
+    Newton loop's (`experiments/results/gpu-logs/2026-12-16g-h200/README.md`)."""
     if int(trips) < 1:
         raise ValueError(f"trips must be at least 1, got {trips}")
     calls: list = []
@@ -71,9 +79,10 @@ def fixed_newton_loop(trips: int):
             stepped = body(carry)
             return jax.tree_util.tree_map(lambda new, old: jnp.where(keep, new, old), stepped, carry), None
 
-        return jax.lax.scan(trip, init, None, length=int(trips))[0]
+        return jax.lax.scan(trip, init, None, length=int(trips), unroll=bool(unroll))[0]
 
-    with solver_while_loop(guarded_scan):
+    scan = {"scan": functools.partial(jax.lax.scan, unroll=True)} if unroll else {}
+    with solver_while_loop(guarded_scan, **scan):
         yield
     if not calls:
         raise RuntimeError("mjx's solver traced no jax.lax.while_loop: solver_loop='fixed' has nothing to replace "

@@ -191,27 +191,37 @@ def test_walker_mjx_matches_cpu_mujoco_with_contacts(walker):
         np.testing.assert_allclose(ours.qvel, data.qvel, atol=1e-2)
 
 
-def test_fixed_solver_loop_steps_identically(walker):
-    """solver_loop="fixed" (MJX's Newton while loop as 4 guarded trips) gives the while loop's
-    physics bit for bit from contact states, and leaves no while loop in the step (on the CPU, at
-    XLA optimisation level 0 as compiled here; not checked on a GPU). The batched case, where
-    envs stop at different trips, is the next test's."""
+@pytest.mark.parametrize("loop", ["fixed", "unrolled"])
+def test_fixed_solver_loop_steps_identically(walker, loop):
+    """From contact states, solver_loop="fixed" (MJX's Newton while loop as 4 guarded trips) gives
+    the while loop's physics bit for bit, and "unrolled" (those trips and their line searches
+    inlined) to within 1e-5 of each field's largest value. "fixed" leaves no while loop in the
+    step, "unrolled" no loop in the solver (on the CPU, at XLA optimisation level 0 as compiled
+    here; not checked on a GPU). The batched case, where envs stop at different trips, is the
+    next test's."""
     with pytest.raises(ValueError, match="solver_loop"):
-        envs.make("walker2d", solver_loop="unrolled")
-    fixed_env = envs.make("walker2d", episode_length=EPISODE_LENGTH, solver_loop="fixed")
+        envs.make("walker2d", solver_loop="unroled")
+    fixed_env = envs.make("walker2d", episode_length=EPISODE_LENGTH, solver_loop=loop)
     start = walker.reset_to(walker.env.sys.init_q, np.zeros(9))  # (resets do not run the step's loop)
     fixed_step = _compile(fixed_env.step, start, jnp.zeros(6))
     ref = copy.deepcopy(walker.env.sys.mj_model)
     for i, (qpos, qvel) in enumerate(_contact_states(ref, 4)):
-        states = {"while": walker.reset_to(qpos, qvel), "fixed": walker.reset_to(qpos, qvel)}
+        states = {"while": walker.reset_to(qpos, qvel), loop: walker.reset_to(qpos, qvel)}
         for action in jnp.asarray(_actions(3, 6, seed=i)):
-            states = {"while": walker.step(states["while"], action), "fixed": fixed_step(states["fixed"], action)}
+            states = {"while": walker.step(states["while"], action), loop: fixed_step(states[loop], action)}
             for name in ("qpos", "qvel", "qacc"):
-                np.testing.assert_array_equal(np.asarray(getattr(states["fixed"].pipeline_state, name)),
-                                              np.asarray(getattr(states["while"].pipeline_state, name)))
+                got, want = (np.asarray(getattr(states[k].pipeline_state, name)) for k in (loop, "while"))
+                if loop == "fixed":
+                    np.testing.assert_array_equal(got, want)
+                else:  # XLA fuses across the inlined trips, which moves f32 rounding (qvel: 2e-5 of 7.6)
+                    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * float(np.max(np.abs(want))))
     state = states["while"]
     step_jaxpr = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(6)))  # noqa: E731
     assert "while[" in step_jaxpr(walker.env) and "while[" not in step_jaxpr(fixed_env)
+    # Lowered, "fixed" keeps a loop (the scan) where the while loop was; "unrolled" has neither it
+    # nor the line search's scan.
+    loops = lambda env: jax.jit(env.step).lower(state, jnp.zeros(6)).as_text().count("stablehlo.while")  # noqa: E731
+    assert loops(fixed_env) == loops(walker.env) - (2 if loop == "unrolled" else 0)
 
 
 def test_fixed_loop_equals_while_loop_where_envs_stop_at_different_trips():
@@ -226,12 +236,13 @@ def test_fixed_loop_equals_while_loop_where_envs_stop_at_different_trips():
 
     limits = jnp.array([0, 1, 3, 5, 2], jnp.int32)
     want = [jax.vmap(lambda k: loop(jax.lax, k))(limits), loop(jax.lax, jnp.int32(3))]
-    with solver_loop.fixed_newton_loop(5):
-        got = [jax.vmap(lambda k: loop(mjx_solver.jax.lax, k))(limits), loop(mjx_solver.jax.lax, jnp.int32(3))]
-    assert mjx_solver.jax is jax
-    for w, g in zip(want, got):
-        for a, b in zip(w, g):
-            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for unroll in (False, True):
+        with solver_loop.fixed_newton_loop(5, unroll=unroll):
+            got = [jax.vmap(lambda k: loop(mjx_solver.jax.lax, k))(limits), loop(mjx_solver.jax.lax, jnp.int32(3))]
+        assert mjx_solver.jax is jax
+        for w, g in zip(want, got):
+            for a, b in zip(w, g):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_fixed_solver_loop_refuses_to_replace_nothing():
