@@ -42,11 +42,13 @@ solver_loop        "while"   "while"   "while": MJX's Newton loop as it is;
                                        solver_iterations trips (same physics, a
                                        program XLA can unroll; solver_loop.py);
                                        "unrolled": those trips and each one's
-                                       line search inlined (same physics, no
-                                       solver loop left). Only in the step's
+                                       line search inlined (no solver loop
+                                       left; equal to f32 rounding, not bit for
+                                       bit: XLA fuses across the trips; CPU
+                                       test within 1e-5). Only in the step's
                                        physics: not in pipeline_init (auto_reset
-                                       "full"), and with 1 iteration there is
-                                       no loop to fix
+                                       "full"); with 1 iteration (no Newton
+                                       loop) both leave the step as it is
 auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
                                        kinematics; "full": brax's pipeline_init
                                        (a whole mjx.forward); "off": never reset
