@@ -14,3 +14,48 @@ def kernel_count(compiled) -> int:
     lines = entry[:entry.index("\n}")].splitlines()[1:]
     ops = [re.search(r"=\s.*?\b([a-z][a-z\-]*)\(", line) for line in lines]
     return sum(1 for m in ops if m and m.group(1) not in FREE_OPS)
+
+
+def computations(text: str) -> dict:
+    """{computation name: its instruction lines} of an HLO module's text."""
+    comps, current = {}, None
+    for line in text.splitlines():
+        header = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if header:
+            current = comps.setdefault(header.group(1), [])
+        elif current is not None and line.strip() != "}":
+            current.append(line)
+    return comps
+
+
+def loop_copies(text: str) -> list[dict]:
+    """Each while loop of an optimised HLO module: the computation holding it, its body, its
+    trip count where XLA knows it, and the copy ops its body runs at every trip (a copy whose
+    source XLA cannot alias with the loop's carried buffer: one small kernel each)."""
+    comps = computations(text)
+    rows = []
+    for holder, lines in comps.items():
+        for line in lines:
+            if " while(" not in line:
+                continue
+            body = re.search(r"body=%([\w.\-]+)", line).group(1)
+            trips = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', line)
+            copies = sum(1 for b in comps.get(body, []) if re.search(r"=\s\S+\scopy\(", b))
+            rows.append({"holder": holder, "body": body, "trips": int(trips.group(1)) if trips else None,
+                         "copies_per_trip": copies})
+    return rows
+
+
+if __name__ == "__main__":  # python experiments/hlo_kernels.py HLO.txt[.gz]: the loops' copies
+    import gzip
+    import sys
+
+    path = sys.argv[1]
+    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
+        text = f.read()
+    rows = loop_copies(text)
+    width = max([len(r[k]) for r in rows for k in ("holder", "body")] + [9]) + 2
+    print(f"{'holder':<{width}}{'loop body':<{width}}{'trips':>6}{'copies per trip':>17}")
+    for row in rows:
+        trips = "?" if row["trips"] is None else row["trips"]
+        print(f"{row['holder']:<{width}}{row['body']:<{width}}{trips:>6}{row['copies_per_trip']:>17}")

@@ -52,3 +52,31 @@ def test_from_events_prints_every_program(tmp_path, capsys):
     assert trace_step.main(["--from-events", str(path), "--steps", "1"]) == 0
     out = capsys.readouterr().out
     assert "copy/memset" in out and "env      no GPU kernels" in out
+
+
+def test_loop_copies_reads_each_while_body():
+    hlo_kernels = pytest.importorskip("hlo_kernels")
+    text = """HloModule m
+
+%body.1 (p: (s32[], f32[4])) -> (s32[], f32[4]) {
+  %p = (s32[], f32[4]) parameter(0)
+  %a = f32[4]{0} get-tuple-element(%p), index=1
+  %c1 = f32[4]{0} copy(%a)
+  %c2 = f32[4]{0} copy(%c1)
+  ROOT %t = (s32[], f32[4]) tuple(%i, %c2)
+}
+
+%cond.1 (p: (s32[], f32[4])) -> pred[] {
+  ROOT %lt = pred[] compare(%i, %n), direction=LT
+}
+
+ENTRY %main.9 (x: f32[4]) -> f32[4] {
+  %x = f32[4]{0} parameter(0)
+  %w = (s32[], f32[4]) while(%init), condition=%cond.1, body=%body.1, backend_config={"known_trip_count":{"n":"4"}}
+  %v = (s32[], f32[4]) while(%init), condition=%cond.1, body=%body.1
+  ROOT %r = f32[4]{0} copy(%x)
+}
+"""
+    assert hlo_kernels.loop_copies(text) == [
+        {"holder": "main.9", "body": "body.1", "trips": 4, "copies_per_trip": 2},
+        {"holder": "main.9", "body": "body.1", "trips": None, "copies_per_trip": 2}]
