@@ -4,7 +4,7 @@
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
-#        trace fixed_solver
+#        trace fixed_solver solver_brax
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -172,9 +172,17 @@ trace() {  # kernel time by kind under the graphs (H200, 2026-12-16: ~130 s with
   timeout ${TRACE_S:-240} python3 experiments/trace_step.py --variant graphs --steps 8 --out "$out/trace" \
     > "$out/trace.log" 2>&1; quiet < "$out/trace.log" | tail -40
 }
-fixed_solver() {  # MJX's Newton loop of fixed length (same physics): does the env step lose its copies?
-  timeout ${FIXED_SOLVER_S:-330} python3 experiments/bench_step_flags.py --variants graphs,graphs-fixed-solver \
-    --timeout 150 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -4
+fixed_solver() {  # MJX's solver without its loops: does the env step lose its copies? (the saved H200
+  # HLO puts 6 copies in each line-search trip, 384 of ~490 per env step; hlo_kernels.py). "unrolled"
+  # inlines the Newton trips and line searches, "fixed" only makes the Newton loop's length known.
+  timeout ${FIXED_SOLVER_S:-480} python3 experiments/bench_step_flags.py --variants graphs,graphs-unrolled-solver,graphs-fixed-solver \
+    --timeout 150 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -5
+}
+solver_brax() {  # then, if a solver_loop won: ours with it against brax's trainer, same command, a call of
+  # its own (as brax: 1M steps of both took 305 s on an H200). SOLVER_LOOP picks it (default unrolled);
+  # brax's env keeps MJX's loops.
+  timeout ${SOLVER_BRAX_S:-560} python3 experiments/bench_sac.py brax --steps ${STEPS:-1000000} --evals 10 \
+    --env-options "{\"solver_loop\": \"${SOLVER_LOOP:-unrolled}\"}" --out "$out/brax_solver.json" 2>&1 | quiet | tail -26
 }
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
   # 90 s and 170 s both cut it before the first side (init + compile + 3 segments) ended; each
