@@ -50,10 +50,10 @@ VARIANTS = {
     # both made the step 24% longer, unexplained (BENCHMARKS.md).
     "graphs-ls3": ("", {"gpu_graphs": True}, {"ls_iterations": 3}),
     "graphs-no-reset": ("", {"gpu_graphs": True}, {"auto_reset": "off"}),
-    # MJX's Newton while loop as a loop of fixed length (same physics): the while loop's carried
-    # buffers are copied at every trip (about 500 copy kernels per env step, trace_step.py).
+    # MJX's Newton while loop as a loop of fixed length (same physics), and inlined with each trip's
+    # line search. The env step's ~500 copy kernels (trace_step.py) are its loops' carried buffers,
+    # 6 per line-search trip and 2 per Newton trip (hlo_kernels.py on the saved HLO).
     "graphs-fixed-solver": ("", {"gpu_graphs": True}, {"solver_loop": "fixed"}),
-    # ... and inlined, with each trip's line search: the trace's copies were mostly the line search's.
     "graphs-unrolled-solver": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled"}),
 }
 

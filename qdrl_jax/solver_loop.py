@@ -1,14 +1,18 @@
-"""MJX's Newton solver as a loop of fixed length, for the env option solver_loop="fixed".
+"""MJX's Newton solver as a loop of fixed length, or inlined: env options solver_loop="fixed", "unrolled".
 
 `mjx.solve` iterates with `jax.lax.while_loop` until converged or `opt.iterations` is reached.
 Under vmap a while loop runs until every env's condition is false, and each env keeps only the
 iterations its own condition allowed. A scan of `opt.iterations` trips that applies the body
 where the condition holds computes the same per-env result, because the condition already caps
 the count at `opt.iterations`. What changes is the program: a loop of known length, which XLA
-can unroll into one CUDA graph, instead of a data-dependent loop whose carried buffers are
-copied at every trip. With 128 walker2d envs the while loop ran all 4 trips in 795 of 800
-solves (random actions, CPU, experiments/newton_trips.py), so the fixed loop does almost no
-work that the while loop would have skipped.
+can unroll into one CUDA graph, instead of a data-dependent loop. With 128 walker2d envs the
+while loop ran all 4 trips in 795 of 800 solves (random actions, CPU, experiments/newton_trips.py),
+so the fixed loop does almost no work that the while loop would have skipped.
+
+Unrolled, the trips and each trip's line search (a scan of 4) are inlined: no solver loop is left
+whose carried buffers XLA copies from trip to trip. In the H200 env step those copies were 6 per
+line-search trip and 2 per Newton trip, about 416 of the step's ~490 copy kernels
+(`python experiments/hlo_kernels.py` on the saved HLO; BENCHMARKS.md, "A kernel trace of the step").
 
 The loop is swapped in while the env's step is traced, through the name `jax` in MJX's solver
 module only: nothing else sees it, and an MJX whose solve no longer calls `jax.lax.while_loop`
@@ -64,9 +68,8 @@ def fixed_newton_loop(trips: int, unroll: bool = False):
 
     unroll=True also inlines every trip, of the Newton loop and of the line search inside it
     (MJX's `_while_loop_scan`, the solver module's only `jax.lax.scan`): the solver becomes
-    straight-line code, with no loop whose carried buffers are copied from trip to trip. In the
-    H200 trace those copies were mostly the line search's, about 6 x 4 x 4 per frame, not the
-    Newton loop's (`experiments/results/gpu-logs/2026-12-16g-h200/README.md`)."""
+    straight-line code. XLA then fuses across trips, so results equal the loops' to f32
+    rounding, not bit for bit."""
     if int(trips) < 1:
         raise ValueError(f"trips must be at least 1, got {trips}")
     calls: list = []
@@ -85,5 +88,5 @@ def fixed_newton_loop(trips: int, unroll: bool = False):
     with solver_while_loop(guarded_scan, **scan):
         yield
     if not calls:
-        raise RuntimeError("mjx's solver traced no jax.lax.while_loop: solver_loop='fixed' has nothing to replace "
+        raise RuntimeError("mjx's solver traced no jax.lax.while_loop: solver_loop='fixed' or 'unrolled' has nothing to replace "
                            "(with opt.iterations == 1 MJX runs no loop; use solver_loop='while')")

@@ -17,8 +17,8 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get("QDRL_TEST_JAX
 # `.venv/bin/python -m pytest -q -n 2 --dist loadfile --durations=0` on this 2-core machine,
 # 2026-12-16: 241, 231, 172, 136, 129, 120, 104, 79 of 1,399 in all). `make test` passes
 # --no-loadscope-reorder, so xdist hands files out in collection order: longest first, and the
-# short files fill in at the end, instead of xdist's order by test count, which left one worker
-# running the longest file while the other sat idle.
+# short files fill in at the end, instead of xdist's order by test count, which handed out the
+# longest file, test_train_walker.py with its 2 tests, last of all.
 _SLOWEST_FIRST = ("test_train_walker.py", "test_heisenberg.py", "test_train.py", "test_envs.py",
                   "test_reliability.py", "test_lightcone_kernel.py", "test_render.py", "test_sharding.py")
 
