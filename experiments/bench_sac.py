@@ -284,6 +284,8 @@ def main() -> None:
     parser.add_argument("--kinds", default="classical,quantum", help="actor kinds profiled, in this order")
     parser.add_argument("--out", default="bench_out/sac.json")
     args = parser.parse_args()
+    if args.mode != "brax" and json.loads(args.env_options):
+        parser.error("--env-options applies to brax mode only")
     write_json(args, {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile}[args.mode](args))
 
 

@@ -7,9 +7,12 @@ mode LHS) each command waits for the one before it, so independent kernels never
 CONCURRENT builds the graph from the kernels' buffer dependencies instead (qdrl_jax/graphs.py).
 Each variant runs in its own process (XLA_FLAGS is read once, at start-up), compiles one chunk
 of training steps at brax's notebook config (128 envs, batch 128, 32 updates per step) and
-times it (--env humanoid: its own defaults). Three results are compared bit for bit, with a rerun in the same process and with the
-first variant of the same actor: the params after one chunk, after 32 updates alone on fixed
-batches, and the observations after 8 env steps alone. Prints a table and writes JSON.
+times it (--env humanoid: its own defaults). Three results are compared bit for bit, with a
+rerun in the same process and with the first variant of the same actor: the params after one
+chunk, after 32 updates alone on fixed batches, and the observations after 8 env steps alone.
+Variants that change the physics program (graphs-unrolled-solver: equal to f32 rounding only;
+graphs-ls3, graphs-no-reset) differ from the first variant by design. Prints a table and
+writes JSON.
 """
 
 from __future__ import annotations

@@ -175,8 +175,9 @@ trace() {  # kernel time by kind under the graphs (H200, 2026-12-16: ~130 s with
 fixed_solver() {  # MJX's solver without its loops: does the env step lose its copies? (the saved H200
   # HLO puts 6 copies in each line-search trip, 384 of ~490 per env step; hlo_kernels.py). "unrolled"
   # inlines the Newton trips and line searches, "fixed" only makes the Newton loop's length known.
-  timeout ${FIXED_SOLVER_S:-480} python3 experiments/bench_step_flags.py --variants graphs,graphs-unrolled-solver,graphs-fixed-solver \
-    --timeout 150 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -5
+  # Its compile time is unmeasured (the solver inlined 16 times per substep): 200 s per variant.
+  timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py --variants graphs,graphs-unrolled-solver,graphs-fixed-solver \
+    --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -5
 }
 solver_brax() {  # then, if a solver_loop won: ours with it against brax's trainer, same command, a call of
   # its own (as brax: 1M steps of both took 305 s on an H200). SOLVER_LOOP picks it (default unrolled);

@@ -1,4 +1,5 @@
-"""How many kernels a compiled XLA program launches, read from its optimised HLO text."""
+"""How many kernels a compiled XLA program launches, read from its optimised HLO text, and which
+loops copy buffers at every trip (`python experiments/hlo_kernels.py HLO.txt[.gz]`)."""
 
 import re
 
@@ -59,3 +60,6 @@ if __name__ == "__main__":  # python experiments/hlo_kernels.py HLO.txt[.gz]: th
     for row in rows:
         trips = "?" if row["trips"] is None else row["trips"]
         print(f"{row['holder']:<{width}}{row['body']:<{width}}{trips:>6}{row['copies_per_trip']:>17}")
+    entry = re.search(r"^ENTRY %?([\w.\-]+)", text, re.M).group(1)
+    outside = sum(1 for b in computations(text)[entry] if re.search(r"=\s\S+\scopy\(", b))
+    print(f"copies in the entry computation {entry}, outside every loop: {outside}")

@@ -44,11 +44,12 @@ solver_loop        "while"   "while"   "while": MJX's Newton loop as it is;
                                        "unrolled": those trips and each one's
                                        line search inlined (no solver loop
                                        left; equal to f32 rounding, not bit for
-                                       bit: XLA fuses across the trips; CPU
-                                       test within 1e-5). Only in the step's
-                                       physics: not in pipeline_init (auto_reset
-                                       "full"); with 1 iteration (no Newton
-                                       loop) both leave the step as it is
+                                       bit; CPU test within 1e-5). Only in the
+                                       step's physics: not in pipeline_init
+                                       (auto_reset "full"). With 1 iteration
+                                       MJX runs no Newton loop: "fixed" leaves
+                                       the step as it is, "unrolled" inlines
+                                       the line search
 auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
                                        kinematics; "full": brax's pipeline_init
                                        (a whole mjx.forward); "off": never reset
@@ -199,10 +200,11 @@ class Env:
 
     def _physics(self, ps0, action):
         """-> (next pipeline_state, obs, reward, fell, forward velocity)."""
-        # With one iteration MJX runs no loop, so there is nothing to fix.
-        fixed = self.solver_loop != "while" and self.solver["solver_iterations"] > 1
-        with (fixed_newton_loop(self.solver["solver_iterations"], unroll=self.solver_loop == "unrolled")
-              if fixed else contextlib.nullcontext()):
+        # With one iteration MJX runs no Newton loop: "fixed" has nothing to fix, "unrolled" still
+        # inlines the line search.
+        iterations, unroll = self.solver["solver_iterations"], self.solver_loop == "unrolled"
+        swap = unroll or (self.solver_loop == "fixed" and iterations > 1)
+        with fixed_newton_loop(iterations, unroll=unroll) if swap else contextlib.nullcontext():
             return self._task_step(ps0, action)
 
     def _task_step(self, ps0, action):

@@ -9,8 +9,8 @@ can unroll into one CUDA graph, instead of a data-dependent loop. With 128 walke
 while loop ran all 4 trips in 795 of 800 solves (random actions, CPU, experiments/newton_trips.py),
 so the fixed loop does almost no work that the while loop would have skipped.
 
-Unrolled, the trips and each trip's line search (a scan of 4) are inlined: no solver loop is left
-whose carried buffers XLA copies from trip to trip. In the H200 env step those copies were 6 per
+Unrolled, the trips and each trip's line search (a scan of `opt.ls_iterations` steps) are
+inlined: no solver loop is left whose carried buffers XLA copies from trip to trip. In the H200 env step those copies were 6 per
 line-search trip and 2 per Newton trip, about 416 of the step's ~490 copy kernels
 (`python experiments/hlo_kernels.py` on the saved HLO; BENCHMARKS.md, "A kernel trace of the step").
 
@@ -26,7 +26,6 @@ Trips past an env's convergence still run the body (its results are discarded), 
 from __future__ import annotations
 
 import contextlib
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -68,14 +67,17 @@ def fixed_newton_loop(trips: int, unroll: bool = False):
 
     unroll=True also inlines every trip, of the Newton loop and of the line search inside it
     (MJX's `_while_loop_scan`, the solver module's only `jax.lax.scan`): the solver becomes
-    straight-line code. XLA then fuses across trips, so results equal the loops' to f32
-    rounding, not bit for bit."""
+    straight-line code. Its results then equal the loops' to f32 rounding, not bit for bit
+    (presumably XLA fuses the inlined trips differently). With trips == 1 MJX runs no Newton
+    loop, and only the line search is inlined. The block raises if MJX traced no loop that it
+    was asked to replace: no while loop with trips > 1, no scan with unroll."""
     if int(trips) < 1:
         raise ValueError(f"trips must be at least 1, got {trips}")
-    calls: list = []
+    while_calls: list = []
+    scan_calls: list = []
 
     def guarded_scan(cond, body, init):
-        calls.append(1)
+        while_calls.append(1)
 
         def trip(carry, _):
             keep = cond(carry)
@@ -84,9 +86,14 @@ def fixed_newton_loop(trips: int, unroll: bool = False):
 
         return jax.lax.scan(trip, init, None, length=int(trips), unroll=bool(unroll))[0]
 
-    scan = {"scan": functools.partial(jax.lax.scan, unroll=True)} if unroll else {}
-    with solver_while_loop(guarded_scan, **scan):
+    def unrolled_scan(*args, **kwargs):
+        scan_calls.append(1)
+        return jax.lax.scan(*args, **kwargs, unroll=True)
+
+    with solver_while_loop(guarded_scan, **({"scan": unrolled_scan} if unroll else {})):
         yield
-    if not calls:
-        raise RuntimeError("mjx's solver traced no jax.lax.while_loop: solver_loop='fixed' or 'unrolled' has nothing to replace "
-                           "(with opt.iterations == 1 MJX runs no loop; use solver_loop='while')")
+    if int(trips) > 1 and not while_calls:
+        raise RuntimeError("mjx's solver traced no jax.lax.while_loop: solver_loop='fixed' or 'unrolled' has nothing "
+                           "to replace (with opt.iterations == 1 MJX runs no loop; use solver_loop='while')")
+    if unroll and not scan_calls:
+        raise RuntimeError("mjx's solver traced no jax.lax.scan: solver_loop='unrolled' found no line search to inline")

@@ -9,9 +9,11 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_opt
 # Many tests compile the same programs again (a run and its resume, a seed twice, a sweep member
 # alone, an eval from the run's files): jax's persistent cache, shared by the xdist workers and the
 # subprocesses that tests start, makes those compiles cache hits (tests/test_train.py alone: 151 s
-# without it, 111 s starting from an empty cache). The cache key holds the program, the compile
-# options and the jax and XLA versions, so an old entry is never a wrong one.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get("QDRL_TEST_JAX_CACHE", "/tmp/qdrl-test-jax-cache"))
+# without it, 111 s starting from an empty cache, 2026-12-16). The cache key holds the program,
+# the compile options and the jax and XLA versions, so on one machine an old entry is never a
+# wrong one; the folder is not pruned (26 MB after a suite). QDRL_TEST_JAX_CACHE moves it, and
+# QDRL_TEST_JAX_CACHE= (empty) turns it off.
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("QDRL_TEST_JAX_CACHE", "/tmp/qdrl-test-jax-cache")
 
 # The suite's slowest files, slowest first (seconds summed over each file's tests, from
 # `.venv/bin/python -m pytest -q -n 2 --dist loadfile --durations=0` on this 2-core machine,

@@ -11,7 +11,7 @@ from qdrl_jax import envs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "experiments"))
-bench_sac = pytest.importorskip("bench_sac")
+import bench_sac  # noqa: E402  (experiments/)
 
 
 def test_env_options_apply_inside_the_block_only():

@@ -213,7 +213,7 @@ def test_fixed_solver_loop_steps_identically(walker, loop):
                 got, want = (np.asarray(getattr(states[k].pipeline_state, name)) for k in (loop, "while"))
                 if loop == "fixed":
                     np.testing.assert_array_equal(got, want)
-                else:  # XLA fuses across the inlined trips, which moves f32 rounding (qvel: 2e-5 of 7.6)
+                else:  # f32 rounding moves (qvel: 2e-5 of 7.6), presumably as XLA fuses the inlined trips
                     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * float(np.max(np.abs(want))))
     state = states["while"]
     step_jaxpr = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(6)))  # noqa: E731
@@ -231,8 +231,12 @@ def test_fixed_loop_equals_while_loop_where_envs_stop_at_different_trips():
 
     from qdrl_jax import solver_loop
 
-    def loop(lax, limit):  # counts to `limit`, doubling a float on the way
-        return lax.while_loop(lambda c: c[0] < limit, lambda c: (c[0] + 1, c[1] * 2.0 + c[0]), (jnp.int32(0), 1.5))
+    def loop(lax, limit):  # counts to `limit`, doubling a float on the way (in a scan, as MJX's line search)
+        def body(c):
+            doubled = lax.scan(lambda a, _: (a * 2.0, None), c[1], None, length=1)[0]
+            return c[0] + 1, doubled + c[0]
+
+        return lax.while_loop(lambda c: c[0] < limit, body, (jnp.int32(0), 1.5))
 
     limits = jnp.array([0, 1, 3, 5, 2], jnp.int32)
     want = [jax.vmap(lambda k: loop(jax.lax, k))(limits), loop(jax.lax, jnp.int32(3))]
@@ -256,7 +260,28 @@ def test_fixed_solver_loop_refuses_to_replace_nothing():
     with pytest.raises(RuntimeError, match="no jax.lax.while_loop"):
         with solver_loop.fixed_newton_loop(4):
             jax.make_jaxpr(jnp.sin)(1.0)
+    with pytest.raises(RuntimeError, match="no jax.lax.scan"):
+        with solver_loop.fixed_newton_loop(1, unroll=True):
+            jax.make_jaxpr(jnp.sin)(1.0)
     assert mjx_solver.jax is jax
+
+
+def test_unrolled_at_one_iteration_inlines_the_line_search_alone():
+    """Humanoid runs 1 Newton iteration, so MJX calls no while loop; "unrolled" still inlines
+    the scan that MJX's line search calls (the toy scan here), and its results are the scan's."""
+    from mujoco.mjx._src import solver as mjx_solver
+
+    from qdrl_jax import solver_loop
+
+    def search(lax, x):
+        return lax.scan(lambda c, _: (c * 0.5 + 1.0, None), x, None, length=4)[0]
+
+    x = jnp.arange(3.0)
+    with solver_loop.fixed_newton_loop(1, unroll=True):
+        jaxpr = str(jax.make_jaxpr(lambda v: search(mjx_solver.jax.lax, v))(x))
+        got = search(mjx_solver.jax.lax, x)
+    assert "unroll=4" in jaxpr and mjx_solver.jax is jax
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(search(jax.lax, x)))
 
 
 # -- Humanoid: brax's definition ------------------------------------------------

@@ -129,9 +129,9 @@ def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys):
 
 
 def _env(tmp_path) -> dict:
-    # A shared persistent compilation cache makes each subprocess's compile a cache hit.
-    cache = os.environ.get("QDRL_TEST_JAX_CACHE", "/tmp/qdrl-test-jax-cache")
-    return {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    # The suite's persistent compilation cache (conftest.py, inherited through os.environ), with
+    # every entry kept, makes each subprocess's compile a cache hit.
+    return {**os.environ, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
             "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", "PYTHONUNBUFFERED": "1",
             "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
 
