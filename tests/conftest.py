@@ -17,7 +17,8 @@ os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("QDRL_TEST_JAX_CACHE", 
 
 # The suite's slowest files, slowest first (seconds summed over each file's tests, from
 # `.venv/bin/python -m pytest -q -n 2 --dist loadfile --durations=0` on this 2-core machine,
-# 2026-12-16: 241, 231, 172, 136, 129, 120, 104, 79 of 1,399 in all). `make test` passes
+# 2026-12-16: 241, 231, 172, 136, 129, 120, 104, 79 of 1,399 in all; the log is in
+# experiments/results/cpu-logs/2026-12-16-tests/). `make test` passes
 # --no-loadscope-reorder, so xdist hands files out in collection order: longest first, and the
 # short files fill in at the end, instead of xdist's order by test count, which handed out the
 # longest file, test_train_walker.py with its 2 tests, last of all.
