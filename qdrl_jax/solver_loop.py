@@ -10,9 +10,10 @@ while loop ran all 4 trips in 795 of 800 solves (random actions, CPU, experiment
 so the fixed loop does almost no work that the while loop would have skipped.
 
 Unrolled, the trips and each trip's line search (a scan of `opt.ls_iterations` steps) are
-inlined: no solver loop is left whose carried buffers XLA copies from trip to trip. In the H200 env step those copies were 6 per
-line-search trip and 2 per Newton trip, about 416 of the step's ~490 copy kernels
-(`python experiments/hlo_kernels.py` on the saved HLO; BENCHMARKS.md, "A kernel trace of the step").
+inlined: no solver loop is left whose carried buffers XLA copies from trip to trip. In the H200
+env step those copies were 6 per line-search trip and 2 per Newton trip, about 416 of the step's
+~499 copy kernels (`python experiments/hlo_kernels.py` on the saved HLO; BENCHMARKS.md, "A kernel
+trace of the step").
 
 The loop is swapped in while the env's step is traced, through the name `jax` in MJX's solver
 module only: nothing else sees it, and an MJX whose solve no longer calls `jax.lax.while_loop`
