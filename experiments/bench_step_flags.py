@@ -61,6 +61,11 @@ VARIANTS = {
 }
 
 PARTS = ("chunk", "updates", "env")
+
+
+def env_options(name: str) -> dict:
+    """The variant's envs.make options (none when its entry has two elements)."""
+    return VARIANTS[name][2] if len(VARIANTS[name]) > 2 else {}
 SMALL_REPLAY = dict(buffer_size=20_000, learning_starts=1024)  # the update's work does not depend on either
 
 
@@ -72,12 +77,11 @@ def build(name: str, env_name: str, steps: int):
     from qdrl_jax import graphs, train
     from qdrl_jax.config import Config
 
-    env_options = VARIANTS[name][2] if len(VARIANTS[name]) > 2 else {}
     # walker2d: brax's notebook config; other envs: their defaults. A small replay for both.
     settings = {**BRAX_CONFIG, **SMALL_REPLAY} if env_name == "walker2d" else SMALL_REPLAY
     config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
                                                 **settings, **VARIANTS[name][1]})
-    with env_options_for_ours(env_options):  # make_train builds its envs
+    with env_options_for_ours(env_options(name)):  # make_train builds its envs
         trainer = train.make_train(config)
     return config, graphs.compiler_options(config.gpu_graphs), trainer
 
@@ -125,7 +129,7 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) 
     step_s = float(np.median(times)) / steps
     stats = jax.devices()[0].memory_stats() or {}
     return {"variant": name, "env": env_name, "flags": VARIANTS[name][0], "overrides": VARIANTS[name][1],
-            "env_options": VARIANTS[name][2] if len(VARIANTS[name]) > 2 else {}, "step_ms": step_s * 1e3,
+            "env_options": env_options(name), "step_ms": step_s * 1e3,
             "sps": config.num_envs / step_s, "compile_s": compile_s, "times_s": times,
             "rerun_max_abs_diff": rerun_diff, "peak_gib": stats.get("peak_bytes_in_use", 0) / 2**30, "device": jax.devices()[0].device_kind,
             "jax": jax.__version__}

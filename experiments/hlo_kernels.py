@@ -29,6 +29,11 @@ def computations(text: str) -> dict:
     return comps
 
 
+def copies(lines: list[str]) -> int:
+    """Copy ops among a computation's instruction lines."""
+    return sum(1 for line in lines if re.search(r"=\s\S+\scopy\(", line))
+
+
 def loop_copies(text: str) -> list[dict]:
     """Each while loop of an optimised HLO module: the computation holding it, its body, its
     trip count where XLA knows it, and the copy ops its body runs at every trip (a copy whose
@@ -41,9 +46,8 @@ def loop_copies(text: str) -> list[dict]:
                 continue
             body = re.search(r"body=%([\w.\-]+)", line).group(1)
             trips = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', line)
-            copies = sum(1 for b in comps.get(body, []) if re.search(r"=\s\S+\scopy\(", b))
             rows.append({"holder": holder, "body": body, "trips": int(trips.group(1)) if trips else None,
-                         "copies_per_trip": copies})
+                         "copies_per_trip": copies(comps.get(body, []))})
     return rows
 
 
@@ -61,5 +65,5 @@ if __name__ == "__main__":  # python experiments/hlo_kernels.py HLO.txt[.gz]: th
         trips = "?" if row["trips"] is None else row["trips"]
         print(f"{row['holder']:<{width}}{row['body']:<{width}}{trips:>6}{row['copies_per_trip']:>17}")
     entry = re.search(r"^ENTRY %?([\w.\-]+)", text, re.M).group(1)
-    outside = sum(1 for b in computations(text)[entry] if re.search(r"=\s\S+\scopy\(", b))
+    outside = copies(computations(text)[entry])
     print(f"copies in the entry computation {entry}, outside every loop: {outside}")
