@@ -10,8 +10,8 @@ of training steps at brax's notebook config (128 envs, batch 128, 32 updates per
 times it (--env humanoid: its own defaults). Three results are compared bit for bit, with a
 rerun in the same process and with the first variant of the same actor: the params after one
 chunk, after 32 updates alone on fixed batches, and the observations after 8 env steps alone.
-Variants that change the physics program (graphs-unrolled-solver: equal to f32 rounding only;
-graphs-ls3, graphs-no-reset) differ from the first variant by design. Prints a table and
+Variants that change the physics program (graphs-unrolled-solver, graphs-inline-cholesky: equal
+to f32 rounding only; graphs-ls3, graphs-no-reset) differ from the first variant by design. Prints a table and
 writes JSON.
 """
 
@@ -58,6 +58,10 @@ VARIANTS = {
     # 6 per line-search trip and 2 per Newton trip (hlo_kernels.py on the saved HLO).
     "graphs-fixed-solver": ("", {"gpu_graphs": True}, {"solver_loop": "fixed"}),
     "graphs-unrolled-solver": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled"}),
+    # MJX's 28 Cholesky factorisations per walker2d step written out as scalar arithmetic: no
+    # cuSOLVER call (196 kernels, 0.378 ms per env step in the H200's trace; qdrl_jax/cholesky.py).
+    "graphs-inline-cholesky": ("", {"gpu_graphs": True}, {"cholesky": "inline"}),
+    "graphs-unrolled-inline": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled", "cholesky": "inline"}),
 }
 
 PARTS = ("chunk", "updates", "env")

@@ -176,14 +176,17 @@ fixed_solver() {  # MJX's solver without its loops: does the env step lose its c
   # HLO puts 6 copies in each line-search trip, 384 of ~490 per env step; hlo_kernels.py). "unrolled"
   # inlines the Newton trips and line searches, "fixed" only makes the Newton loop's length known.
   # Its compile time is unmeasured (the solver inlined 16 times per substep): 200 s per variant.
-  timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py --variants graphs,graphs-unrolled-solver,graphs-fixed-solver \
-    --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -5
+  # The inlined Cholesky (no cuSOLVER call; CPU compile 35 s against 26 s) before the unrolled ones.
+  timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py \
+    --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-solver,graphs-unrolled-inline} \
+    --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6
 }
-solver_brax() {  # then, if a solver_loop won: ours with it against brax's trainer, same command, a call of
-  # its own (as brax: 1M steps of both took 305 s on an H200). SOLVER_LOOP picks it (default unrolled);
+solver_brax() {  # then, if a solver option won: ours with it against brax's trainer, same command, a call of
+  # its own (as brax: 1M steps of both took 305 s on an H200). SOLVER_OPTIONS (JSON) picks it (default unrolled);
   # brax's env keeps MJX's loops.
+  local options='{"solver_loop": "unrolled"}'; [ -n "${SOLVER_OPTIONS:-}" ] && options=$SOLVER_OPTIONS
   timeout ${SOLVER_BRAX_S:-560} python3 experiments/bench_sac.py brax --steps ${STEPS:-1000000} --evals 10 \
-    --env-options "{\"solver_loop\": \"${SOLVER_LOOP:-unrolled}\"}" --out "$out/brax_solver.json" 2>&1 | quiet | tail -26
+    --env-options "$options" --out "$out/brax_solver.json" 2>&1 | quiet | tail -26
 }
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
   # 90 s and 170 s both cut it before the first side (init + compile + 3 segments) ended; each

@@ -50,6 +50,14 @@ solver_loop        "while"   "while"   "while": MJX's Newton loop as it is;
                                        MJX runs no Newton loop: "fixed" leaves
                                        the step as it is, "unrolled" inlines
                                        the line search
+cholesky           "library" "library" "library": jax.scipy's Cholesky (cuSOLVER
+                                       on a GPU); "inline": MJX's dense
+                                       factorisations of up to 16 rows written
+                                       out as scalar arithmetic XLA can fuse
+                                       (cholesky.py; equal to f32 rounding).
+                                       walker2d only (humanoid's 23 rows: an
+                                       error). Only in the step's physics, as
+                                       solver_loop
 auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
                                        kinematics; "full": brax's pipeline_init
                                        (a whole mjx.forward); "off": never reset
@@ -93,6 +101,7 @@ from brax.base import Motion, Transform
 from brax.envs.base import State as BraxState
 from mujoco import mjx
 
+from qdrl_jax.cholesky import MAX_INLINE_SIZE, inline_cholesky
 from qdrl_jax.solver_loop import fixed_newton_loop
 
 NAMES = ("walker2d", "humanoid")
@@ -103,6 +112,8 @@ _DEFAULTS = {
 }
 _AUTO_RESET = ("fast", "full", "off")
 _SOLVER_LOOPS = ("while", "fixed", "unrolled")
+_CHOLESKY = ("library", "inline")
+_STEP_OPTIONS = {"episode_length", "auto_reset", "solver_loop", "cholesky"}
 
 # Gymnasium Walker2d-v4 constants.
 _WALKER_HEALTHY_Z = (0.8, 2.0)
@@ -167,12 +178,15 @@ class Env:
     """Single-env MJX task; `reset` and `step` are pure and jit/vmap-able."""
 
     def __init__(self, name, *, reset_noise_scale, solver_iterations, ls_iterations, euler_damping,
-                 episode_length=1000, auto_reset="fast", solver_loop="while"):
+                 episode_length=1000, auto_reset="fast", solver_loop="while", cholesky="library"):
         if auto_reset not in _AUTO_RESET:
             raise ValueError(f"auto_reset must be one of {_AUTO_RESET}, got {auto_reset!r}")
         if solver_loop not in _SOLVER_LOOPS:
             raise ValueError(f"solver_loop must be one of {_SOLVER_LOOPS}, got {solver_loop!r}")
+        if cholesky not in _CHOLESKY:
+            raise ValueError(f"cholesky must be one of {_CHOLESKY}, got {cholesky!r}")
         self.solver_loop = solver_loop
+        self.cholesky = cholesky
         self.name = name
         self.episode_length = int(episode_length)
         self.auto_reset = auto_reset
@@ -180,6 +194,8 @@ class Env:
         self.solver = dict(solver_iterations=solver_iterations, ls_iterations=ls_iterations, euler_damping=euler_damping)
         brax_env = brax_envs.get_environment(name, backend="mjx", reset_noise_scale=self.reset_noise_scale)
         brax_env.sys = _tune(brax_env.sys, **self.solver)
+        if cholesky == "inline" and brax_env.sys.nv > MAX_INLINE_SIZE:
+            raise ValueError(f"cholesky='inline' inlines up to {MAX_INLINE_SIZE} rows; {name} has {brax_env.sys.nv} dofs")
         self._brax = brax_env
         self.sys = brax_env.sys
         self.dt = float(brax_env.dt)
@@ -204,7 +220,11 @@ class Env:
         # inlines the line search.
         iterations, unroll = self.solver["solver_iterations"], self.solver_loop == "unrolled"
         swap = unroll or (self.solver_loop == "fixed" and iterations > 1)
-        with fixed_newton_loop(iterations, unroll=unroll) if swap else contextlib.nullcontext():
+        with contextlib.ExitStack() as swaps:
+            if swap:
+                swaps.enter_context(fixed_newton_loop(iterations, unroll=unroll))
+            if self.cholesky == "inline":
+                swaps.enter_context(inline_cholesky())
             return self._task_step(ps0, action)
 
     def _task_step(self, ps0, action):
@@ -313,7 +333,7 @@ def make(name: str, **options) -> Env:
     """Builds `name` (one of NAMES) with the options in this module's docstring table."""
     if name not in NAMES:
         raise ValueError(f"unknown env {name!r}; valid names: {', '.join(NAMES)}")
-    unknown = set(options) - set(_DEFAULTS[name]) - {"episode_length", "auto_reset", "solver_loop"}
+    unknown = set(options) - set(_DEFAULTS[name]) - _STEP_OPTIONS
     if unknown:
         raise ValueError(f"unknown options {sorted(unknown)} for {name}")
     return Env(name, **{**_DEFAULTS[name], **options})

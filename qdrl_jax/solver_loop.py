@@ -16,8 +16,8 @@ env step those copies were 6 per line-search trip and 2 per Newton trip, about 4
 trace of the step").
 
 The loop is swapped in while the env's step is traced, through the name `jax` in MJX's solver
-module only: nothing else sees it, and an MJX whose solve no longer calls `jax.lax.while_loop`
-makes `fixed_newton_loop` raise rather than silently change nothing. `trips` must be at least
+module only (`mjx_swap.py`): nothing else sees it, and an MJX whose solve no longer calls
+`jax.lax.while_loop` makes `fixed_newton_loop` raise rather than silently change nothing. `trips` must be at least
 `opt.iterations`, or iterations are lost: the env passes its own `solver_iterations`, which is
 what it wrote into `opt.iterations`. The swap is a module global, so trace from one thread.
 Trips past an env's convergence still run the body (its results are discarded), so
@@ -32,21 +32,7 @@ import jax
 import jax.numpy as jnp
 from mujoco.mjx._src import solver as mjx_solver
 
-
-class _Lax:
-    def __init__(self, **replacements):
-        self.__dict__.update(replacements)
-
-    def __getattr__(self, name):
-        return getattr(jax.lax, name)
-
-
-class _Jax:
-    def __init__(self, lax: _Lax):
-        self.lax = lax
-
-    def __getattr__(self, name):
-        return getattr(jax, name)
+from qdrl_jax import mjx_swap
 
 
 @contextlib.contextmanager
@@ -54,12 +40,8 @@ def solver_while_loop(replacement, **lax_replacements):
     """Within the block, MJX's solver module calls `replacement(cond, body, init)` where it calls
     `jax.lax.while_loop` (and each `jax.lax` name in `lax_replacements` in place of jax's); every
     other name it reaches through `jax` is jax's own."""
-    real = mjx_solver.jax
-    mjx_solver.jax = _Jax(_Lax(while_loop=replacement, **lax_replacements))
-    try:
+    with mjx_swap.swapped((mjx_solver,), "lax", while_loop=replacement, **lax_replacements):
         yield
-    finally:
-        mjx_solver.jax = real
 
 
 @contextlib.contextmanager

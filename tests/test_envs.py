@@ -191,37 +191,46 @@ def test_walker_mjx_matches_cpu_mujoco_with_contacts(walker):
         np.testing.assert_allclose(ours.qvel, data.qvel, atol=1e-2)
 
 
-@pytest.mark.parametrize("loop", ["fixed", "unrolled"])
-def test_fixed_solver_loop_steps_identically(walker, loop):
+@pytest.mark.parametrize("option", [("solver_loop", "fixed"), ("solver_loop", "unrolled"), ("cholesky", "inline")],
+                         ids=lambda o: o[1])
+def test_solver_options_step_as_the_defaults(walker, option):
     """From contact states, solver_loop="fixed" (MJX's Newton while loop as 4 guarded trips) gives
-    the while loop's physics bit for bit, and "unrolled" (those trips and their line searches
-    inlined) to within 1e-5 of each field's largest value. "fixed" leaves no while loop in the
-    step, "unrolled" no loop in the solver (on the CPU, at XLA optimisation level 0 as compiled
-    here; not checked on a GPU). The batched case, where envs stop at different trips, is the
-    next test's."""
-    with pytest.raises(ValueError, match="solver_loop"):
-        envs.make("walker2d", solver_loop="unroled")
-    fixed_env = envs.make("walker2d", episode_length=EPISODE_LENGTH, solver_loop=loop)
-    start = walker.reset_to(walker.env.sys.init_q, np.zeros(9))  # (resets do not run the step's loop)
-    fixed_step = _compile(fixed_env.step, start, jnp.zeros(6))
+    the while loop's physics bit for bit; "unrolled" (those trips and their line searches
+    inlined) and cholesky="inline" (factorisations as scalar arithmetic) are within 1e-5 and 3e-5
+    of each field's largest value. "fixed" leaves no while loop in the step, "unrolled" no loop in the
+    solver, "inline" no LAPACK call (on the CPU, at XLA optimisation level 0 as compiled here;
+    not checked on a GPU). The batched case, where envs stop at different trips, is the next
+    test's."""
+    name, value = option
+    tolerance = {"unrolled": 1e-5, "inline": 3e-5}.get(value)
+    with pytest.raises(ValueError, match=name):
+        envs.make("walker2d", **{name: "unroled"})
+    other_env = envs.make("walker2d", episode_length=EPISODE_LENGTH, **{name: value})
+    start = walker.reset_to(walker.env.sys.init_q, np.zeros(9))  # (resets do not run the step's solver)
+    other_step = _compile(other_env.step, start, jnp.zeros(6))
     ref = copy.deepcopy(walker.env.sys.mj_model)
     for i, (qpos, qvel) in enumerate(_contact_states(ref, 4)):
-        states = {"while": walker.reset_to(qpos, qvel), loop: walker.reset_to(qpos, qvel)}
+        states = {"default": walker.reset_to(qpos, qvel), value: walker.reset_to(qpos, qvel)}
         for action in jnp.asarray(_actions(3, 6, seed=i)):
-            states = {"while": walker.step(states["while"], action), loop: fixed_step(states[loop], action)}
-            for name in ("qpos", "qvel", "qacc"):
-                got, want = (np.asarray(getattr(states[k].pipeline_state, name)) for k in (loop, "while"))
-                if loop == "fixed":
+            states = {"default": walker.step(states["default"], action), value: other_step(states[value], action)}
+            for field in ("qpos", "qvel", "qacc"):
+                got, want = (np.asarray(getattr(states[k].pipeline_state, field)) for k in (value, "default"))
+                if value == "fixed":
                     np.testing.assert_array_equal(got, want)
-                else:  # f32 rounding moves (qvel: 2e-5 of 7.6), presumably as XLA fuses the inlined trips
-                    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5 * float(np.max(np.abs(want))))
-    state = states["while"]
+                else:  # f32 rounding moves: unrolled qvel 2e-5 of 7.6 (presumably as XLA fuses the inlined
+                    # trips); inline qacc 1.5e-2 of 1,356, through a contact Hessian's conditioning
+                    np.testing.assert_allclose(got, want, rtol=0, atol=tolerance * float(np.max(np.abs(want))))
+    state = states["default"]
+    lowered = lambda env: jax.jit(env.step).lower(state, jnp.zeros(6)).as_text()  # noqa: E731
+    if name == "cholesky":
+        assert "lapack_spotrf" in lowered(walker.env) and "lapack_" not in lowered(other_env)
+        return
     step_jaxpr = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(6)))  # noqa: E731
-    assert "while[" in step_jaxpr(walker.env) and "while[" not in step_jaxpr(fixed_env)
+    assert "while[" in step_jaxpr(walker.env) and "while[" not in step_jaxpr(other_env)
     # Lowered, "fixed" keeps a loop (the scan) where the while loop was; "unrolled" has neither it
     # nor the line search's scan.
-    loops = lambda env: jax.jit(env.step).lower(state, jnp.zeros(6)).as_text().count("stablehlo.while")  # noqa: E731
-    assert loops(fixed_env) == loops(walker.env) - (2 if loop == "unrolled" else 0)
+    loops = lambda env: lowered(env).count("stablehlo.while")  # noqa: E731
+    assert loops(other_env) == loops(walker.env) - (2 if value == "unrolled" else 0)
 
 
 def test_fixed_loop_equals_while_loop_where_envs_stop_at_different_trips():
