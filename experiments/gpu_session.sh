@@ -178,7 +178,7 @@ fixed_solver() {  # MJX's solver without its loops: does the env step lose its c
   # Its compile time is unmeasured (the solver inlined 16 times per substep): 200 s per variant.
   # The inlined Cholesky (no cuSOLVER call; CPU compile 35 s against 26 s) before the unrolled ones.
   timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py \
-    --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-solver,graphs-unrolled-inline} \
+    --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-inline,graphs-unrolled-solver} \
     --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6
 }
 solver_brax() {  # then, if a solver option won: ours with it against brax's trainer, same command, a call of
