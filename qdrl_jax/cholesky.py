@@ -11,7 +11,15 @@ can fuse it with its neighbours into elementwise kernels over the envs, with no 
 That pays only for small matrices (the work grows as n³ and the program as n²): `inline_cholesky`
 leaves matrices larger than `max_size` to jax's own.
 
-The results equal jax's to f32 rounding, not bit for bit (another order of operations).
+Written with divisions and square roots, one factorisation and solve of 128 batched 9×9
+matrices compiled to 72 CPU kernels, against 4 for jax's: XLA will not copy an "expensive" op
+(division, square root) into each of its consumers, so every entry became a kernel of its own.
+Here the only such op, the reciprocal square root of each pivot, is computed from the float's
+bits and refined by Newton steps, which are multiplies and adds: 10 kernels, 9 of them
+independent of each other (one per solution entry; CPU, counted in the compiled HLO).
+
+The results equal jax's to f32 rounding, not bit for bit (another order of operations). A pivot
+that is not positive (a matrix that is not positive definite) gives NaN, as jax's does.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ import contextlib
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from mujoco.mjx._src import forward as mjx_forward
 from mujoco.mjx._src import smooth as mjx_smooth
 from mujoco.mjx._src import solver as mjx_solver
@@ -30,6 +39,19 @@ MJX_MODULES = (mjx_solver, mjx_smooth, mjx_forward)
 MAX_INLINE_SIZE = 16  # walker2d's 9 rows; humanoid's 23 would be ~2,000 multiply-adds a factorisation
 
 
+def _rsqrt(x: jax.Array) -> jax.Array:
+    """1/sqrt(x) from multiplies and adds, for f32 (other dtypes: lax.rsqrt); NaN where x <= 0.
+
+    The bit-level guess (0x5F375A86, Lomont) is within 1.8e-3; each Newton step squares the
+    relative error (times 1.5), so three reach f32 rounding."""
+    if x.dtype != jnp.float32:
+        return jnp.where(x > 0, lax.rsqrt(x), jnp.nan)
+    guess = lax.bitcast_convert_type(jnp.int32(0x5F375A86) - (lax.bitcast_convert_type(x, jnp.int32) >> 1), x.dtype)
+    for _ in range(3):
+        guess = guess * (1.5 - 0.5 * x * guess * guess)
+    return jnp.where(x > 0, guess, jnp.nan)
+
+
 def _lower_entries(a: jax.Array, lower: bool) -> list[list]:
     """The Cholesky factor L (a = L Lᵀ) as scalars, read from a's lower (or upper) triangle only, as
     LAPACK reads it; entries above the diagonal are None."""
@@ -37,10 +59,11 @@ def _lower_entries(a: jax.Array, lower: bool) -> list[list]:
     entry = (lambda i, j: a[i, j]) if lower else (lambda i, j: a[j, i])
     factor: list[list] = [[None] * n for _ in range(n)]
     for j in range(n):
-        diagonal = jnp.sqrt(entry(j, j) - sum(factor[j][k] * factor[j][k] for k in range(j)))
-        factor[j][j] = diagonal
+        pivot = entry(j, j) - sum(factor[j][k] * factor[j][k] for k in range(j))
+        inverse = _rsqrt(pivot)
+        factor[j][j] = pivot * inverse
         for i in range(j + 1, n):
-            factor[i][j] = (entry(i, j) - sum(factor[i][k] * factor[j][k] for k in range(j))) / diagonal
+            factor[i][j] = (entry(i, j) - sum(factor[i][k] * factor[j][k] for k in range(j))) * inverse
     return factor
 
 
@@ -65,12 +88,13 @@ def cho_solve(c_and_lower, b: jax.Array, overwrite_b: bool = False, check_finite
     if c.ndim != 2 or c.shape[1] != n or b.shape[0] != n:
         raise ValueError(f"cho_solve inline takes an (n, n) factor and (n, ...) b, got {c.shape} and {b.shape}")
     low = (lambda i, j: c[i, j]) if lower else (lambda i, j: c[j, i])
+    inverse = [_rsqrt(low(i, i) * low(i, i)) for i in range(n)]  # 1/L_ii, L_ii > 0
     y: list = []
     for i in range(n):  # L y = b
-        y.append((b[i] - sum(low(i, k) * y[k] for k in range(i))) / low(i, i))
+        y.append((b[i] - sum(low(i, k) * y[k] for k in range(i))) * inverse[i])
     x: list = [None] * n
     for i in reversed(range(n)):  # Lᵀ x = y
-        x[i] = (y[i] - sum(low(k, i) * x[k] for k in range(i + 1, n))) / low(i, i)
+        x[i] = (y[i] - sum(low(k, i) * x[k] for k in range(i + 1, n))) * inverse[i]
     return jnp.stack(x)
 
 

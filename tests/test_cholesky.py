@@ -80,3 +80,16 @@ def test_swaps_nest_in_the_solver_module():
             seen.scipy.linalg.cho_factor(jnp.eye(2))
         assert mjx_solver.jax.scipy.linalg.cho_factor is jax.scipy.linalg.cho_factor
     assert mjx_solver.jax is jax
+
+
+def test_not_positive_definite_gives_nan_as_jax_does():
+    a = jnp.asarray([[1.0, 2.0], [2.0, 1.0]])  # eigenvalues 3 and -1
+    assert np.isnan(np.asarray(jax.scipy.linalg.cho_factor(a)[0])).any()
+    assert np.isnan(np.asarray(cholesky.cho_factor(a)[0])).any()
+    assert np.isnan(np.asarray(cholesky.cho_solve(cholesky.cho_factor(a), jnp.ones(2)))).all()
+
+
+def test_rsqrt_from_bits_is_f32_exact_enough():
+    x = jnp.asarray(np.geomspace(1e-30, 1e30, 10_001, dtype=np.float32))
+    np.testing.assert_allclose(cholesky._rsqrt(x), 1 / np.sqrt(np.asarray(x, np.float64)), rtol=4e-7)
+    assert np.isnan(np.asarray(cholesky._rsqrt(jnp.asarray([0.0, -1.0, np.nan], jnp.float32)))).all()
