@@ -177,6 +177,7 @@ fixed_solver() {  # MJX's solver without its loops: does the env step lose its c
   # inlines the Newton trips and line searches, "fixed" only makes the Newton loop's length known.
   # Its compile time is unmeasured (the solver inlined 16 times per substep): 200 s per variant.
   # The inlined Cholesky (no cuSOLVER call; CPU compile 35 s against 26 s) before the unrolled ones.
+  timeout 60 python3 experiments/cholesky_kernels.py 2>&1 | quiet | tail -4
   timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py \
     --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-inline,graphs-unrolled-solver} \
     --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6

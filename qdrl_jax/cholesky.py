@@ -12,11 +12,12 @@ That pays only for small matrices (the work grows as n³ and the program as n²)
 leaves matrices larger than `max_size` to jax's own.
 
 Written with divisions and square roots, one factorisation and solve of 128 batched 9×9
-matrices compiled to 72 CPU kernels, against 4 for jax's: XLA will not copy an "expensive" op
-(division, square root) into each of its consumers, so every entry became a kernel of its own.
-Here the only such op, the reciprocal square root of each pivot, is computed from the float's
-bits and refined by Newton steps, which are multiplies and adds: 10 kernels, 9 of them
-independent of each other (one per solution entry; CPU, counted in the compiled HLO).
+matrices compiled to 72 CPU kernels: XLA will not copy an "expensive" op (division, square
+root) into each of its consumers, so nearly every entry became a kernel of its own. Here the
+only such op, each pivot's reciprocal square root, is computed from the float's bits and refined
+by Newton steps, which are multiplies and adds. On the CPU that gives 36 kernels in a chain 4
+deep, against jax's 7 kernels (two LAPACK calls) 5 deep
+(`python experiments/cholesky_kernels.py`); a GPU's fusion differs and is to be measured.
 
 The results equal jax's to f32 rounding, not bit for bit (another order of operations). A pivot
 that is not positive (a matrix that is not positive definite) gives NaN, as jax's does.

@@ -93,3 +93,21 @@ def test_rsqrt_from_bits_is_f32_exact_enough():
     x = jnp.asarray(np.geomspace(1e-30, 1e30, 10_001, dtype=np.float32))
     np.testing.assert_allclose(cholesky._rsqrt(x), 1 / np.sqrt(np.asarray(x, np.float64)), rtol=4e-7)
     assert np.isnan(np.asarray(cholesky._rsqrt(jnp.asarray([0.0, -1.0, np.nan], jnp.float32)))).all()
+
+
+def test_kernel_count_script_sees_library_calls_and_chains():
+    """experiments/cholesky_kernels.py: jax's factorisation is LAPACK calls on the CPU, the inline
+    one none; a chain is never longer than the kernels it is made of."""
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).parents[1] / "experiments" / "cholesky_kernels.py"
+    spec = importlib.util.spec_from_file_location("cholesky_kernels", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    a, b = jnp.ones((4, 3, 3)), jnp.ones((4, 3))
+    for lib in (jax.scipy.linalg, cholesky):
+        count, chain = script.kernels(jax.vmap(lambda m, v, lib=lib: lib.cho_solve(lib.cho_factor(m), v)), a, b)
+        assert 1 <= chain <= count
+    text = lambda lib: jax.jit(jax.vmap(lambda m: lib.cho_factor(m)[0])).lower(a).compile().as_text()  # noqa: E731
+    assert "custom-call" in text(jax.scipy.linalg) and "custom-call" not in text(cholesky)
