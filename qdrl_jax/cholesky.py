@@ -1,14 +1,14 @@
 """MJX's dense Cholesky factorisations as inlined scalar arithmetic: env option cholesky="inline".
 
-Every substep of walker2d factorises three 9×9 matrices per Newton trip and per integration:
-the inertia (`smooth.factor_m`), the Euler step's damped inertia and the Newton Hessian, 28
-factorisations per env step with 4 substeps. `jax.scipy.linalg.cho_factor` and `cho_solve`
+Each walker2d substep factorises seven 9×9 matrices: the inertia (`smooth.factor_m`), the Euler
+step's damped inertia, and the Newton Hessian at the solver's start and after each of its 4
+trips; 28 factorisations per env step of 4 substeps. `jax.scipy.linalg.cho_factor` and `cho_solve`
 lower each to a cuSOLVER `potrf` and two triangular solves, with pointer-setup kernels: 196
 kernels and 0.378 ms per env step in the H200's trace (BENCHMARKS.md, "A kernel trace of the
 step"), all on the solver's chain of dependent kernels. Here the factorisation and the solves
 are written entry by entry, so each env's work is a few hundred multiply-adds on scalars: XLA
 can fuse it with its neighbours into elementwise kernels over the envs, with no library call.
-That pays only for small matrices (the work grows as n³ and the program as n²): `inline_cholesky`
+That pays only for small matrices (the work and the program both grow as n³): `inline_cholesky`
 leaves matrices larger than `max_size` to jax's own.
 
 Written with divisions and square roots, one factorisation and solve of 128 batched 9×9
