@@ -11,8 +11,8 @@ times it (--env humanoid: its own defaults). Three results are compared bit for 
 rerun in the same process and with the first variant of the same actor: the params after one
 chunk, after 32 updates alone on fixed batches, and the observations after 8 env steps alone.
 Variants that change the physics program (graphs-unrolled-solver, graphs-inline-cholesky: equal
-to f32 rounding only; graphs-ls3, graphs-no-reset) differ from the first variant by design. Prints a table and
-writes JSON.
+to f32 rounding only; graphs-ls3, graphs-no-reset) differ from the first variant by design.
+Prints a table and writes JSON.
 """
 
 from __future__ import annotations
