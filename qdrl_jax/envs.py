@@ -195,7 +195,8 @@ class Env:
         brax_env = brax_envs.get_environment(name, backend="mjx", reset_noise_scale=self.reset_noise_scale)
         brax_env.sys = _tune(brax_env.sys, **self.solver)
         if cholesky == "inline" and brax_env.sys.nv > MAX_INLINE_SIZE:
-            raise ValueError(f"cholesky='inline' inlines up to {MAX_INLINE_SIZE} rows; {name} has {brax_env.sys.nv} dofs")
+            raise ValueError(f"cholesky='inline' inlines up to {MAX_INLINE_SIZE} rows; "
+                             f"{name} has {brax_env.sys.nv} dofs")
         self._brax = brax_env
         self.sys = brax_env.sys
         self.dt = float(brax_env.dt)
