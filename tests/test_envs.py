@@ -68,6 +68,8 @@ def test_make_validates_and_defaults():
         envs.make("hopper")
     with pytest.raises(ValueError, match="unknown options"):
         envs.make("walker2d", solver_iters=3)
+    with pytest.raises(ValueError, match="up to 16 rows; humanoid has 23"):
+        envs.make("humanoid", cholesky="inline")
     env = envs.make("walker2d")
     assert env.episode_length == 1000
     assert (env.observation_size, env.action_size) == (17, 6)
