@@ -220,7 +220,8 @@ def test_solver_options_step_as_the_defaults(walker, option):
                 if value == "fixed":
                     np.testing.assert_array_equal(got, want)
                 else:  # f32 rounding moves: unrolled qvel 2e-5 of 7.6 (presumably as XLA fuses the inlined
-                    # trips); inline qacc 1.5e-2 of 1,356, through a contact Hessian's conditioning
+                    # trips); inline, in its first form (with divisions), qacc 1.5e-2 of 1,356: 1.1e-5
+                    # of the largest, through a contact Hessian's conditioning
                     np.testing.assert_allclose(got, want, rtol=0, atol=tolerance * float(np.max(np.abs(want))))
     state = states["default"]
     lowered = lambda env: jax.jit(env.step).lower(state, jnp.zeros(6)).as_text()  # noqa: E731
