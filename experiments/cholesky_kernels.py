@@ -3,9 +3,10 @@ jax.scipy's against qdrl_jax.cholesky's inline one (the env option cholesky="inl
 
   python experiments/cholesky_kernels.py [--batch 128] [--size 9]
 
-Counts the kernels (fusions and library calls) of the compiled entry computation and the
-longest chain of them in which each waits for the one before: on a GPU a chain of small
-kernels, not their number, sets the time when independent ones run concurrently (qdrl_jax/graphs.py).
+Counts the kernels (ops that launch work, as hlo_kernels.py counts them: fusions, library calls,
+copies, ...) of the compiled entry computation, and the longest chain of them in which each waits
+for the one before: on a GPU a chain of small kernels, not their number, sets the time when
+independent ones run concurrently (qdrl_jax/graphs.py).
 """
 
 from __future__ import annotations
@@ -16,25 +17,23 @@ import re
 import jax
 import jax.numpy as jnp
 
+from hlo_kernels import computations, entry_name, launches_work
 from qdrl_jax import cholesky
 
-_INSTRUCTION = re.compile(r"\s*(?:ROOT )?%(\S+) = .*?\((.*?)\)")
-
-
 def kernels(fn, *args) -> tuple[int, int]:
-    """(kernels, longest chain of dependent kernels) in fn's compiled entry computation."""
+    """(kernels, longest chain of dependent kernels) in fn's compiled entry computation; a kernel
+    is an op that launches work, as `hlo_kernels.kernel_count` counts them."""
     text = jax.jit(fn).lower(*args).compile().as_text()
-    entry = text[text.index("ENTRY"):].split("\n}")[0]
     depth: dict[str, int] = {}
     count = 0
-    for line in entry.splitlines()[1:]:
-        match = _INSTRUCTION.match(line)
-        if not match:
+    for line in computations(text)[entry_name(text)]:
+        name = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = ", line)
+        if not name:
             continue
-        is_kernel = " fusion(" in line or " custom-call(" in line
-        count += is_kernel
-        operands = re.findall(r"%([\w.\-]+)", match.group(2))
-        depth[match.group(1)] = is_kernel + max([depth.get(o, 0) for o in operands] or [0])
+        kernel = launches_work(line)
+        count += kernel
+        operands = re.findall(r"%([\w.\-]+)", line[name.end():])
+        depth[name.group(1)] = kernel + max([depth.get(o, 0) for o in operands] or [0])
     return count, max(depth.values(), default=0)
 
 

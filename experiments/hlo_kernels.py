@@ -6,6 +6,13 @@ import re
 FREE_OPS = {"parameter", "constant", "tuple", "get-tuple-element", "bitcast"}
 
 
+def launches_work(line: str) -> bool:
+    """Whether an instruction line of a compiled computation is an op that launches work (a
+    fusion, a library call, a copy), not a free one (parameter, tuple, bitcast, ...)."""
+    op = re.search(r"=\s.*?\b([a-z][a-z\-]*)\(", line)
+    return bool(op) and op.group(1) not in FREE_OPS
+
+
 def kernel_count(compiled) -> int:
     """Top-level ops of the compiled entry computation that launch work (fusions, library calls,
     copies). At the sizes SAC runs, each costs a few microseconds of launch latency whatever it
@@ -13,8 +20,12 @@ def kernel_count(compiled) -> int:
     text = compiled.as_text()
     entry = text[text.index("\nENTRY"):]
     lines = entry[:entry.index("\n}")].splitlines()[1:]
-    ops = [re.search(r"=\s.*?\b([a-z][a-z\-]*)\(", line) for line in lines]
-    return sum(1 for m in ops if m and m.group(1) not in FREE_OPS)
+    return sum(1 for line in lines if launches_work(line))
+
+
+def entry_name(text: str) -> str:
+    """The name of an HLO module's entry computation (a key of `computations(text)`)."""
+    return re.search(r"^ENTRY %?([\w.\-]+)", text, re.M).group(1)
 
 
 def computations(text: str) -> dict:
@@ -64,6 +75,6 @@ if __name__ == "__main__":  # python experiments/hlo_kernels.py HLO.txt[.gz]: th
     for row in rows:
         trips = "?" if row["trips"] is None else row["trips"]
         print(f"{row['holder']:<{width}}{row['body']:<{width}}{trips:>6}{row['copies_per_trip']:>17}")
-    entry = re.search(r"^ENTRY %?([\w.\-]+)", text, re.M).group(1)
+    entry = entry_name(text)
     outside = copies(computations(text)[entry])
     print(f"copies in the entry computation {entry}, outside every loop: {outside}")

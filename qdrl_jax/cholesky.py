@@ -12,12 +12,15 @@ That pays only for small matrices (the work and the program both grow as n³): `
 leaves matrices larger than `max_size` to jax's own.
 
 Written with divisions and square roots, one factorisation and solve of 128 batched 9×9
-matrices compiled to 72 CPU kernels: XLA will not copy an "expensive" op (division, square
-root) into each of its consumers, so nearly every entry became a kernel of its own. Here the
-only such op, each pivot's reciprocal square root, is computed from the float's bits and refined
-by Newton steps, which are multiplies and adds. On the CPU that gives 36 kernels in a chain 4
-deep, against jax's 7 kernels (two LAPACK calls) 5 deep
-(`python experiments/cholesky_kernels.py`); a GPU's fusion differs and is to be measured.
+matrices compiled to 76 CPU kernels in a chain 39 deep: XLA will not copy an "expensive" op
+(division, square root) into each of its consumers, so nearly every entry became a kernel of its
+own. Here the only such op, each pivot's reciprocal square root, is computed from the float's
+bits and refined by Newton steps, which are multiplies and adds. On the CPU that gives 40 kernels
+in a chain 7 deep, against jax's 7 kernels (two LAPACK calls) 6 deep
+(`python experiments/cholesky_kernels.py`; the division form's numbers from the same count on
+commit 20cde86's code). So on the CPU the chain is no shorter; what goes is the library calls,
+which in the H200's trace took 13.5 µs per factorisation and solve (0.378 ms / 28). A GPU's
+fusion differs and is to be measured.
 
 The results equal jax's to f32 rounding, not bit for bit (another order of operations). A pivot
 that is not positive (a matrix that is not positive definite) gives NaN, as jax's does.

@@ -1,5 +1,8 @@
 """qdrl_jax.cholesky: the inlined factorisation and solves against jax.scipy's, and the MJX swap."""
 
+import os
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +10,8 @@ import pytest
 from mujoco.mjx._src import smooth as mjx_smooth
 
 from qdrl_jax import cholesky
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments"))
 
 
 def _spd(rng, batch, n):
@@ -98,13 +103,7 @@ def test_rsqrt_from_bits_is_f32_exact_enough():
 def test_kernel_count_script_sees_library_calls_and_chains():
     """experiments/cholesky_kernels.py: jax's factorisation is LAPACK calls on the CPU, the inline
     one none; a chain is never longer than the kernels it is made of."""
-    import importlib.util
-    import pathlib
-
-    path = pathlib.Path(__file__).parents[1] / "experiments" / "cholesky_kernels.py"
-    spec = importlib.util.spec_from_file_location("cholesky_kernels", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    import cholesky_kernels as script  # experiments/, on sys.path above
     a, b = jnp.ones((4, 3, 3)), jnp.ones((4, 3))
     for lib in (jax.scipy.linalg, cholesky):
         count, chain = script.kernels(jax.vmap(lambda m, v, lib=lib: lib.cho_solve(lib.cho_factor(m), v)), a, b)
