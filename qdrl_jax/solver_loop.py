@@ -19,7 +19,8 @@ The loop is swapped in while the env's step is traced, through the name `jax` in
 module only (`mjx_swap.py`): nothing else sees it, and an MJX whose solve no longer calls
 `jax.lax.while_loop` makes `fixed_newton_loop` raise rather than silently change nothing.
 `trips` must be at least `opt.iterations`, or iterations are lost: the env passes its own
-`solver_iterations`, which is what it wrote into `opt.iterations`. The swap is a module global, so trace from one thread.
+`solver_iterations`, which is what it wrote into `opt.iterations`. The swap is a module global,
+so trace from one thread.
 Trips past an env's convergence still run the body (its results are discarded), so
 `jax_debug_nans` can flag a NaN there that the while loop would never have computed.
 """
