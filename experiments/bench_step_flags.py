@@ -10,8 +10,8 @@ of training steps at brax's notebook config (128 envs, batch 128, 32 updates per
 times it (--env humanoid: its own defaults). Three results are compared bit for bit, with a
 rerun in the same process and with the first variant of the same actor: the params after one
 chunk, after 32 updates alone on fixed batches, and the observations after 8 env steps alone.
-Variants that change the physics program (graphs-unrolled-solver, graphs-inline-cholesky: equal
-to f32 rounding only; graphs-ls3, graphs-no-reset) differ from the first variant by design.
+Variants that change the physics program (graphs-unrolled-solver, graphs-inline-cholesky,
+graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-reset) differ from the first variant by design.
 Prints a table and writes JSON.
 """
 
@@ -62,6 +62,9 @@ VARIANTS = {
     # cuSOLVER call (196 kernels, 0.378 ms per env step in the H200's trace; qdrl_jax/cholesky.py).
     "graphs-inline-cholesky": ("", {"gpu_graphs": True}, {"cholesky": "inline"}),
     "graphs-unrolled-inline": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled", "cholesky": "inline"}),
+    # brax's 4 substeps per env step written out instead of scanned: the saved H200 HLO has 15 copies
+    # in each substep trip, 60 per env step (hlo_kernels.py), and XLA may then fuse across substeps.
+    "graphs-unrolled-substeps": ("", {"gpu_graphs": True}, {"substeps": "unrolled"}),
 }
 
 PARTS = ("chunk", "updates", "env")

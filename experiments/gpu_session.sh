@@ -176,10 +176,11 @@ fixed_solver() {  # MJX's solver without its loops: does the env step lose its c
   # HLO puts 6 copies in each line-search trip, 384 of ~490 per env step; hlo_kernels.py). "unrolled"
   # inlines the Newton trips and line searches, "fixed" only makes the Newton loop's length known.
   # Its compile time is unmeasured (the solver inlined 16 times per substep): 200 s per variant.
-  # The inlined Cholesky (no cuSOLVER call; CPU compile 35 s against 26 s) before the unrolled ones.
+  # The inlined Cholesky (no cuSOLVER call; CPU compile 35 s against 26 s) and brax's substeps
+  # written out (no substep loop, whose trips carry 15 copies each) before the unrolled solver.
   timeout 60 python3 experiments/cholesky_kernels.py 2>&1 | quiet | tail -4
   timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py \
-    --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-inline,graphs-unrolled-solver} \
+    --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-unrolled-inline} \
     --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6
 }
 solver_brax() {  # then, if a solver option won: ours with it against brax's trainer, same command, a call of

@@ -58,6 +58,12 @@ cholesky           "library" "library" "library": jax.scipy's Cholesky (cuSOLVER
                                        walker2d only (humanoid's 23 rows: an
                                        error). Only in the step's physics, as
                                        solver_loop
+substeps           "scan"    "scan"    "scan": brax's 4 (walker2d) or 5 (humanoid)
+                                       physics substeps per env step as a loop;
+                                       "unrolled": written out one after
+                                       another, so no loop carries buffers
+                                       between them (same physics; XLA may
+                                       fuse across substeps)
 auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
                                        kinematics; "full": brax's pipeline_init
                                        (a whole mjx.forward); "off": never reset
@@ -113,7 +119,8 @@ _DEFAULTS = {
 _AUTO_RESET = ("fast", "full", "off")
 _SOLVER_LOOPS = ("while", "fixed", "unrolled")
 _CHOLESKY = ("library", "inline")
-_STEP_OPTIONS = {"episode_length", "auto_reset", "solver_loop", "cholesky"}
+_SUBSTEPS = ("scan", "unrolled")
+_STEP_OPTIONS = {"episode_length", "auto_reset", "solver_loop", "cholesky", "substeps"}
 
 # Gymnasium Walker2d-v4 constants.
 _WALKER_HEALTHY_Z = (0.8, 2.0)
@@ -178,13 +185,17 @@ class Env:
     """Single-env MJX task; `reset` and `step` are pure and jit/vmap-able."""
 
     def __init__(self, name, *, reset_noise_scale, solver_iterations, ls_iterations, euler_damping,
-                 episode_length=1000, auto_reset="fast", solver_loop="while", cholesky="library"):
+                 episode_length=1000, auto_reset="fast", solver_loop="while", cholesky="library",
+                 substeps="scan"):
         if auto_reset not in _AUTO_RESET:
             raise ValueError(f"auto_reset must be one of {_AUTO_RESET}, got {auto_reset!r}")
         if solver_loop not in _SOLVER_LOOPS:
             raise ValueError(f"solver_loop must be one of {_SOLVER_LOOPS}, got {solver_loop!r}")
         if cholesky not in _CHOLESKY:
             raise ValueError(f"cholesky must be one of {_CHOLESKY}, got {cholesky!r}")
+        if substeps not in _SUBSTEPS:
+            raise ValueError(f"substeps must be one of {_SUBSTEPS}, got {substeps!r}")
+        self.substeps = substeps
         self.solver_loop = solver_loop
         self.cholesky = cholesky
         self.name = name
@@ -226,7 +237,27 @@ class Env:
                 swaps.enter_context(fixed_newton_loop(iterations, unroll=unroll))
             if self.cholesky == "inline":
                 swaps.enter_context(inline_cholesky())
+            if self.substeps == "unrolled":
+                swaps.enter_context(self._unrolled_substeps())
             return self._task_step(ps0, action)
+
+    @contextlib.contextmanager
+    def _unrolled_substeps(self):
+        """brax's env steps call its `pipeline_step`, a scan over the substeps (humanoid's from
+        inside brax's own `step`); within the block an instance attribute shadows it with the
+        same substeps written out."""
+        brax_env = self._brax
+
+        def pipeline_step(state, action):
+            for _ in range(brax_env._n_frames):
+                state = brax_env._pipeline.step(brax_env.sys, state, action, brax_env._debug)
+            return state
+
+        brax_env.pipeline_step = pipeline_step
+        try:
+            yield
+        finally:
+            del brax_env.pipeline_step
 
     def _task_step(self, ps0, action):
         if self.name == "walker2d":

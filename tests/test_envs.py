@@ -193,18 +193,20 @@ def test_walker_mjx_matches_cpu_mujoco_with_contacts(walker):
         np.testing.assert_allclose(ours.qvel, data.qvel, atol=1e-2)
 
 
-@pytest.mark.parametrize("option", [("solver_loop", "fixed"), ("solver_loop", "unrolled"), ("cholesky", "inline")],
-                         ids=lambda o: o[1])
+@pytest.mark.parametrize("option", [("solver_loop", "fixed"), ("solver_loop", "unrolled"), ("cholesky", "inline"),
+                                    ("substeps", "unrolled")], ids=lambda o: "-".join(o))
 def test_solver_options_step_as_the_defaults(walker, option):
     """From contact states, solver_loop="fixed" (MJX's Newton while loop as 4 guarded trips) gives
     the while loop's physics bit for bit; "unrolled" (those trips and their line searches
-    inlined) and cholesky="inline" (factorisations as scalar arithmetic) are within 1e-5 and 3e-5
-    of each field's largest value. "fixed" leaves no while loop in the step, "unrolled" no loop in the
-    solver, "inline" no LAPACK call (on the CPU, at XLA optimisation level 0 as compiled here;
-    not checked on a GPU). The batched case, where envs stop at different trips, is the next
-    test's."""
+    inlined), cholesky="inline" (factorisations as scalar arithmetic) and substeps="unrolled"
+    (brax's 4 substeps written out) are within 1e-5, 3e-5 and 1e-5 of each field's largest value.
+    "fixed" leaves no while loop in the step, "unrolled" no loop in the solver, "inline" no LAPACK
+    call (on the CPU, at XLA optimisation level 0 as compiled here; not checked on a GPU), unrolled
+    substeps no loop over the substeps. The batched case, where envs stop at different trips, is
+    the next test's."""
     name, value = option
-    tolerance = {"unrolled": 1e-5, "inline": 3e-5}.get(value)
+    tolerances = {("solver_loop", "unrolled"): 1e-5, ("cholesky", "inline"): 3e-5, ("substeps", "unrolled"): 1e-5}
+    tolerance = tolerances.get(option)
     with pytest.raises(ValueError, match=name):
         envs.make("walker2d", **{name: "unroled"})
     other_env = envs.make("walker2d", episode_length=EPISODE_LENGTH, **{name: value})
@@ -217,7 +219,7 @@ def test_solver_options_step_as_the_defaults(walker, option):
             states = {"default": walker.step(states["default"], action), value: other_step(states[value], action)}
             for field in ("qpos", "qvel", "qacc"):
                 got, want = (np.asarray(getattr(states[k].pipeline_state, field)) for k in (value, "default"))
-                if value == "fixed":
+                if tolerance is None:
                     np.testing.assert_array_equal(got, want)
                 else:  # f32 rounding moves: unrolled qvel 2e-5 of 7.6 (presumably as XLA fuses the inlined
                     # trips); inline, in its first form (with divisions), qacc 1.5e-2 of 1,356: 1.1e-5
@@ -229,11 +231,27 @@ def test_solver_options_step_as_the_defaults(walker, option):
         assert "lapack_spotrf" in lowered(walker.env) and "lapack_" not in lowered(other_env)
         return
     step_jaxpr = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(6)))  # noqa: E731
+    if name == "substeps":  # each substep's Newton while loop and line-search scan, written out 4 times
+        count = lambda env, loop: step_jaxpr(env).count(f"{loop}[")  # noqa: E731
+        frames = walker.env._brax._n_frames
+        assert count(other_env, "while") == frames * count(walker.env, "while")
+        assert count(other_env, "scan") == frames * (count(walker.env, "scan") - 1)
+        assert "pipeline_step" not in vars(other_env._brax)  # the shadowing attribute is gone after the trace
+        return
     assert "while[" in step_jaxpr(walker.env) and "while[" not in step_jaxpr(other_env)
     # Lowered, "fixed" keeps a loop (the scan) where the while loop was; "unrolled" has neither it
     # nor the line search's scan.
     loops = lambda env: lowered(env).count("stablehlo.while")  # noqa: E731
     assert loops(other_env) == loops(walker.env) - (2 if value == "unrolled" else 0)
+
+
+def test_unrolled_substeps_reach_humanoid():
+    """Humanoid's substeps run inside brax's own `step`; the option reaches them there too (traced
+    only: its compile is slow)."""
+    default, unrolled = envs.make("humanoid"), envs.make("humanoid", substeps="unrolled")
+    state = jax.eval_shape(default.reset, jax.random.PRNGKey(0))
+    scans = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(env.action_size))).count("scan[")  # noqa: E731
+    assert scans(unrolled) == default._brax._n_frames * (scans(default) - 1) > 0
 
 
 def test_fixed_loop_equals_while_loop_where_envs_stop_at_different_trips():
