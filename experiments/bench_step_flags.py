@@ -11,7 +11,8 @@ times it (--env humanoid: its own defaults). Three results are compared bit for 
 rerun in the same process and with the first variant of the same actor: the params after one
 chunk, after 32 updates alone on fixed batches, and the observations after 8 env steps alone.
 Variants that change the physics program (graphs-unrolled-solver, graphs-inline-cholesky,
-graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-reset) differ from the first variant by design.
+graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-reset) and graphs-overlap
+(updates on one env step staler data) differ from the first variant by design.
 Prints a table and writes JSON.
 """
 
@@ -44,6 +45,9 @@ VARIANTS = {
     "graphs-split-k-1": ("--xla_gpu_experimental_force_split_k=1", {"gpu_graphs": True}),
     # brax's update order: the actor steps against the critics from before the critic step.
     "graphs-brax-order": ("", {"gpu_graphs": True, "actor_uses_updated_critics": False}),
+    # Each step's updates learn from the replay as it was before that step's env step, so the env
+    # step (~2.5 ms of GPU-busy time per step) and the 32 updates (~3.1 ms) may run side by side.
+    "graphs-overlap": ("", {"gpu_graphs": True, "overlap_env_step": True}),
     "q-graphs-brax-order": ("", {"gpu_graphs": True, "quantum": True, "actor_uses_updated_critics": False}),
     "conc": (CONCURRENT, OFF),
     "regions": ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT_REGIONS", OFF),

@@ -180,7 +180,7 @@ fixed_solver() {  # MJX's solver without its loops: does the env step lose its c
   # written out (no substep loop, whose trips carry 15 copies each) before the unrolled solver.
   timeout 60 python3 experiments/cholesky_kernels.py 2>&1 | quiet | tail -4
   timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py \
-    --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-unrolled-inline} \
+    --variants ${SOLVER_VARIANTS:-graphs,graphs-overlap,graphs-inline-cholesky,graphs-unrolled-substeps} \
     --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6
 }
 solver_brax() {  # then, if a solver option won: ours with it against brax's trainer, same command, a call of

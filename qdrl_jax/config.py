@@ -50,6 +50,9 @@ class Config:
     actor_uses_updated_critics: bool = _f(True, "actor loss against the critics after this update's critic step "
                                                 "(CleanRL, SB3); off: those before it, as brax's sac.train (on an "
                                                 "H200 its step took 8%% longer, though the two could overlap; BENCHMARKS.md)")
+    overlap_env_step: bool = _f(False, "each step's updates sample the replay and observation statistics from before "
+                                       "that step's transitions, so the env step and the updates are independent "
+                                       "and concurrent GPU graphs may overlap them (data one env step staler)")
     actor_lr: float = _f(6e-4, "classical actor learning rate")
     critic_lr: float = _f(6e-4, "critic learning rate")
     alpha_lr: float = _f(6e-4, "entropy temperature learning rate")

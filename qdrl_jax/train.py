@@ -32,6 +32,9 @@ class TrainState:
     chunk: jax.Array  # int32 chunks completed
     best_return: jax.Array  # best completed training-episode return so far
     episodes: jax.Array  # int32 episodes completed after the random prefill (those in episodes.csv)
+    # With config.overlap_env_step: the last env step's transitions, inserted at the next step's
+    # start (before its updates sample); None otherwise.
+    pending: replay.Transition | None = None
 
 
 class Trainer(NamedTuple):
@@ -70,6 +73,8 @@ def with_env_defaults(config: Config, overrides: dict[str, Any] | None = None) -
 def schedule(config: Config) -> tuple[int, int]:
     """(prefill vectorised steps, number of chunks) for the config's env-step budget."""
     prefill = math.ceil(config.learning_starts / config.num_envs)
+    if config.overlap_env_step:
+        prefill = max(prefill, 1)  # its last step's transitions are the first ones held back
     per_chunk = config.steps_per_chunk * config.num_envs
     remaining = max(config.total_steps - prefill * config.num_envs, 0)
     return prefill, max(math.ceil(remaining / per_chunk), 1)
@@ -90,24 +95,30 @@ def make_train(config: Config) -> Trainer:
             next_obs=next_state.final_obs, terminated=next_state.terminated, valid=next_state.valid,
         )
 
-    def collect(state: TrainState, action) -> tuple[TrainState, Any]:
+    def advance(state: TrainState, action) -> tuple[TrainState, Any, replay.Transition]:
+        """One vectorised env step: (state without the insert, finished episodes, transitions)."""
         next_env = v_step(state.env_state, action)
-        buffer = replay.insert(state.buffer, transition(state.env_state, action, next_env))
         stats = state.sac.obs_stats
         if config.normalize_observations:
             stats = normalization.update(stats, next_env.obs, next_env.valid)
-        state = state.replace(sac=state.sac.replace(obs_stats=stats), env_state=next_env, buffer=buffer,
-                              env_steps=state.env_steps + n)
+        new = transition(state.env_state, action, next_env)
+        state = state.replace(sac=state.sac.replace(obs_stats=stats), env_state=next_env, env_steps=state.env_steps + n)
         done = next_env.done * next_env.valid
         m = next_env.metrics
         episodes = {"done": done, "return": m.completed_return, "length": m.completed_length,
                     "forward_velocity": m.completed_forward_velocity}
-        return state, episodes
+        return state, episodes, new
+
+    def collect(state: TrainState, action) -> tuple[TrainState, Any]:
+        state, episodes, new = advance(state, action)
+        return state.replace(buffer=replay.insert(state.buffer, new)), episodes
+
+    def random_action(state: TrainState):
+        rng, key = jax.random.split(state.rng)
+        return state.replace(rng=rng), jax.random.uniform(key, (n, act_dim), minval=-1.0, maxval=1.0)
 
     def prefill_step(state: TrainState, _):
-        rng, key = jax.random.split(state.rng)
-        action = jax.random.uniform(key, (n, act_dim), minval=-1.0, maxval=1.0)
-        state, _ = collect(state.replace(rng=rng), action)
+        state, _ = collect(*random_action(state))
         return state, None
 
     def init(rng, hparams=None) -> TrainState:
@@ -124,21 +135,37 @@ def make_train(config: Config) -> Trainer:
             rng=k_run, env_steps=jnp.int32(0), chunk=jnp.int32(0), best_return=jnp.float32(-jnp.inf),
             episodes=jnp.int32(0),
         )
-        state, _ = jax.lax.scan(prefill_step, state, None, length=prefill_steps)
-        return state
+        if not config.overlap_env_step:
+            return jax.lax.scan(prefill_step, state, None, length=prefill_steps)[0]
+        # The last prefill step's transitions are held back, as every train step's are (schedule
+        # gives this mode at least one prefill step); the first updates see all the prefill's.
+        state, _ = jax.lax.scan(prefill_step, state, None, length=prefill_steps - 1)
+        state, _, pending = advance(*random_action(state))
+        return state.replace(pending=pending)
 
     def train_step(state: TrainState, _):
         rng, k_act, k_upd = jax.random.split(state.rng, 3)
         action = sac.policy(state.sac, state.env_state.obs, k_act)
-        state, episodes = collect(state.replace(rng=rng), action)
+        if config.overlap_env_step:
+            # The updates learn from the replay with the previous step's transitions and from the
+            # statistics before this env step; nothing links them to this env step, which then
+            # runs beside them under concurrent graphs. (Sampling before inserting this step's
+            # transitions would have XLA copy the whole replay at every step.)
+            state = state.replace(buffer=replay.insert(state.buffer, state.pending))
+            learner, buffer = state.sac, state.buffer
+            state, episodes, pending = advance(state.replace(rng=rng), action)
+            state = state.replace(pending=pending)
+        else:
+            state, episodes = collect(state.replace(rng=rng), action)
+            learner, buffer = state.sac, state.buffer
         finished = jnp.where(episodes["done"] > 0, episodes["return"], -jnp.inf)
         state = state.replace(episodes=state.episodes + jnp.sum(episodes["done"]).astype(jnp.int32),
                               best_return=jnp.maximum(state.best_return, jnp.max(finished)))
 
         k_sample, k_loss = jax.random.split(k_upd)
-        batches = replay.sample(state.buffer, k_sample, (config.updates_per_step, config.batch_size))
-        sac_state, losses = sac.update_many(state.sac, batches, k_loss, config.update_unroll)
-        return state.replace(sac=sac_state), (episodes, losses)
+        batches = replay.sample(buffer, k_sample, (config.updates_per_step, config.batch_size))
+        learner, losses = sac.update_many(learner, batches, k_loss, config.update_unroll)
+        return state.replace(sac=learner.replace(obs_stats=state.sac.obs_stats)), (episodes, losses)
 
     def chunk(state: TrainState):
         state, (episodes, losses) = jax.lax.scan(train_step, state, None, length=config.steps_per_chunk)

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from qdrl_jax import precision
+from qdrl_jax import precision, replay
 from qdrl_jax.checkpoint import Checkpointer
 from qdrl_jax.cli import run, run_cli
 from qdrl_jax.config import Config
@@ -46,8 +46,10 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     assert deterministic_rows(str(tmp_path / "a")) != deterministic_rows(str(tmp_path / "c"))
 
 
-def test_resume_is_bit_identical(tmp_path):
-    full = point(total_steps=4000, checkpoint_every=3, out=str(tmp_path / "full"))
+@pytest.mark.parametrize("overlap", [False, True], ids=["serial", "overlap"])
+def test_resume_is_bit_identical(tmp_path, overlap):
+    # With overlap_env_step the state carries the held-back transitions, which must resume too.
+    full = point(total_steps=4000, checkpoint_every=3, overlap_env_step=overlap, out=str(tmp_path / "full"))
     run(full, log=lambda *_: None)
     half = dataclasses.replace(full, total_steps=2000, out=str(tmp_path / "split"))
     run(half, log=lambda *_: None)
@@ -61,16 +63,43 @@ def test_resume_is_bit_identical(tmp_path):
     assert episodes("full") == episodes("split")
 
 
-@pytest.mark.parametrize("quantum", [False, True], ids=["classical", "quantum"])
-def test_sac_learns_point_task(tmp_path, quantum):
+@pytest.mark.parametrize("quantum, overlap", [(False, False), (True, False), (False, True)],
+                         ids=["classical", "quantum", "classical-overlap"])
+def test_sac_learns_point_task(tmp_path, quantum, overlap):
     # Random actions score about -55 on this task; a policy that heads for the target about -5.
-    config = point(quantum=quantum, total_steps=12000, out=str(tmp_path / "run"))
+    config = point(quantum=quantum, overlap_env_step=overlap, total_steps=12000, out=str(tmp_path / "run"))
     trainer = make_train(config)
     untrained = trainer.init(jax.random.PRNGKey(0))
     before = float(np.mean(jax.jit(trainer.evaluate)(untrained, jax.random.PRNGKey(1))["return"]))
     summary = run(config, log=lambda *_: None)
     assert summary["eval_return"] > -15.0, (before, summary["eval_return"])
     assert summary["eval_return"] > before + 20.0
+
+
+def test_overlap_env_step_only_delays_the_insert():
+    """overlap_env_step holds each env step's transitions back until the next step. After the
+    prefill and after one train step (whose actions both modes draw from the same policy), the envs
+    are as without it, and the replay plus the held-back rows is the replay without it, bit for bit."""
+    config = point(learning_starts=96, num_envs=16, steps_per_chunk=1, updates_per_step=2, batch_size=8)
+    serial, overlap = (make_train(dataclasses.replace(config, overlap_env_step=o)) for o in (False, True))
+    assert overlap.prefill_steps == serial.prefill_steps == 6
+    states = {}
+    for name, trainer in (("serial", serial), ("overlap", overlap)):
+        state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+        states[name, "init"] = state
+        states[name, "chunk"] = jax.jit(trainer.chunk)(state)[0]
+    assert states["serial", "init"].pending is None
+    assert int(states["overlap", "init"].buffer.size) == 5 * 16
+    equal = lambda a, b: all(np.array_equal(x, y) for x, y in  # noqa: E731
+                             zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True))
+    for when in ("init", "chunk"):
+        a, b = states["serial", when], states["overlap", when]
+        assert equal(a.buffer, replay.insert(b.buffer, b.pending)), when
+        assert equal(a.env_state, b.env_state) and equal(a.sac.obs_stats, b.sac.obs_stats), when
+        assert int(a.env_steps) == int(b.env_steps) and int(a.episodes) == int(b.episodes)
+    assert equal(states["serial", "init"].sac, states["overlap", "init"].sac)
+    # The updates did learn from other data: the replay without the newest rows.
+    assert not equal(states["serial", "chunk"].sac.actor_params, states["overlap", "chunk"].sac.actor_params)
 
 
 def test_existing_run_dir_is_not_overwritten(tmp_path, capsys):
