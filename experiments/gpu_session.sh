@@ -4,7 +4,7 @@
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
-#        trace fixed_solver solver_brax
+#        trace fixed_solver solver_brax overlap
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -180,7 +180,7 @@ fixed_solver() {  # MJX's solver without its loops: does the env step lose its c
   # written out (no substep loop, whose trips carry 15 copies each) before the unrolled solver.
   timeout 60 python3 experiments/cholesky_kernels.py 2>&1 | quiet | tail -4
   timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py \
-    --variants ${SOLVER_VARIANTS:-graphs,graphs-overlap,graphs-inline-cholesky,graphs-unrolled-substeps} \
+    --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-unrolled-inline} \
     --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6
 }
 solver_brax() {  # then, if a solver option won: ours with it against brax's trainer, same command, a call of
@@ -189,6 +189,13 @@ solver_brax() {  # then, if a solver option won: ours with it against brax's tra
   local options='{"solver_loop": "unrolled"}'; [ -n "${SOLVER_OPTIONS:-}" ] && options=$SOLVER_OPTIONS
   timeout ${SOLVER_BRAX_S:-560} python3 experiments/bench_sac.py brax --steps ${STEPS:-1000000} --evals 10 \
     --env-options "$options" --out "$out/brax_solver.json" 2>&1 | quiet | tail -26
+}
+overlap() {  # overlap_env_step against brax's trainer in one command (the ratio and the returns), then
+  # the step beside the serial one. The first part's JSON is saved at each brax eval, so a cut keeps a ratio.
+  timeout ${OVERLAP_BRAX_S:-365} python3 experiments/bench_sac.py brax --steps ${STEPS:-1000000} --evals 10 \
+    --overrides '{"overlap_env_step": true}' --out "$out/brax_overlap.json" 2>&1 | quiet | tail -26
+  timeout ${OVERLAP_STEP_S:-185} python3 experiments/bench_step_flags.py --variants graphs-overlap,graphs \
+    --timeout 92 --out "$out/step_flags_overlap.json" 2>&1 | quiet | tail -6
 }
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
   # 90 s and 170 s both cut it before the first side (init + compile + 3 segments) ended; each

@@ -6,6 +6,8 @@
 deterministic episodes on separate envs and ``train(rng)`` does the whole run, so that
 ``jax.vmap(train)`` over seeds is one program. The CLI (``main``) drives ``chunk`` from the
 host, which is touched only between chunks for logging, progress and checkpoints.
+With ``config.overlap_env_step`` each step's transitions are inserted at the next step's start,
+so a step's updates do not wait for its env step.
 """
 
 from __future__ import annotations
