@@ -253,11 +253,15 @@ class Env:
                 state = brax_env._pipeline.step(brax_env.sys, state, action, brax_env._debug)
             return state
 
+        shadowed = vars(brax_env).get("pipeline_step")  # an enclosing block's, if any
         brax_env.pipeline_step = pipeline_step
         try:
             yield
         finally:
-            del brax_env.pipeline_step
+            if shadowed is None:
+                del brax_env.pipeline_step
+            else:
+                brax_env.pipeline_step = shadowed
 
     def _task_step(self, ps0, action):
         if self.name == "walker2d":

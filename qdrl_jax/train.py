@@ -12,6 +12,7 @@ so a step's updates do not wait for its env step.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Callable, NamedTuple
 
@@ -34,9 +35,14 @@ class TrainState:
     chunk: jax.Array  # int32 chunks completed
     best_return: jax.Array  # best completed training-episode return so far
     episodes: jax.Array  # int32 episodes completed after the random prefill (those in episodes.csv)
-    # With config.overlap_env_step: the last env step's transitions, inserted at the next step's
-    # start (before its updates sample); None otherwise.
-    pending: replay.Transition | None = None
+
+
+@flax.struct.dataclass
+class OverlapTrainState(TrainState):
+    """The state with config.overlap_env_step (a class of its own, so that TrainState's checkpoints,
+    written before the option existed, still restore)."""
+
+    pending: replay.Transition  # the last env step's transitions, inserted at the next step's start
 
 
 class Trainer(NamedTuple):
@@ -141,9 +147,10 @@ def make_train(config: Config) -> Trainer:
             return jax.lax.scan(prefill_step, state, None, length=prefill_steps)[0]
         # The last prefill step's transitions are held back, as every train step's are (schedule
         # gives this mode at least one prefill step); the first updates see all the prefill's.
+        assert prefill_steps >= 1
         state, _ = jax.lax.scan(prefill_step, state, None, length=prefill_steps - 1)
         state, _, pending = advance(*random_action(state))
-        return state.replace(pending=pending)
+        return OverlapTrainState(**{f.name: getattr(state, f.name) for f in dataclasses.fields(state)}, pending=pending)
 
     def train_step(state: TrainState, _):
         rng, k_act, k_upd = jax.random.split(state.rng, 3)

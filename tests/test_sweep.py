@@ -151,3 +151,22 @@ def test_segments_must_line_up_with_evaluations():
     with pytest.raises(sweep.SweepError, match="must divide"):
         sweep.make_sweep(config, {}, [0], segment_chunks=4)
     assert sweep.make_sweep(config, {}, [0]).segment_chunks == 2
+
+
+def test_overlap_members_hold_their_transitions_back(tmp_path):
+    """With overlap_env_step every member carries its own held-back transitions through the vmapped
+    program (the masked tail included) and its checkpoint, as its run alone does."""
+    config = point(overlap_env_step=True, out=str(tmp_path / "sweep"))
+    sw = sweep.make_sweep(config, {}, SEEDS, compiler_options=FAST_COMPILE)
+    sweep.run_sweep(config, sweep=sw, log=lambda *_: None, progress=lambda *_: None)
+    for m in sw.members:
+        _, state, _ = alone(sw.trainer, m.config)
+        ckpt = Checkpointer(str(tmp_path / "sweep" / "members" / m.name / "checkpoints"))
+        restored = ckpt.restore(ckpt.latest_step(), jax.eval_shape(sw.trainer.init, jax.random.PRNGKey(0)))
+        ckpt.close()
+        assert int(restored.chunk) == CHUNKS and int(restored.env_steps) == int(state.env_steps)
+        # The envs (hence the held-back transitions' observations) are those of the run alone up to
+        # the roundoff that the updates' batched compile brings (this module's docstring),
+        # some 1e-4 after these 30 steps, where observations are of order 1.
+        np.testing.assert_allclose(restored.pending.obs, state.pending.obs, rtol=0, atol=1e-2)
+        assert int(restored.buffer.size) == int(state.buffer.size) == 512 + 16 * 10 * CHUNKS - 16

@@ -88,7 +88,7 @@ def test_overlap_env_step_only_delays_the_insert():
         state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
         states[name, "init"] = state
         states[name, "chunk"] = jax.jit(trainer.chunk)(state)[0]
-    assert states["serial", "init"].pending is None
+    assert not hasattr(states["serial", "init"], "pending")  # the serial state's tree is as before the option
     assert int(states["overlap", "init"].buffer.size) == 5 * 16
     equal = lambda a, b: all(np.array_equal(x, y) for x, y in  # noqa: E731
                              zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True))
@@ -98,8 +98,16 @@ def test_overlap_env_step_only_delays_the_insert():
         assert equal(a.env_state, b.env_state) and equal(a.sac.obs_stats, b.sac.obs_stats), when
         assert int(a.env_steps) == int(b.env_steps) and int(a.episodes) == int(b.episodes)
     assert equal(states["serial", "init"].sac, states["overlap", "init"].sac)
-    # The updates did learn from other data: the replay without the newest rows.
-    assert not equal(states["serial", "chunk"].sac.actor_params, states["overlap", "chunk"].sac.actor_params)
+    # The updates learned from the replay before the step's env step, with the pre-step statistics.
+    init = states["overlap", "init"]
+    _, _, k_upd = jax.random.split(init.rng, 3)
+    k_sample, k_loss = jax.random.split(k_upd)
+    batches = replay.sample(replay.insert(init.buffer, init.pending), k_sample, (2, 8))
+    learned, _ = jax.jit(overlap.sac.update_many)(init.sac, batches, k_loss)
+    after = states["overlap", "chunk"].sac
+    assert equal((learned.actor_params, learned.critic_params, learned.log_alpha),
+                 (after.actor_params, after.critic_params, after.log_alpha))
+    assert not equal(states["serial", "chunk"].sac.actor_params, after.actor_params)
 
 
 def test_existing_run_dir_is_not_overwritten(tmp_path, capsys):
