@@ -18,9 +18,7 @@ def kernel_count(compiled) -> int:
     copies). At the sizes SAC runs, each costs a few microseconds of launch latency whatever it
     computes, so this count, not bytes or flops, predicts the time of small programs."""
     text = compiled.as_text()
-    entry = text[text.index("\nENTRY"):]
-    lines = entry[:entry.index("\n}")].splitlines()[1:]
-    return sum(1 for line in lines if launches_work(line))
+    return sum(1 for line in computations(text)[entry_name(text)] if launches_work(line))
 
 
 def entry_name(text: str) -> str:
