@@ -147,7 +147,6 @@ def make_train(config: Config) -> Trainer:
             return jax.lax.scan(prefill_step, state, None, length=prefill_steps)[0]
         # The last prefill step's transitions are held back, as every train step's are (schedule
         # gives this mode at least one prefill step); the first updates see all the prefill's.
-        assert prefill_steps >= 1
         state, _ = jax.lax.scan(prefill_step, state, None, length=prefill_steps - 1)
         state, _, pending = advance(*random_action(state))
         return OverlapTrainState(**{f.name: getattr(state, f.name) for f in dataclasses.fields(state)}, pending=pending)
@@ -161,18 +160,18 @@ def make_train(config: Config) -> Trainer:
             # runs beside them under concurrent graphs. (Sampling before inserting this step's
             # transitions would have XLA copy the whole replay at every step.)
             state = state.replace(buffer=replay.insert(state.buffer, state.pending))
-            learner, buffer = state.sac, state.buffer
+            learner = state.sac
             state, episodes, pending = advance(state.replace(rng=rng), action)
             state = state.replace(pending=pending)
         else:
             state, episodes = collect(state.replace(rng=rng), action)
-            learner, buffer = state.sac, state.buffer
+            learner = state.sac
         finished = jnp.where(episodes["done"] > 0, episodes["return"], -jnp.inf)
         state = state.replace(episodes=state.episodes + jnp.sum(episodes["done"]).astype(jnp.int32),
                               best_return=jnp.maximum(state.best_return, jnp.max(finished)))
 
         k_sample, k_loss = jax.random.split(k_upd)
-        batches = replay.sample(buffer, k_sample, (config.updates_per_step, config.batch_size))
+        batches = replay.sample(state.buffer, k_sample, (config.updates_per_step, config.batch_size))
         learner, losses = sac.update_many(learner, batches, k_loss, config.update_unroll)
         return state.replace(sac=learner.replace(obs_stats=state.sac.obs_stats)), (episodes, losses)
 
