@@ -4,7 +4,7 @@
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
-#        trace fixed_solver solver_brax overlap
+#        trace fixed_solver solver_brax overlap overlap_step
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -194,8 +194,12 @@ overlap() {  # overlap_env_step against brax's trainer in one command (the ratio
   # the step beside the serial one. The first part's JSON is saved at each brax eval, so a cut keeps a ratio.
   timeout ${OVERLAP_BRAX_S:-365} python3 experiments/bench_sac.py brax --steps ${STEPS:-1000000} --evals 10 \
     --overrides '{"overlap_env_step": true}' --out "$out/brax_overlap.json" 2>&1 | quiet | tail -26
-  timeout ${OVERLAP_STEP_S:-185} python3 experiments/bench_step_flags.py --variants graphs-overlap,graphs \
-    --timeout 92 --out "$out/step_flags_overlap.json" 2>&1 | quiet | tail -6
+  overlap_step
+}
+overlap_step() {  # on a cold H200 (2026-12-17) a variant took 44 s to init and prefill and 25 s to compile,
+  # so 92 s per variant cut it before its timed chunks.
+  timeout ${OVERLAP_STEP_S:-275} python3 experiments/bench_step_flags.py --variants graphs-overlap,graphs \
+    --timeout 130 --out "$out/step_flags_overlap.json" 2>&1 | quiet | tail -6
 }
 sweep() {  # aggregate throughput of an 8-seed quantum sweep against 8 sequential runs
   # 90 s and 170 s both cut it before the first side (init + compile + 3 segments) ended; each
