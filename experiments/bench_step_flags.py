@@ -10,6 +10,7 @@ of training steps at brax's notebook config (128 envs, batch 128, 32 updates per
 times it (--env humanoid: its own defaults). Three results are compared bit for bit, with a
 rerun in the same process and with the first variant of the same actor: the params after one
 chunk, after 32 updates alone on fixed batches, and the observations after 8 env steps alone.
+--no-bits skips those comparisons and their two compiles, for timing alone.
 Variants that change the physics program (graphs-unrolled-solver, graphs-inline-cholesky,
 graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-reset) and graphs-overlap
 (updates on one env step staler data) differ from the first variant by design.
@@ -97,7 +98,7 @@ def build(name: str, env_name: str, steps: int):
     return config, graphs.compiler_options(config.gpu_graphs), trainer
 
 
-def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) -> dict:
+def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, bits: bool = True) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -122,11 +123,11 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str) 
     def params(s):
         return [np.asarray(x) for x in jax.tree_util.tree_leaves((s.actor_params, s.critic_params))]
 
-    results = {  # part: (first run, rerun)
+    results = {  # part: (first run, rerun); --no-bits skips the two extra compiles
         "chunk": (params(first.sac), params(chunk(state)[0].sac)),
         "updates": (params(updates(state.sac)), params(updates(state.sac))),
         "env": ([np.asarray(env_steps(state.env_state).obs)], [np.asarray(env_steps(state.env_state).obs)]),
-    }
+    } if bits else {}
     times, s = [], first
     for _ in range(repeats):
         t = time.perf_counter()
@@ -161,13 +162,16 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=64, help="training steps per timed chunk")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--timeout", type=float, default=150, help="seconds per variant")
+    parser.add_argument("--no-bits", action="store_true",
+                        help="time only: skip the rerun and cross-variant comparisons (two compiles less per variant)")
     parser.add_argument("--log-dir", default="", help="where each variant's stdout+stderr goes (default: --out's folder)")
     parser.add_argument("--out", default="bench_out/step_flags.json")
     parser.add_argument("--child", default="", help=argparse.SUPPRESS)
     parser.add_argument("--params-file", default="", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
-        print("ROW " + json.dumps(child(args.child, args.env, args.steps, args.repeats, args.params_file)), flush=True)
+        print("ROW " + json.dumps(child(args.child, args.env, args.steps, args.repeats, args.params_file,
+                                           not args.no_bits)), flush=True)
         return 0
     names = [n for n in args.variants.split(",") if n]
     unknown = sorted(set(names) - set(VARIANTS))
@@ -183,7 +187,7 @@ def main(argv=None) -> int:
         env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()}
         params_file = os.path.join(tmp, name)
         cmd = [sys.executable, os.path.abspath(__file__), "--child", name, "--env", args.env, "--steps", str(args.steps),
-               "--repeats", str(args.repeats), "--params-file", params_file]
+               "--repeats", str(args.repeats), "--params-file", params_file] + ["--no-bits"] * args.no_bits
         log = os.path.join(log_dir, f"step_flags_{args.env}_{name}.log")
         t0 = time.perf_counter()
         try:
@@ -196,7 +200,7 @@ def main(argv=None) -> int:
         row["wall_s"] = time.perf_counter() - t0
         if "step_ms" in row:
             ref = first_of_actor.setdefault(bool(overrides.get("quantum")), name)
-            if ref != name:
+            if ref != name and row["rerun_max_abs_diff"]:
                 row["vs"] = ref
                 row["vs_max_abs_diff"] = {part: max_abs_diff(f"{params_file}.{part}.npz", os.path.join(tmp, f"{ref}.{part}.npz"))
                                           for part in PARTS}
@@ -211,7 +215,7 @@ def main(argv=None) -> int:
         if "step_ms" not in r:
             print(f"{r['variant']:<24} {r['error']}")
             continue
-        diffs = lambda d: ", ".join(f"{d[p]:.1e}" if d[p] else "0" for p in PARTS)  # noqa: E731
+        diffs = lambda d: ", ".join(f"{d[p]:.1e}" if d[p] else "0" for p in PARTS) if d else "-"  # noqa: E731
         versus = f"; {diffs(r['vs_max_abs_diff'])} vs {r['vs']}" if "vs" in r else ""
         print(f"{r['variant']:<20} {r['step_ms']:>9.3f} {r['sps']:>12,.0f} {r['sps'] / base['sps']:>8.2f}x "
               f"{r['compile_s']:>10.1f} {r['peak_gib']:>9.2f}  {diffs(r['rerun_max_abs_diff'])}{versus}")

@@ -4,7 +4,7 @@
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
-#        trace fixed_solver solver_brax overlap overlap_brax overlap_step
+#        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -195,7 +195,14 @@ overlap_brax() {  # overlap_env_step against brax's trainer in one command (the 
   # Its JSON is saved at each brax eval, so a cut keeps a ratio. On an H200 (2026-12-17) ours took
   # ~177 s for 1M steps with init, compile and evals, and 365 s cut brax at 405k: allow ~440 s.
   timeout ${OVERLAP_BRAX_S:-450} python3 experiments/bench_sac.py brax --steps ${STEPS:-1000000} --evals 10 \
-    --overrides '{"overlap_env_step": true}' --out "$out/brax_overlap.json" 2>&1 | quiet | tail -26
+    --overrides '{"overlap_env_step": true}' --env-options "${ENV_OPTIONS:-{\}}" \
+    --out "$out/brax_overlap.json" 2>&1 | quiet | tail -26
+}
+candidates() {  # every unmeasured step option beside the product's step on one machine, timing only
+  # (--no-bits: ~75 s a variant instead of ~100); the solver inlined in full last, its compile unmeasured.
+  timeout ${CANDIDATES_S:-560} python3 experiments/bench_step_flags.py --no-bits --timeout 150 --out "$out/step_flags_candidates.json" \
+    --variants ${CANDIDATE_VARIANTS:-graphs,graphs-overlap,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-unrolled-inline} \
+    2>&1 | quiet | tail -7
 }
 overlap_step() {  # on a cold H200 (2026-12-17) a variant took 44 s to init and prefill and 25 s to compile,
   # so 92 s per variant cut it before its timed chunks.
