@@ -13,13 +13,15 @@ chunk, after 32 updates alone on fixed batches, and the observations after 8 env
 --no-bits skips those comparisons and their two compiles, for timing alone.
 Variants that change the physics program (graphs-unrolled-solver, graphs-inline-cholesky,
 graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-reset) and graphs-overlap
-(updates on one env step staler data) differ from the first variant by design.
-Prints a table and writes JSON.
+(updates on one env step staler data; graphs-overlap-inline-substeps has both kinds of change)
+differ from the first variant by design.
+Prints a table and writes JSON; each variant's log (and with --save-hlo its chunk's HLO) goes to --log-dir.
 """
 
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
 import subprocess
@@ -70,6 +72,9 @@ VARIANTS = {
     # brax's 4 substeps per env step written out instead of scanned: the saved H200 HLO has 15 copies
     # in each substep trip, 60 per env step (hlo_kernels.py), and XLA may then fuse across substeps.
     "graphs-unrolled-substeps": ("", {"gpu_graphs": True}, {"substeps": "unrolled"}),
+    # The untimed step options together, as the brax comparison would run them if each one pays.
+    "graphs-overlap-inline-substeps": ("", {"gpu_graphs": True, "overlap_env_step": True},
+                                       {"cholesky": "inline", "substeps": "unrolled"}),
 }
 
 PARTS = ("chunk", "updates", "env")
@@ -98,7 +103,8 @@ def build(name: str, env_name: str, steps: int):
     return config, graphs.compiler_options(config.gpu_graphs), trainer
 
 
-def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, bits: bool = True) -> dict:
+def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, hlo_prefix: str,
+          bits: bool = True) -> dict:
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -113,6 +119,9 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, 
     chunk = jax.jit(trainer.chunk, compiler_options=options).lower(state).compile()
     compile_s = time.perf_counter() - t0
     print(f"chunk compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
+    if hlo_prefix:  # --save-hlo, for hlo_kernels.py where a variant surprises
+        with gzip.open(f"{hlo_prefix}_hlo.txt.gz", "wt") as f:
+            f.write(chunk.as_text())
     first, _ = jax.block_until_ready(chunk(state))
     key = jax.random.PRNGKey(1)
     batches = replay.sample(state.buffer, key, (config.updates_per_step, config.batch_size))
@@ -164,14 +173,17 @@ def main(argv=None) -> int:
     parser.add_argument("--timeout", type=float, default=150, help="seconds per variant")
     parser.add_argument("--no-bits", action="store_true",
                         help="time only: skip the rerun and cross-variant comparisons (two compiles less per variant)")
-    parser.add_argument("--log-dir", default="", help="where each variant's stdout+stderr goes (default: --out's folder)")
+    parser.add_argument("--save-hlo", action="store_true",
+                        help="also write each variant's compiled chunk HLO, gzipped, beside its log")
+    parser.add_argument("--log-dir", default="", help="where each variant's stderr log (and HLO) goes (default: --out's folder)")
     parser.add_argument("--out", default="bench_out/step_flags.json")
     parser.add_argument("--child", default="", help=argparse.SUPPRESS)
     parser.add_argument("--params-file", default="", help=argparse.SUPPRESS)
+    parser.add_argument("--hlo-prefix", default="", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         print("ROW " + json.dumps(child(args.child, args.env, args.steps, args.repeats, args.params_file,
-                                           not args.no_bits)), flush=True)
+                                           args.hlo_prefix, not args.no_bits)), flush=True)
         return 0
     names = [n for n in args.variants.split(",") if n]
     unknown = sorted(set(names) - set(VARIANTS))
@@ -189,6 +201,7 @@ def main(argv=None) -> int:
         cmd = [sys.executable, os.path.abspath(__file__), "--child", name, "--env", args.env, "--steps", str(args.steps),
                "--repeats", str(args.repeats), "--params-file", params_file] + ["--no-bits"] * args.no_bits
         log = os.path.join(log_dir, f"step_flags_{args.env}_{name}.log")
+        cmd += ["--hlo-prefix", log[:-len(".log")]] * args.save_hlo
         t0 = time.perf_counter()
         try:
             with open(log, "w") as f:
@@ -209,15 +222,16 @@ def main(argv=None) -> int:
         with open(args.out, "w") as f:  # after every variant, so a time limit keeps what finished
             json.dump({"rows": rows}, f, indent=1)
     base = next((r for r in rows if "step_ms" in r), None)
-    print(f"\n{'variant':<20} {'ms/step':>9} {'env steps/s':>12} {'vs first':>9} {'compile s':>10} {'peak GiB':>9}"
+    width = max([20] + [len(r["variant"]) for r in rows])
+    print(f"\n{'variant':<{width}} {'ms/step':>9} {'env steps/s':>12} {'vs first':>9} {'compile s':>10} {'peak GiB':>9}"
           "  max |diff| (chunk, updates, env): rerun; first variant of the actor")
     for r in rows:
         if "step_ms" not in r:
-            print(f"{r['variant']:<24} {r['error']}")
+            print(f"{r['variant']:<{width}} {r['error']}")
             continue
         diffs = lambda d: ", ".join(f"{d[p]:.1e}" if d[p] else "0" for p in PARTS) if d else "-"  # noqa: E731
         versus = f"; {diffs(r['vs_max_abs_diff'])} vs {r['vs']}" if "vs" in r else ""
-        print(f"{r['variant']:<20} {r['step_ms']:>9.3f} {r['sps']:>12,.0f} {r['sps'] / base['sps']:>8.2f}x "
+        print(f"{r['variant']:<{width}} {r['step_ms']:>9.3f} {r['sps']:>12,.0f} {r['sps'] / base['sps']:>8.2f}x "
               f"{r['compile_s']:>10.1f} {r['peak_gib']:>9.2f}  {diffs(r['rerun_max_abs_diff'])}{versus}")
     return 0
 

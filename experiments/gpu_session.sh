@@ -199,10 +199,14 @@ overlap_brax() {  # overlap_env_step against brax's trainer in one command (the 
     --out "$out/brax_overlap.json" 2>&1 | quiet | tail -26
 }
 candidates() {  # every unmeasured step option beside the product's step on one machine, timing only
-  # (--no-bits: ~75 s a variant instead of ~100); the solver inlined in full last, its compile unmeasured.
+  # (--no-bits: ~75 s a variant instead of ~100), then the step's options together; the solver inlined
+  # in full last, its compile unmeasured. The winner then goes to overlap_brax (ENV_OPTIONS).
+  # Each variant's log and chunk HLO come back as one archive ($OUT returns at most 8 files).
+  local logs; logs=$(mktemp -d)
   timeout ${CANDIDATES_S:-560} python3 experiments/bench_step_flags.py --no-bits --timeout 150 --out "$out/step_flags_candidates.json" \
-    --variants ${CANDIDATE_VARIANTS:-graphs,graphs-overlap,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-unrolled-inline} \
-    2>&1 | quiet | tail -7
+    --variants ${CANDIDATE_VARIANTS:-graphs,graphs-overlap,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-overlap-inline-substeps,graphs-unrolled-inline} \
+    --save-hlo --log-dir "$logs" 2>&1 | quiet | tail -7
+  tar czf "$out/step_flags_candidates_logs.tgz" -C "$logs" .
 }
 overlap_step() {  # on a cold H200 (2026-12-17) a variant took 44 s to init and prefill and 25 s to compile,
   # so 92 s per variant cut it before its timed chunks.
