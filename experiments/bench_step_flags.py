@@ -12,9 +12,10 @@ rerun in the same process and with the first variant of the same actor: the para
 chunk, after 32 updates alone on fixed batches, and the observations after 8 env steps alone.
 --no-bits skips those comparisons and their two compiles, for timing alone.
 Variants that change the physics program (graphs-unrolled-solver, graphs-inline-cholesky,
-graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-reset) and graphs-overlap
-(updates on one env step staler data; graphs-overlap-inline-substeps has both kinds of change)
-differ from the first variant by design.
+graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-reset), graphs-overlap
+(updates on one env step staler data), graphs-merged-critics (the same function, another initial
+draw of the critics; tests/test_sac.py checks the update from one converted state) and graphs-all
+(all of these) differ from the first variant by design.
 Prints a table and writes JSON; each variant's log (and with --save-hlo its chunk's HLO) goes to --log-dir.
 """
 
@@ -72,9 +73,12 @@ VARIANTS = {
     # brax's 4 substeps per env step written out instead of scanned: the saved H200 HLO has 15 copies
     # in each substep trip, 60 per env step (hlo_kernels.py), and XLA may then fuse across substeps.
     "graphs-unrolled-substeps": ("", {"gpu_graphs": True}, {"substeps": "unrolled"}),
+    # The twin critics' first layer stored as XLA's merged gemm reads it: no weight transpose in
+    # each update's chain (2 of its 33 kernels in the saved H200 HLO; the same function).
+    "graphs-merged-critics": ("", {"gpu_graphs": True, "merged_twin_critics": True}),
     # The untimed step options together, as the brax comparison would run them if each one pays.
-    "graphs-overlap-inline-substeps": ("", {"gpu_graphs": True, "overlap_env_step": True},
-                                       {"cholesky": "inline", "substeps": "unrolled"}),
+    "graphs-all": ("", {"gpu_graphs": True, "overlap_env_step": True, "merged_twin_critics": True},
+                   {"cholesky": "inline", "substeps": "unrolled"}),
 }
 
 PARTS = ("chunk", "updates", "env")
@@ -130,7 +134,8 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, 
         (config.num_envs, trainer.env.action_size))), None), e, None, length=8)[0], compiler_options=options)
 
     def params(s):
-        return [np.asarray(x) for x in jax.tree_util.tree_leaves((s.actor_params, s.critic_params))]
+        critics = twin_layout(s.critic_params) if config.merged_twin_critics else s.critic_params
+        return [np.asarray(x) for x in jax.tree_util.tree_leaves((s.actor_params, critics))]
 
     results = {  # part: (first run, rerun); --no-bits skips the two extra compiles
         "chunk": (params(first.sac), params(chunk(state)[0].sac)),
@@ -154,6 +159,16 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, 
             "sps": config.num_envs / step_s, "compile_s": compile_s, "times_s": times,
             "rerun_max_abs_diff": rerun_diff, "peak_gib": stats.get("peak_bytes_in_use", 0) / 2**30, "device": jax.devices()[0].device_kind,
             "jax": jax.__version__}
+
+
+def twin_layout(merged: dict) -> dict:
+    """networks.MergedTwinQ's params in twin(ClassicalQ)'s layout, to compare across variants."""
+    import jax.numpy as jnp
+
+    mlp = merged["params"]["mlp"]
+    dense = {f"Dense_{i}": {"kernel": jnp.transpose(mlp["kernel_0"], (1, 0, 2)) if i == 0 else mlp[f"kernel_{i}"],
+                            "bias": mlp[f"bias_{i}"]} for i in range(len(mlp) // 2)}
+    return {"params": {"mlp": dense}}
 
 
 def max_abs_diff(file_a: str, file_b: str) -> float:

@@ -195,16 +195,16 @@ overlap_brax() {  # overlap_env_step against brax's trainer in one command (the 
   # Its JSON is saved at each brax eval, so a cut keeps a ratio. On an H200 (2026-12-17) ours took
   # ~177 s for 1M steps with init, compile and evals, and 365 s cut brax at 405k: allow ~440 s.
   timeout ${OVERLAP_BRAX_S:-450} python3 experiments/bench_sac.py brax --steps ${STEPS:-1000000} --evals 10 \
-    --overrides '{"overlap_env_step": true}' --env-options "${ENV_OPTIONS:-{\}}" \
+    --overrides "${OVERRIDES:-{\"overlap_env_step\": true\}}" --env-options "${ENV_OPTIONS:-{\}}" \
     --out "$out/brax_overlap.json" 2>&1 | quiet | tail -26
 }
 candidates() {  # every unmeasured step option beside the product's step on one machine, timing only
-  # (--no-bits: ~75 s a variant instead of ~100), then the step's options together; the solver inlined
-  # in full last, its compile unmeasured. The winner then goes to overlap_brax (ENV_OPTIONS).
+  # (--no-bits: ~75 s a variant instead of ~100), then all of them together (the solver inlined in
+  # full is fixed_solver's). The winner then goes to overlap_brax (OVERRIDES, ENV_OPTIONS).
   # Each variant's log and chunk HLO come back as one archive ($OUT returns at most 8 files).
   local logs; logs=$(mktemp -d)
   timeout ${CANDIDATES_S:-560} python3 experiments/bench_step_flags.py --no-bits --timeout 150 --out "$out/step_flags_candidates.json" \
-    --variants ${CANDIDATE_VARIANTS:-graphs,graphs-overlap,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-overlap-inline-substeps,graphs-unrolled-inline} \
+    --variants ${CANDIDATE_VARIANTS:-graphs,graphs-overlap,graphs-merged-critics,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-all} \
     --save-hlo --log-dir "$logs" 2>&1 | quiet | tail -7
   tar czf "$out/step_flags_candidates_logs.tgz" -C "$logs" .
 }

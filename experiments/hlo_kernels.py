@@ -1,5 +1,6 @@
-"""How many kernels a compiled XLA program launches, read from its optimised HLO text, and which
-loops copy buffers at every trip (`python experiments/hlo_kernels.py HLO.txt[.gz]`)."""
+"""How many kernels a compiled XLA program launches, read from its optimised HLO text, which loops
+copy buffers at every trip (`python experiments/hlo_kernels.py HLO.txt[.gz]`), and the longest chain
+of dependent kernels in one computation (`... HLO.txt[.gz] --chain COMPUTATION`)."""
 
 import re
 
@@ -60,13 +61,45 @@ def loop_copies(text: str) -> list[dict]:
     return rows
 
 
-if __name__ == "__main__":  # python experiments/hlo_kernels.py HLO.txt[.gz]: the loops' copies
+def longest_chain(lines: list[str]) -> list[str]:
+    """The longest chain of work-launching ops (launches_work) in a computation, each depending on
+    the one before through its operands: under concurrent CUDA graphs, off-chain kernels may
+    overlap, these may not. Returns the chain's instruction names in order."""
+    depth, prev = {}, {}
+    for line in lines:
+        m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (.*)", line)
+        if not m:
+            continue
+        name, rest = m.groups()
+        operands = re.findall(r"%([\w.\-]+)", re.split(r"calls=|, metadata=", rest)[0])
+        best = max((o for o in operands if o in depth), key=lambda o: depth[o][0], default=None)
+        base = depth[best][0] if best else 0
+        depth[name] = (base + launches_work(line), launches_work(line))
+        prev[name] = best
+    chain, name = [], max(depth, key=lambda n: depth[n][0], default=None)
+    while name:
+        if depth[name][1]:
+            chain.append(name)
+        name = prev[name]
+    return chain[::-1]
+
+
+if __name__ == "__main__":  # python experiments/hlo_kernels.py HLO.txt[.gz] [--chain COMPUTATION]
     import gzip
     import sys
 
     path = sys.argv[1]
     with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
         text = f.read()
+    if "--chain" in sys.argv:
+        lines = computations(text)[sys.argv[sys.argv.index("--chain") + 1]]
+        chain = longest_chain(lines)
+        print(f"{sum(map(launches_work, lines))} ops launch work, {len(chain)} in the longest dependent chain:")
+        ops = {re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\S+)", line).groups() for line in lines if " = " in line}
+        shapes = dict(ops)
+        for name in chain:
+            print(f"  {name:<40} {shapes[name][:60]}")
+        sys.exit(0)
     rows = loop_copies(text)
     width = max([len(r[k]) for r in rows for k in ("holder", "body")] + [9]) + 2
     print(f"{'holder':<{width}}{'loop body':<{width}}{'trips':>6}{'copies per trip':>17}")

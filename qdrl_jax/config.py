@@ -53,6 +53,9 @@ class Config:
     overlap_env_step: bool = _f(False, "each step's updates sample the replay and observation statistics from before "
                                        "that step's transitions, so the env step and the updates are independent "
                                        "and concurrent GPU graphs may overlap them (data one env step staler)")
+    merged_twin_critics: bool = _f(False, "classical twin critics as one module whose first-layer weight is stored "
+                                          "[in, 2, width]: the same function, without the per-update weight "
+                                          "transpose XLA adds on the GPU (untimed; BENCHMARKS.md)")
     actor_lr: float = _f(6e-4, "classical actor learning rate")
     critic_lr: float = _f(6e-4, "critic learning rate")
     alpha_lr: float = _f(6e-4, "entropy temperature learning rate")

@@ -76,6 +76,8 @@ def build_networks(config: Config, obs_dim: int, act_dim: int):
     if config.quantum_critic:
         critic = networks.twin(networks.QuantumQ, n_qubits=critic_qubits(config, obs_dim, act_dim), n_layers=config.n_layers,
                                method=config.circuit_method)
+    elif config.merged_twin_critics:
+        critic = networks.MergedTwinQ(hidden=tuple(config.hidden))
     else:
         critic = networks.twin(networks.ClassicalQ, hidden=tuple(config.hidden))
     return actor, critic

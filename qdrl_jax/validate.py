@@ -50,6 +50,8 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
 
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
+    if config.merged_twin_critics and config.quantum_critic:
+        raise ConfigError("--merged-twin-critics applies to classical critics; drop it or --quantum-critic")
     if config.quantum or config.quantum_critic:
         _validate_circuits(config, memory_bytes)
 

@@ -52,6 +52,7 @@ def assert_same_state(a, b):
     (["--env", "point", "--gamma", "1.5"], "--gamma"),
     (["--env", "point", "--quantum", "--n-layers", "3", "--circuit-method", "lightcone_kernel"], "lightcone_kernel needs"),
     (["--env", "point", "--quantum", "--n-layers", "3", "--circuit-method", "heisenberg"], "heisenberg needs"),
+    (["--env", "point", "--quantum-critic", "--merged-twin-critics"], "--merged-twin-critics applies to classical"),
 ])
 def test_bad_config_is_one_line_and_exit_2(flags, message, capsys):
     assert cli.run_cli(flags + ["--out", "/nonexistent/never-written"]) == 2

@@ -105,3 +105,39 @@ def test_update_orders_differ():
         actors.append(sac.update_many(sac.init(jax.random.PRNGKey(0)), batch, keys[1])[0].actor_opt[0].mu)
     gaps = [float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(a))) for a, b in zip(*map(jax.tree_util.tree_leaves, actors))]
     assert min(gaps) > 1e-3  # every leaf's gradient moves, far beyond float32 rounding
+
+
+def test_merged_twin_critics_are_the_same_update():
+    """merged_twin_critics stores the twins' first layer [in, 2, width] instead of [2, in, width]:
+    from the same state (converted), three updates give the same params and Adam moments."""
+    base = dataclasses.replace(with_env_defaults(Config(), {"env": "point"}), hidden=(32, 32))
+    twin_sac, merged_sac = (make_sac(dataclasses.replace(base, merged_twin_critics=m), OBS, ACT) for m in (False, True))
+    state = twin_sac.init(jax.random.PRNGKey(0))
+
+    def merged(params):  # optax's Adam moments are trees of the params' structure
+        return networks.merged_from_twin(params)
+
+    def convert(opt):
+        adam, rest = opt
+        return (adam._replace(mu=merged(adam.mu), nu=merged(adam.nu)), rest)
+
+    merged_state = state.replace(critic_params=merged(state.critic_params),
+                                 target_critic_params=merged(state.target_critic_params),
+                                 critic_opt=convert(state.critic_opt))
+    fresh = merged_sac.init(jax.random.PRNGKey(0))
+    assert jax.tree_util.tree_structure(fresh) == jax.tree_util.tree_structure(merged_state)
+    keys = jax.random.split(jax.random.PRNGKey(3), 6)
+    g = 3
+    batch = replay.Transition(
+        obs=jax.random.normal(keys[0], (g, B, OBS)), action=jax.random.uniform(keys[1], (g, B, ACT), minval=-1),
+        reward=jax.random.normal(keys[2], (g, B)), next_obs=jax.random.normal(keys[3], (g, B, OBS)),
+        terminated=(jax.random.uniform(keys[4], (g, B)) < 0.3).astype(jnp.float32), valid=jnp.ones((g, B)))
+    want, _ = twin_sac.update_many(state, batch, keys[5])
+    got, _ = merged_sac.update_many(merged_state, batch, keys[5])
+    want = want.replace(critic_params=merged(want.critic_params), target_critic_params=merged(want.target_critic_params),
+                        critic_opt=convert(want.critic_opt))
+    for g_leaf, w_leaf in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+        np.testing.assert_allclose(g_leaf, w_leaf, rtol=1e-5, atol=1e-6)
+    moved = float(jnp.max(jnp.abs(got.critic_params["params"]["mlp"]["kernel_0"]
+                                  - merged_state.critic_params["params"]["mlp"]["kernel_0"])))
+    assert moved > 1e-4  # the comparison is not vacuous

@@ -80,3 +80,18 @@ ENTRY %main.9 (x: f32[4]) -> f32[4] {
     assert hlo_kernels.loop_copies(text) == [
         {"holder": "main.9", "body": "body.1", "trips": 4, "copies_per_trip": 2},
         {"holder": "main.9", "body": "body.1", "trips": None, "copies_per_trip": 2}]
+
+
+def test_longest_chain_follows_operands_and_skips_free_ops():
+    hlo_kernels = pytest.importorskip("hlo_kernels")
+    lines = """  %p = (f32[4], f32[4]) parameter(0)
+  %a = f32[4]{0} get-tuple-element(%p), index=0
+  %b = f32[4]{0} get-tuple-element(%p), index=1
+  %f1 = f32[4]{0} fusion(%a), kind=kLoop, calls=%fused_1
+  %side = f32[4]{0} fusion(%b), kind=kLoop, calls=%fused_2
+  %bc = f32[4]{0} bitcast(%f1)
+  %f2 = f32[4]{0} fusion(%bc, %side), kind=kLoop, calls=%fused_3, metadata={op_name="x"}
+  %c = f32[4]{0} copy(%f2)
+  ROOT %t = (f32[4], f32[4]) tuple(%c, %side)""".splitlines()
+    # side runs beside f1, so the chain is f1 -> f2 -> copy; the bitcast and tuple launch nothing
+    assert hlo_kernels.longest_chain(lines) == ["f1", "f2", "c"]
