@@ -132,7 +132,7 @@ class MergedTwinQ(nn.Module):
 
 
 def merged_from_twin(params):
-    """twin(ClassicalQ)'s params in MergedTwinQ's layout (for tests and converting checkpoints)."""
+    """twin(ClassicalQ)'s params in MergedTwinQ's layout, to compare the two (tests/test_sac.py)."""
     mlp = params["params"]["mlp"]
     merged = {}
     for layer in range(len(mlp)):
