@@ -113,7 +113,7 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, 
     import jax.numpy as jnp
     import numpy as np
 
-    from qdrl_jax import replay
+    from qdrl_jax import networks, replay
 
     config, options, trainer = build(name, env_name, steps)
     t0 = time.perf_counter()
@@ -134,7 +134,7 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, 
         (config.num_envs, trainer.env.action_size))), None), e, None, length=8)[0], compiler_options=options)
 
     def params(s):
-        critics = twin_layout(s.critic_params) if config.merged_twin_critics else s.critic_params
+        critics = networks.twin_from_merged(s.critic_params) if config.merged_twin_critics else s.critic_params
         return [np.asarray(x) for x in jax.tree_util.tree_leaves((s.actor_params, critics))]
 
     results = {  # part: (first run, rerun); --no-bits skips the two extra compiles
@@ -159,16 +159,6 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, 
             "sps": config.num_envs / step_s, "compile_s": compile_s, "times_s": times,
             "rerun_max_abs_diff": rerun_diff, "peak_gib": stats.get("peak_bytes_in_use", 0) / 2**30, "device": jax.devices()[0].device_kind,
             "jax": jax.__version__}
-
-
-def twin_layout(merged: dict) -> dict:
-    """networks.MergedTwinQ's params in twin(ClassicalQ)'s layout, to compare across variants."""
-    import jax.numpy as jnp
-
-    mlp = merged["params"]["mlp"]
-    dense = {f"Dense_{i}": {"kernel": jnp.transpose(mlp["kernel_0"], (1, 0, 2)) if i == 0 else mlp[f"kernel_{i}"],
-                            "bias": mlp[f"bias_{i}"]} for i in range(len(mlp) // 2)}
-    return {"params": {"mlp": dense}}
 
 
 def max_abs_diff(file_a: str, file_b: str) -> float:

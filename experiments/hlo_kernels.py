@@ -14,6 +14,12 @@ def launches_work(line: str) -> bool:
     return bool(op) and op.group(1) not in FREE_OPS
 
 
+def instruction(line: str):
+    """(name, shape, the rest after the name) of an HLO instruction line, or None."""
+    m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\S+)(.*)", line)
+    return m and m.groups()
+
+
 def kernel_count(compiled) -> int:
     """Top-level ops of the compiled entry computation that launch work (fusions, library calls,
     copies). At the sizes SAC runs, each costs a few microseconds of launch latency whatever it
@@ -67,14 +73,14 @@ def longest_chain(lines: list[str]) -> list[str]:
     overlap, these may not. Returns the chain's instruction names in order."""
     depth, prev = {}, {}
     for line in lines:
-        m = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (.*)", line)
-        if not m:
+        parsed = instruction(line)
+        if not parsed:
             continue
-        name, rest = m.groups()
+        name, _, rest = parsed
         operands = re.findall(r"%([\w.\-]+)", re.split(r"calls=|, metadata=", rest)[0])
         best = max((o for o in operands if o in depth), key=lambda o: depth[o][0], default=None)
-        base = depth[best][0] if best else 0
-        depth[name] = (base + launches_work(line), launches_work(line))
+        work = launches_work(line)
+        depth[name] = ((depth[best][0] if best else 0) + work, work)
         prev[name] = best
     chain, name = [], max(depth, key=lambda n: depth[n][0], default=None)
     while name:
@@ -95,8 +101,7 @@ if __name__ == "__main__":  # python experiments/hlo_kernels.py HLO.txt[.gz] [--
         lines = computations(text)[sys.argv[sys.argv.index("--chain") + 1]]
         chain = longest_chain(lines)
         print(f"{sum(map(launches_work, lines))} ops launch work, {len(chain)} in the longest dependent chain:")
-        ops = {re.match(r"\s*(?:ROOT )?%([\w.\-]+) = (\S+)", line).groups() for line in lines if " = " in line}
-        shapes = dict(ops)
+        shapes = {parsed[0]: parsed[1] for parsed in map(instruction, lines) if parsed}
         for name in chain:
             print(f"  {name:<40} {shapes[name][:60]}")
         sys.exit(0)

@@ -142,6 +142,17 @@ def merged_from_twin(params):
     return {"params": {"mlp": merged}}
 
 
+def twin_from_merged(params):
+    """MergedTwinQ's params in twin(ClassicalQ)'s layout: merged_from_twin's inverse."""
+    mlp = params["params"]["mlp"]
+    dense = {}
+    for layer in range(len(mlp) // 2):
+        kernel = mlp[f"kernel_{layer}"]
+        dense[f"Dense_{layer}"] = {"kernel": jnp.transpose(kernel, (1, 0, 2)) if layer == 0 else kernel,
+                                   "bias": mlp[f"bias_{layer}"]}
+    return {"params": {"mlp": dense}}
+
+
 def twin(module_cls, **kwargs):
     """Two independently initialised critics evaluated as one batched module: Q of shape [2, ...]."""
     return nn.vmap(

@@ -124,6 +124,10 @@ def test_merged_twin_critics_are_the_same_update():
     merged_state = state.replace(critic_params=merged(state.critic_params),
                                  target_critic_params=merged(state.target_critic_params),
                                  critic_opt=convert(state.critic_opt))
+    back = networks.twin_from_merged(merged_state.critic_params)  # the benchmark's way back
+    assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(state.critic_params)
+    for x, y in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(state.critic_params)):
+        np.testing.assert_array_equal(x, y)
     fresh = merged_sac.init(jax.random.PRNGKey(0))
     assert jax.tree_util.tree_structure(fresh) == jax.tree_util.tree_structure(merged_state)
     keys = jax.random.split(jax.random.PRNGKey(3), 6)
