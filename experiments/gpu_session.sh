@@ -4,7 +4,7 @@
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
-#        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates
+#        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates all_brax
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -196,7 +196,14 @@ overlap_brax() {  # overlap_env_step against brax's trainer in one command (the 
   # ~177 s for 1M steps with init, compile and evals, and 365 s cut brax at 405k: allow ~440 s.
   timeout ${OVERLAP_BRAX_S:-450} python3 experiments/bench_sac.py brax --steps ${STEPS:-1000000} --evals 10 \
     --overrides "${OVERRIDES:-{\"overlap_env_step\": true\}}" --env-options "${ENV_OPTIONS:-{\}}" \
-    --out "$out/brax_overlap.json" 2>&1 | quiet | tail -26
+    --out "$out/${BRAX_JSON:-brax_overlap}.json" 2>&1 | quiet | tail -26
+}
+all_brax() {  # bench_step_flags.py's graphs-all settings (every untimed step option) against brax's trainer
+  # at 1M steps, the one call that can settle the 1.5x target: ours with unrolled substeps may compile
+  # longer than the ~177 s (H200) that ours took in all, so it gets the most one call allows.
+  OVERRIDES=${OVERRIDES:-'{"overlap_env_step": true, "merged_twin_critics": true}'} \
+  ENV_OPTIONS=${ENV_OPTIONS:-'{"cholesky": "inline", "substeps": "unrolled"}'} \
+  OVERLAP_BRAX_S=${ALL_BRAX_S:-570} BRAX_JSON=brax_all overlap_brax
 }
 candidates() {  # every unmeasured step option beside the product's step on one machine, timing only
   # (--no-bits: ~75 s a variant instead of ~100), then all of them together (the solver inlined in
