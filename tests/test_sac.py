@@ -114,8 +114,7 @@ def test_merged_twin_critics_are_the_same_update():
     twin_sac, merged_sac = (make_sac(dataclasses.replace(base, merged_twin_critics=m), OBS, ACT) for m in (False, True))
     state = twin_sac.init(jax.random.PRNGKey(0))
 
-    def merged(params):  # optax's Adam moments are trees of the params' structure
-        return networks.merged_from_twin(params)
+    merged = networks.merged_from_twin  # also for optax's Adam moments: trees of the params' structure
 
     def convert(opt):
         adam, rest = opt
