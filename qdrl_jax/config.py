@@ -56,6 +56,13 @@ class Config:
     merged_twin_critics: bool = _f(False, "classical twin critics as one module whose first-layer weight is stored "
                                           "[in, 2, width]: the same function, without the per-update weight "
                                           "transpose XLA adds on the GPU (untimed; BENCHMARKS.md)")
+    # How MJX computes walker2d's and humanoid's step: the same physics to float32 rounding
+    # (qdrl_jax/envs.py's options table and its tests), not the same speed.
+    solver_loop: str = _f("while", "MJX's Newton loop: while | fixed (a loop of solver_iterations trips) | unrolled "
+                                   "(those trips and their line searches inlined)")
+    cholesky: str = _f("library", "MJX's dense factorisations: library (jax.scipy) | inline (written out as "
+                                  "scalar arithmetic XLA can fuse; walker2d only)")
+    substeps: str = _f("scan", "the physics substeps of an env step: scan (a loop, as brax) | unrolled")
     actor_lr: float = _f(6e-4, "classical actor learning rate")
     critic_lr: float = _f(6e-4, "critic learning rate")
     alpha_lr: float = _f(6e-4, "entropy temperature learning rate")

@@ -117,9 +117,9 @@ _DEFAULTS = {
     "humanoid": dict(reset_noise_scale=1e-2, solver_iterations=1, ls_iterations=4, euler_damping=False),
 }
 _AUTO_RESET = ("fast", "full", "off")
-_SOLVER_LOOPS = ("while", "fixed", "unrolled")
-_CHOLESKY = ("library", "inline")
-_SUBSTEPS = ("scan", "unrolled")
+# How the step is computed (each first choice is MJX's or brax's own): Config fields of those names.
+STEP_CHOICES = {"solver_loop": ("while", "fixed", "unrolled"), "cholesky": ("library", "inline"),
+                "substeps": ("scan", "unrolled")}
 _STEP_OPTIONS = {"episode_length", "auto_reset", "solver_loop", "cholesky", "substeps"}
 
 # Gymnasium Walker2d-v4 constants.
@@ -189,12 +189,9 @@ class Env:
                  substeps="scan"):
         if auto_reset not in _AUTO_RESET:
             raise ValueError(f"auto_reset must be one of {_AUTO_RESET}, got {auto_reset!r}")
-        if solver_loop not in _SOLVER_LOOPS:
-            raise ValueError(f"solver_loop must be one of {_SOLVER_LOOPS}, got {solver_loop!r}")
-        if cholesky not in _CHOLESKY:
-            raise ValueError(f"cholesky must be one of {_CHOLESKY}, got {cholesky!r}")
-        if substeps not in _SUBSTEPS:
-            raise ValueError(f"substeps must be one of {_SUBSTEPS}, got {substeps!r}")
+        for option, value in dict(solver_loop=solver_loop, cholesky=cholesky, substeps=substeps).items():
+            if value not in STEP_CHOICES[option]:
+                raise ValueError(f"{option} must be one of {STEP_CHOICES[option]}, got {value!r}")
         self.substeps = substeps
         self.solver_loop = solver_loop
         self.cholesky = cholesky

@@ -67,7 +67,8 @@ def make_env(config: Config, **options):
         from qdrl_jax.point_env import PointEnv
 
         return PointEnv(episode_length=config.episode_length)
-    return envs.make(config.env, episode_length=config.episode_length, **options)
+    step_options = dict(solver_loop=config.solver_loop, cholesky=config.cholesky, substeps=config.substeps)
+    return envs.make(config.env, episode_length=config.episode_length, **{**step_options, **options})
 
 
 def with_env_defaults(config: Config, overrides: dict[str, Any] | None = None) -> Config:

@@ -50,10 +50,26 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
 
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
+    _validate_step_options(config)
     if config.merged_twin_critics and config.quantum_critic:
         raise ConfigError("--merged-twin-critics applies to classical critics; drop it or --quantum-critic")
     if config.quantum or config.quantum_critic:
         _validate_circuits(config, memory_bytes)
+
+
+def _validate_step_options(config: Config) -> None:
+    from qdrl_jax.cholesky import MAX_INLINE_SIZE
+    from qdrl_jax.envs import STEP_CHOICES
+
+    for name, choices in STEP_CHOICES.items():
+        value = getattr(config, name)
+        if value not in choices:
+            raise ConfigError(f"--{name.replace('_', '-')} must be one of {', '.join(choices)}, got {value!r}")
+        if config.env == "point" and value != choices[0]:
+            raise ConfigError(f"--{name.replace('_', '-')} {value} sets how MJX steps; the point env has no MJX")
+    if config.cholesky == "inline" and config.env != "walker2d":
+        raise ConfigError(f"--cholesky inline writes out factorisations of up to {MAX_INLINE_SIZE} rows, for "
+                          f"walker2d; {config.env}'s are larger: use --cholesky library")
 
 
 def circuit_qubits(config: Config) -> list[int]:

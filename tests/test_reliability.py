@@ -53,6 +53,9 @@ def assert_same_state(a, b):
     (["--env", "point", "--quantum", "--n-layers", "3", "--circuit-method", "lightcone_kernel"], "lightcone_kernel needs"),
     (["--env", "point", "--quantum", "--n-layers", "3", "--circuit-method", "heisenberg"], "heisenberg needs"),
     (["--env", "point", "--quantum-critic", "--merged-twin-critics"], "--merged-twin-critics applies to classical"),
+    (["--env", "walker2d", "--substeps", "unroled"], "--substeps must be one of scan, unrolled"),
+    (["--env", "point", "--solver-loop", "fixed"], "the point env has no MJX"),
+    (["--env", "humanoid", "--cholesky", "inline"], "--cholesky inline writes out factorisations of up to 16 rows"),
 ])
 def test_bad_config_is_one_line_and_exit_2(flags, message, capsys):
     assert cli.run_cli(flags + ["--out", "/nonexistent/never-written"]) == 2

@@ -9,12 +9,13 @@ import jax
 import numpy as np
 import pytest
 
-from qdrl_jax import precision, replay
+from qdrl_jax import precision, replay, train
 from qdrl_jax.checkpoint import Checkpointer
-from qdrl_jax.cli import run, run_cli
+from qdrl_jax.cli import build_parser, explicit_flags, run, run_cli
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
 from qdrl_jax.train import make_train, with_env_defaults
+from qdrl_jax.validate import validate
 
 TIMING_KEYS = {"sps", "wall_s"}
 EVAL_KEYS = {"eval_return", "eval_forward_velocity"}  # a run evaluates at its own last chunk
@@ -74,6 +75,19 @@ def test_sac_learns_point_task(tmp_path, quantum, overlap):
     summary = run(config, log=lambda *_: None)
     assert summary["eval_return"] > -15.0, (before, summary["eval_return"])
     assert summary["eval_return"] > before + 20.0
+
+
+def test_step_option_flags_reach_the_training_envs():
+    """--solver-loop, --cholesky and --substeps build the trainer's envs with those options (their
+    physics against the defaults is tests/test_envs.py's); an explicit make_env option still wins."""
+    args = build_parser().parse_args(["--solver-loop", "fixed", "--cholesky", "inline", "--substeps", "unrolled"])
+    config = with_env_defaults(Config(), explicit_flags(args))
+    validate(config)
+    env = train.make_env(config)
+    assert (env.solver_loop, env.cholesky, env.substeps) == ("fixed", "inline", "unrolled")
+    assert train.make_env(config, substeps="scan").substeps == "scan"
+    default = train.make_env(Config())
+    assert (default.solver_loop, default.cholesky, default.substeps) == ("while", "library", "scan")
 
 
 def test_overlap_env_step_only_delays_the_insert():
