@@ -120,7 +120,7 @@ _AUTO_RESET = ("fast", "full", "off")
 # How the step is computed (each first choice is MJX's or brax's own): Config fields of those names.
 STEP_CHOICES = {"solver_loop": ("while", "fixed", "unrolled"), "cholesky": ("library", "inline"),
                 "substeps": ("scan", "unrolled")}
-_STEP_OPTIONS = {"episode_length", "auto_reset", "solver_loop", "cholesky", "substeps"}
+_STEP_OPTIONS = {"episode_length", "auto_reset", *STEP_CHOICES}
 
 # Gymnasium Walker2d-v4 constants.
 _WALKER_HEALTHY_Z = (0.8, 2.0)

@@ -67,7 +67,7 @@ def make_env(config: Config, **options):
         from qdrl_jax.point_env import PointEnv
 
         return PointEnv(episode_length=config.episode_length)
-    step_options = dict(solver_loop=config.solver_loop, cholesky=config.cholesky, substeps=config.substeps)
+    step_options = {name: getattr(config, name) for name in envs.STEP_CHOICES}
     return envs.make(config.env, episode_length=config.episode_length, **{**step_options, **options})
 
 
