@@ -15,7 +15,7 @@ Variants that change the physics program (graphs-unrolled-solver, graphs-inline-
 graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-reset), graphs-overlap
 (updates on one env step staler data), graphs-merged-critics (the same function, another initial
 draw of the critics; tests/test_sac.py checks the update from one converted state) and graphs-all
-(all of these) differ from the first variant by design.
+(the overlap, the merged critics and the unrolled substeps) differ from the first variant by design.
 Prints a table and writes JSON; each variant's log (and with --save-hlo its chunk's HLO) goes to --log-dir.
 """
 
@@ -68,6 +68,8 @@ VARIANTS = {
     "graphs-unrolled-solver": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled"}),
     # MJX's 28 Cholesky factorisations per walker2d step written out as scalar arithmetic: no
     # cuSOLVER call (196 kernels, 0.378 ms per env step in the H200's trace; qdrl_jax/cholesky.py).
+    # Under the graphs its init stopped with an XLA INTERNAL error on an H100 (BENCHMARKS.md), so
+    # validate refuses the combination; these two entries stay to reproduce it.
     "graphs-inline-cholesky": ("", {"gpu_graphs": True}, {"cholesky": "inline"}),
     "graphs-unrolled-inline": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled", "cholesky": "inline"}),
     # brax's 4 substeps per env step written out instead of scanned: the saved H200 HLO has 15 copies
@@ -76,9 +78,9 @@ VARIANTS = {
     # The twin critics' first layer stored as XLA's merged gemm reads it: no weight transpose in
     # each update's chain (2 of its 33 kernels in the saved H200 HLO; the same function).
     "graphs-merged-critics": ("", {"gpu_graphs": True, "merged_twin_critics": True}),
-    # The untimed step options together, as the brax comparison would run them if each one pays.
+    # The step options that ran under the graphs, together (as all_brax ran them against brax).
     "graphs-all": ("", {"gpu_graphs": True, "overlap_env_step": True, "merged_twin_critics": True},
-                   {"cholesky": "inline", "substeps": "unrolled"}),
+                   {"substeps": "unrolled"}),
 }
 
 PARTS = ("chunk", "updates", "env")

@@ -176,11 +176,9 @@ fixed_solver() {  # MJX's solver without its loops: does the env step lose its c
   # HLO puts 6 copies in each line-search trip, 384 of ~490 per env step; hlo_kernels.py). "unrolled"
   # inlines the Newton trips and line searches, "fixed" only makes the Newton loop's length known.
   # Its compile time is unmeasured (the solver inlined 16 times per substep): 200 s per variant.
-  # The inlined Cholesky (no cuSOLVER call; CPU compile 35 s against 26 s) and brax's substeps
-  # written out (no substep loop, whose trips carry 15 copies each) before the unrolled solver.
-  timeout 60 python3 experiments/cholesky_kernels.py 2>&1 | quiet | tail -4
+  # (The inlined Cholesky fails under the graphs, H100 2026-12-17; BENCHMARKS.md.)
   timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py \
-    --variants ${SOLVER_VARIANTS:-graphs,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-unrolled-inline} \
+    --variants ${SOLVER_VARIANTS:-graphs,graphs-fixed-solver,graphs-unrolled-solver} \
     --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6
 }
 solver_brax() {  # then, if a solver option won: ours with it against brax's trainer, same command, a call of
@@ -198,20 +196,19 @@ overlap_brax() {  # overlap_env_step against brax's trainer in one command (the 
     --overrides "${OVERRIDES:-{\"overlap_env_step\": true\}}" --env-options "${ENV_OPTIONS:-{\}}" \
     --out "$out/${BRAX_JSON:-brax_overlap}.json" 2>&1 | quiet | tail -26
 }
-all_brax() {  # bench_step_flags.py's graphs-all settings (every untimed step option) against brax's trainer
-  # at 1M steps, the one call that can settle the 1.5x target: ours with unrolled substeps may compile
-  # longer than the ~177 s (H200) that ours took in all, so it gets the most one call allows.
+all_brax() {  # bench_step_flags.py's graphs-all settings against brax's trainer at 1M steps (H100,
+  # 2026-12-17: 494 s in all; ours took 164 s of it with init, prefill, compile and evals).
   OVERRIDES=${OVERRIDES:-'{"overlap_env_step": true, "merged_twin_critics": true}'} \
-  ENV_OPTIONS=${ENV_OPTIONS:-'{"cholesky": "inline", "substeps": "unrolled"}'} \
+  ENV_OPTIONS=${ENV_OPTIONS:-'{"substeps": "unrolled"}'} \
   OVERLAP_BRAX_S=${ALL_BRAX_S:-570} BRAX_JSON=brax_all overlap_brax
 }
-candidates() {  # every unmeasured step option beside the product's step on one machine, timing only
-  # (--no-bits: ~75 s a variant instead of ~100), then all of them together (the solver inlined in
-  # full is fixed_solver's). The winner then goes to overlap_brax (OVERRIDES, ENV_OPTIONS).
+candidates() {  # the step options beside the product's step on one machine, timing only (--no-bits;
+  # H100, 2026-12-17: 59 to 98 s a variant), then together (the solver inlined in full is
+  # fixed_solver's). A winner then goes to overlap_brax (OVERRIDES, ENV_OPTIONS).
   # Each variant's log and chunk HLO come back as one archive ($OUT returns at most 8 files).
   local logs; logs=$(mktemp -d)
   timeout ${CANDIDATES_S:-560} python3 experiments/bench_step_flags.py --no-bits --timeout 150 --out "$out/step_flags_candidates.json" \
-    --variants ${CANDIDATE_VARIANTS:-graphs,graphs-overlap,graphs-merged-critics,graphs-inline-cholesky,graphs-unrolled-substeps,graphs-all} \
+    --variants ${CANDIDATE_VARIANTS:-graphs,graphs-overlap,graphs-merged-critics,graphs-unrolled-substeps,graphs-all} \
     --save-hlo --log-dir "$logs" 2>&1 | quiet | tail -7
   tar czf "$out/step_flags_candidates_logs.tgz" -C "$logs" .
 }

@@ -61,7 +61,8 @@ class Config:
     solver_loop: str = _f("while", "MJX's Newton loop: while | fixed (a loop of solver_iterations trips) | unrolled "
                                    "(those trips and their line searches inlined)")
     cholesky: str = _f("library", "MJX's dense factorisations: library (jax.scipy) | inline (written out as "
-                                  "scalar arithmetic XLA can fuse; walker2d only)")
+                                  "scalar arithmetic XLA can fuse; walker2d only, and on a GPU only with "
+                                  "--no-gpu-graphs: under the graphs XLA fails, BENCHMARKS.md)")
     substeps: str = _f("scan", "the physics substeps of an env step: scan (a loop, as brax) | unrolled")
     actor_lr: float = _f(6e-4, "classical actor learning rate")
     critic_lr: float = _f(6e-4, "critic learning rate")

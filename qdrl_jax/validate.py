@@ -22,7 +22,9 @@ def device_memory_bytes() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # CPU: the host's memory
 
 
-def validate(config: Config, memory_bytes: int | None = None) -> None:
+def validate(config: Config, memory_bytes: int | None = None, backend: str | None = None) -> None:
+    """Raises ConfigError for a config that cannot run; ``backend`` (default: jax's) decides the
+    checks that depend on the device."""
     if config.env not in ENVS:
         raise ConfigError(f"unknown env {config.env!r}; choose one of {', '.join(ENVS)}")
     for name in ("total_steps", "num_envs", "batch_size", "updates_per_step", "buffer_size", "steps_per_chunk",
@@ -50,14 +52,14 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
 
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
-    _validate_step_options(config)
+    _validate_step_options(config, backend)
     if config.merged_twin_critics and config.quantum_critic:
         raise ConfigError("--merged-twin-critics applies to classical critics; drop it or --quantum-critic")
     if config.quantum or config.quantum_critic:
         _validate_circuits(config, memory_bytes)
 
 
-def _validate_step_options(config: Config) -> None:
+def _validate_step_options(config: Config, backend: str | None) -> None:
     from qdrl_jax.cholesky import MAX_INLINE_SIZE
     from qdrl_jax.envs import STEP_CHOICES
 
@@ -70,6 +72,20 @@ def _validate_step_options(config: Config) -> None:
     if config.cholesky == "inline" and config.env != "walker2d":
         raise ConfigError(f"--cholesky inline writes out factorisations of up to {MAX_INLINE_SIZE} rows, for "
                           f"walker2d; {config.env}'s are larger: use --cholesky library")
+    if config.cholesky == "inline" and config.gpu_graphs and _backend(backend) == "gpu":
+        # Measured on an H100 (jax 0.11.2, 2026-12-17; BENCHMARKS.md): the first program run under
+        # concurrent graphs stops with an XLA INTERNAL error, so refuse before a lease is spent.
+        raise ConfigError("--cholesky inline fails under concurrent CUDA graphs on the GPU (XLA: \"command executor "
+                          "can be recorded into the command buffer at most once\"): add --no-gpu-graphs or use "
+                          "--cholesky library")
+
+
+def _backend(backend: str | None) -> str:
+    if backend is not None:
+        return backend
+    import jax
+
+    return jax.default_backend()
 
 
 def circuit_qubits(config: Config) -> list[int]:

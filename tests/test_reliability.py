@@ -64,6 +64,17 @@ def test_bad_config_is_one_line_and_exit_2(flags, message, capsys):
     assert not os.path.exists("/nonexistent/never-written")
 
 
+def test_inline_cholesky_is_refused_only_under_gpu_graphs_on_a_gpu():
+    """On an H100 the inline factorisations under concurrent graphs stop the first program with an
+    XLA INTERNAL error (BENCHMARKS.md); without the graphs, or off the GPU, the config stands."""
+    inline = with_env_defaults(Config(), {"env": "walker2d", "cholesky": "inline"})
+    with pytest.raises(ConfigError, match="--no-gpu-graphs"):
+        validate(inline, backend="gpu")
+    validate(inline, backend="cpu")
+    validate(dataclasses.replace(inline, gpu_graphs=False), backend="gpu")
+    validate(dataclasses.replace(inline, cholesky="library"), backend="gpu")
+
+
 def test_statevector_memory_estimate_refuses_with_numbers():
     config = point(quantum=True, n_qubits=16, circuit_method="statevector", batch_size=4096, buffer_size=20000)
     with pytest.raises(ConfigError, match=r"needs about [\d.]+ GiB but the device has 1\.0 GiB"):
