@@ -8,7 +8,8 @@ Each mode prints a table and writes JSON to --out. SPS counts env transitions (s
 envs) per second of training, compile and evaluation time excluded. brax mode saves its JSON
 after our run and again at each of brax's evaluations, so a time limit that cuts brax's run
 still leaves the ratio at the steps it reached ("complete": false). --env-options (JSON) passes
-envs.make options to our trainer's envs only, e.g. '{"solver_loop": "fixed"}'.
+envs.make options to our trainer's envs only, e.g. '{"solver_loop": "fixed"}'; --baseline first
+trains ours at the product's defaults too ("ours_baseline", "baseline_speedup").
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ def device_name() -> str:
     return jax.devices()[0].device_kind
 
 
-def train_ours(config: Config, eval_every_steps: int, seconds: float = float("inf")) -> dict:
+def train_ours(config: Config, eval_every_steps: int, seconds: float = float("inf"), name: str = "ours") -> dict:
     trainer = make_train(config)
     key = jax.random.PRNGKey(config.seed)
     t0 = time.perf_counter()
@@ -76,7 +77,7 @@ def train_ours(config: Config, eval_every_steps: int, seconds: float = float("in
         if steps >= next_eval or c + 1 == trainer.num_chunks or train_s > seconds:
             ret = float(np.mean(evaluate(state, jax.random.PRNGKey(c))["return"]))
             curve.append({"env_steps": steps, "eval_return": ret, "train_s": train_s})
-            print(f"  ours {config.kind}: {steps:>9,d} steps  eval return {ret:8.1f}  "
+            print(f"  {name} {config.kind}: {steps:>9,d} steps  eval return {ret:8.1f}  "
                   f"{(steps - start_steps) / train_s:9,.0f} sps", flush=True)
             next_eval += eval_every_steps
         if train_s > seconds:
@@ -125,26 +126,46 @@ def brax_result(curve: list, t0: float) -> dict:
             "complete": False}
 
 
+def brax_mode_config(steps: int, overrides: dict) -> Config:
+    return with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "total_steps": steps,
+                                        "eval_episodes": 16, **overrides})
+
+
+def speedups(result: dict, theirs: dict) -> dict:
+    """The ratios against brax's run: "speedup" for ours as configured, "baseline_speedup" for the
+    product's defaults where --baseline ran them too."""
+    ratios = {"speedup": result["ours"]["sps"] / theirs["sps"]}
+    if result.get("ours_baseline"):
+        ratios["baseline_speedup"] = result["ours_baseline"]["sps"] / theirs["sps"]
+    return ratios
+
+
 def mode_brax(args) -> dict:
     # --overrides reach ours only, for implementation knobs such as update_unroll.
-    config = with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "total_steps": args.steps,
-                                          "eval_episodes": 16, **json.loads(args.overrides)})
+    config = brax_mode_config(args.steps, json.loads(args.overrides))
     env_options = json.loads(args.env_options)
-    with env_options_for_ours(env_options):
-        ours = train_ours(config, args.steps // args.evals)
-    result = {"ours": ours, "brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config),
+    result = {"brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config),
               "ours_env_options": env_options}
+    if args.baseline:  # the product's defaults first, so the options' gain is measured on this card too
+        result["ours_baseline"] = train_ours(brax_mode_config(args.steps, {}), args.steps // args.evals,
+                                             name="ours, defaults,")
+        write_json(args, result)
+    with env_options_for_ours(env_options):
+        result["ours"] = train_ours(config, args.steps // args.evals)
     write_json(args, result)
 
     def partial(theirs):  # saved at every brax eval: a time limit then leaves a same-command ratio
-        write_json(args, {**result, "brax": theirs, "speedup": ours["sps"] / theirs["sps"]})
+        write_json(args, {**result, "brax": theirs, **speedups(result, theirs)})
 
     theirs = {**train_brax(args.steps, args.evals + 1, {}, partial), "complete": True}
-    print(f"\n{'trainer':<10}{'env steps/s':>14}{'final eval return':>20}  ({device_name()})")
-    for name, r in (("qdrl-jax", ours), ("brax sac", theirs)):
-        print(f"{name:<10}{r['sps']:>14,.0f}{r['curve'][-1]['eval_return']:>20.1f}")
-    print(f"speed-up {ours['sps'] / theirs['sps']:.2f}x")
-    return {**result, "brax": theirs, "speedup": ours["sps"] / theirs["sps"]}
+    ratios = speedups(result, theirs)
+    runs = [("qdrl-jax", result["ours"], ratios["speedup"])]
+    if "baseline_speedup" in ratios:
+        runs.insert(0, ("qdrl-jax, defaults", result["ours_baseline"], ratios["baseline_speedup"]))
+    print(f"\n{'trainer':<20}{'env steps/s':>14}{'final eval return':>20}{'speed-up':>10}  ({device_name()})")
+    for name, r, ratio in runs + [("brax sac", theirs, 1.0)]:
+        print(f"{name:<20}{r['sps']:>14,.0f}{r['curve'][-1]['eval_return']:>20.1f}{ratio:>9.2f}x")
+    return {**result, "brax": theirs, **ratios}
 
 
 def mode_quantum(args) -> dict:
@@ -280,12 +301,15 @@ def main() -> None:
     parser.add_argument("--overrides", default="{}", help="JSON dict of Config overrides")
     parser.add_argument("--env-options", default="{}",
                         help="JSON dict of envs.make options for our trainer's envs (brax mode; brax's env keeps its own)")
+    parser.add_argument("--baseline", action="store_true",
+                        help="brax mode: also train ours at the product's defaults first (no --overrides or "
+                             "--env-options), for both ratios from one command")
     parser.add_argument("--unrolls", default="1,8", help="update_unroll values whose full step profile times (empty: none)")
     parser.add_argument("--kinds", default="classical,quantum", help="actor kinds profiled, in this order")
     parser.add_argument("--out", default="bench_out/sac.json")
     args = parser.parse_args()
-    if args.mode != "brax" and json.loads(args.env_options):
-        parser.error("--env-options applies to brax mode only")
+    if args.mode != "brax" and (json.loads(args.env_options) or args.baseline):
+        parser.error("--env-options and --baseline apply to brax mode only")
     write_json(args, {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile}[args.mode](args))
 
 

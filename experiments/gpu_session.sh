@@ -4,7 +4,7 @@
 #   bash experiments/gpu_session.sh brax quantum paper      (default: parity circuit_a circuit_ip profile brax quantum circuit_bc paper sweep)
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
-#        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates all_brax
+#        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates all_brax pair_brax
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -201,6 +201,13 @@ all_brax() {  # bench_step_flags.py's graphs-all settings against brax's trainer
   OVERRIDES=${OVERRIDES:-'{"overlap_env_step": true, "merged_twin_critics": true}'} \
   ENV_OPTIONS=${ENV_OPTIONS:-'{"substeps": "unrolled"}'} \
   OVERLAP_BRAX_S=${ALL_BRAX_S:-570} BRAX_JSON=brax_all overlap_brax
+}
+pair_brax() {  # the product's defaults, then all_brax's options, then brax's trainer, in one command:
+  # the options' gain and both ratios on one card. At 1M steps that is more than a call (H100,
+  # 2026-12-17: ours 164 s before evals, brax 252 s), hence 400k steps (4 evals) by default.
+  timeout ${PAIR_BRAX_S:-570} python3 experiments/bench_sac.py brax --baseline --steps ${STEPS:-400000} --evals 4 \
+    --overrides "${OVERRIDES:-{\"overlap_env_step\": true, \"merged_twin_critics\": true\}}" \
+    --env-options "${ENV_OPTIONS:-{\"substeps\": \"unrolled\"\}}" --out "$out/brax_pair.json" 2>&1 | quiet | tail -30
 }
 candidates() {  # the step options beside the product's step on one machine, timing only (--no-bits;
   # H100, 2026-12-17: 59 to 98 s a variant), then together (the solver inlined in full is

@@ -26,3 +26,32 @@ def test_env_options_apply_inside_the_block_only():
         with bench_sac.env_options_for_ours({"solver_loop": other}):
             raise RuntimeError("boom")
     assert envs.make is real_make
+
+
+def test_baseline_runs_the_product_defaults_before_the_options(tmp_path, monkeypatch):
+    """--baseline trains ours at the defaults (no overrides, MJX's own env step), then with the
+    options, then brax, and the JSON keeps every finished run with both ratios."""
+    runs, saved = [], []
+
+    def fake_ours(config, eval_every, seconds=float("inf"), name="ours"):
+        sps = 300.0 if config.overlap_env_step else 200.0
+        runs.append((config.overlap_env_step, envs.make("walker2d").substeps))
+        return {"sps": sps, "curve": [{"env_steps": config.total_steps, "eval_return": sps}]}
+
+    def fake_brax(steps, evals, env_options, on_eval):
+        theirs = {"sps": 100.0, "curve": [{"env_steps": steps, "eval_return": 1.0}]}
+        on_eval(theirs)
+        return theirs
+
+    monkeypatch.setattr(bench_sac, "train_ours", fake_ours)
+    monkeypatch.setattr(bench_sac, "train_brax", fake_brax)
+    monkeypatch.setattr(bench_sac, "write_json", lambda args, result: saved.append(dict(result)))
+    monkeypatch.setattr(sys, "argv", ["bench_sac.py", "brax", "--steps", "64", "--baseline", "--out", str(tmp_path / "b.json"),
+                                      "--overrides", '{"overlap_env_step": true}', "--env-options", '{"substeps": "unrolled"}'])
+    bench_sac.main()
+    default_substeps = envs.STEP_CHOICES["substeps"][0]
+    assert runs == [(False, default_substeps), (True, "unrolled")]
+    assert "ours_baseline" in saved[0] and "ours" not in saved[0]  # a cut during the second run keeps the first
+    final = saved[-1]
+    assert (final["baseline_speedup"], final["speedup"]) == (2.0, 3.0)
+    assert final["ours_env_options"] == {"substeps": "unrolled"} and final["ours_config"]["overlap_env_step"]
