@@ -34,6 +34,7 @@ from hlo_kernels import kernel_count  # noqa: E402  (experiments/, the script's 
 from qdrl_jax import envs, graphs, replay  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
+from qdrl_jax.validate import validate  # noqa: E402
 
 # brax's training-notebook SAC settings (issue 4), shared by both trainers.
 BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
@@ -144,11 +145,14 @@ def mode_brax(args) -> dict:
     # --overrides reach ours only, for implementation knobs such as update_unroll.
     config = brax_mode_config(args.steps, json.loads(args.overrides))
     env_options = json.loads(args.env_options)
+    # The CLI's checks, the env step options among them (e.g. the inline Cholesky under GPU graphs).
+    validate(dataclasses.replace(config, **{k: v for k, v in env_options.items() if k in envs.STEP_CHOICES}))
     result = {"brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config),
               "ours_env_options": env_options}
     if args.baseline:  # the product's defaults first, so the options' gain is measured on this card too
-        result["ours_baseline"] = train_ours(brax_mode_config(args.steps, {}), args.steps // args.evals,
-                                             name="ours, defaults,")
+        baseline = brax_mode_config(args.steps, {})
+        result["ours_baseline_config"] = dataclasses.asdict(baseline)
+        result["ours_baseline"] = train_ours(baseline, args.steps // args.evals, name="ours, defaults,")
         write_json(args, result)
     with env_options_for_ours(env_options):
         result["ours"] = train_ours(config, args.steps // args.evals)

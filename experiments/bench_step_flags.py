@@ -83,6 +83,8 @@ VARIANTS = {
                    {"substeps": "unrolled"}),
 }
 
+FAIL_ON_GPU = ("graphs-inline-cholesky", "graphs-unrolled-inline")  # the XLA error above
+
 PARTS = ("chunk", "updates", "env")
 
 
@@ -172,7 +174,8 @@ def max_abs_diff(file_a: str, file_b: str) -> float:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"from: {', '.join(VARIANTS)}")
+    parser.add_argument("--variants", default=",".join(v for v in VARIANTS if v not in FAIL_ON_GPU),
+                        help=f"from: {', '.join(VARIANTS)} (default: all but {', '.join(FAIL_ON_GPU)})")
     parser.add_argument("--env", default="walker2d", choices=["walker2d", "humanoid"],
                         help="walker2d at brax's notebook config; humanoid at its defaults (20k replay for both)")
     parser.add_argument("--steps", type=int, default=64, help="training steps per timed chunk")

@@ -175,11 +175,11 @@ trace() {  # kernel time by kind under the graphs (H200, 2026-12-16: ~130 s with
 fixed_solver() {  # MJX's solver without its loops: does the env step lose its copies? (the saved H200
   # HLO puts 6 copies in each line-search trip, 384 of ~490 per env step; hlo_kernels.py). "unrolled"
   # inlines the Newton trips and line searches, "fixed" only makes the Newton loop's length known.
-  # Its compile time is unmeasured (the solver inlined 16 times per substep): 200 s per variant.
+  # Its compile time is unmeasured (the solver inlined 16 times per substep): 180 s per variant.
   # (The inlined Cholesky fails under the graphs, H100 2026-12-17; BENCHMARKS.md.)
   timeout ${FIXED_SOLVER_S:-560} python3 experiments/bench_step_flags.py \
     --variants ${SOLVER_VARIANTS:-graphs,graphs-fixed-solver,graphs-unrolled-solver} \
-    --timeout 200 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6
+    --timeout 180 --out "$out/step_flags_fixed_solver.json" 2>&1 | quiet | tail -6
 }
 solver_brax() {  # then, if a solver option won: ours with it against brax's trainer, same command, a call of
   # its own (as brax: 1M steps of both took 305 s on an H200). SOLVER_OPTIONS (JSON) picks it (default unrolled);
@@ -197,7 +197,7 @@ overlap_brax() {  # overlap_env_step against brax's trainer in one command (the 
     --out "$out/${BRAX_JSON:-brax_overlap}.json" 2>&1 | quiet | tail -26
 }
 all_brax() {  # bench_step_flags.py's graphs-all settings against brax's trainer at 1M steps (H100,
-  # 2026-12-17: 494 s in all; ours took 164 s of it with init, prefill, compile and evals).
+  # 2026-12-17: 494 s in all; ours took 164 s of it in init, prefill, compile and training, evals aside).
   OVERRIDES=${OVERRIDES:-'{"overlap_env_step": true, "merged_twin_critics": true}'} \
   ENV_OPTIONS=${ENV_OPTIONS:-'{"substeps": "unrolled"}'} \
   OVERLAP_BRAX_S=${ALL_BRAX_S:-570} BRAX_JSON=brax_all overlap_brax

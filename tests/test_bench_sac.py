@@ -1,10 +1,12 @@
-"""experiments/bench_sac.py's env options reach our trainer's envs and nothing built outside the block."""
+"""experiments/bench_sac.py's brax mode: env options reach our trainer's envs only, --baseline
+runs the product's defaults first, and the CLI's checks run before any training."""
 
 from __future__ import annotations
 
 import os
 import sys
 
+import jax
 import pytest
 
 from qdrl_jax import envs
@@ -55,3 +57,16 @@ def test_baseline_runs_the_product_defaults_before_the_options(tmp_path, monkeyp
     final = saved[-1]
     assert (final["baseline_speedup"], final["speedup"]) == (2.0, 3.0)
     assert final["ours_env_options"] == {"substeps": "unrolled"} and final["ours_config"]["overlap_env_step"]
+    assert not final["ours_baseline_config"]["overlap_env_step"]
+
+
+def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch):
+    """The CLI's checks run first, the env step options among them: on a GPU the inline Cholesky
+    under the graphs fails in XLA (BENCHMARKS.md), and validate decides that by the backend."""
+    from qdrl_jax.validate import ConfigError
+
+    monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(sys, "argv", ["bench_sac.py", "brax", "--env-options", '{"cholesky": "inline"}'])
+    with pytest.raises(ConfigError, match="--no-gpu-graphs"):
+        bench_sac.main()

@@ -82,7 +82,7 @@ def test_step_option_flags_reach_the_training_envs():
     physics against the defaults is tests/test_envs.py's); an explicit make_env option still wins."""
     args = build_parser().parse_args(["--solver-loop", "fixed", "--cholesky", "inline", "--substeps", "unrolled"])
     config = with_env_defaults(Config(), explicit_flags(args))
-    validate(config)
+    validate(config, backend="cpu")  # (on a GPU, the inline Cholesky needs --no-gpu-graphs)
     env = train.make_env(config)
     assert (env.solver_loop, env.cholesky, env.substeps) == ("fixed", "inline", "unrolled")
     assert train.make_env(config, substeps="scan").substeps == "scan"
