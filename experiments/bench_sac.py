@@ -143,10 +143,13 @@ def speedups(result: dict, theirs: dict) -> dict:
 
 def mode_brax(args) -> dict:
     # --overrides reach ours only, for implementation knobs such as update_unroll.
-    config = brax_mode_config(args.steps, json.loads(args.overrides))
     env_options = json.loads(args.env_options)
-    # The CLI's checks, the env step options among them (e.g. the inline Cholesky under GPU graphs).
-    validate(dataclasses.replace(config, **{k: v for k, v in env_options.items() if k in envs.STEP_CHOICES}))
+    # The step options are Config fields (as the CLI's flags set them, checked and recorded with the
+    # config); the rest, e.g. ls_iterations, reach the envs through env_options_for_ours.
+    step_options = {k: v for k, v in env_options.items() if k in envs.STEP_CHOICES}
+    other_options = {k: v for k, v in env_options.items() if k not in envs.STEP_CHOICES}
+    config = brax_mode_config(args.steps, {**json.loads(args.overrides), **step_options})
+    validate(config)  # the CLI's checks, e.g. the inline Cholesky under GPU graphs
     result = {"brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config),
               "ours_env_options": env_options}
     if args.baseline:  # the product's defaults first, so the options' gain is measured on this card too
@@ -154,7 +157,7 @@ def mode_brax(args) -> dict:
         result["ours_baseline_config"] = dataclasses.asdict(baseline)
         result["ours_baseline"] = train_ours(baseline, args.steps // args.evals, name="ours, defaults,")
         write_json(args, result)
-    with env_options_for_ours(env_options):
+    with env_options_for_ours(other_options):
         result["ours"] = train_ours(config, args.steps // args.evals)
     write_json(args, result)
 

@@ -9,7 +9,7 @@ import sys
 import jax
 import pytest
 
-from qdrl_jax import envs
+from qdrl_jax import envs, train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "experiments"))
@@ -37,7 +37,7 @@ def test_baseline_runs_the_product_defaults_before_the_options(tmp_path, monkeyp
 
     def fake_ours(config, eval_every, seconds=float("inf"), name="ours"):
         sps = 300.0 if config.overlap_env_step else 200.0
-        runs.append((config.overlap_env_step, envs.make("walker2d").substeps))
+        runs.append((config.overlap_env_step, train.make_env(config).substeps))  # the env ours steps
         return {"sps": sps, "curve": [{"env_steps": config.total_steps, "eval_return": sps}]}
 
     def fake_brax(steps, evals, env_options, on_eval):
@@ -57,6 +57,7 @@ def test_baseline_runs_the_product_defaults_before_the_options(tmp_path, monkeyp
     final = saved[-1]
     assert (final["baseline_speedup"], final["speedup"]) == (2.0, 3.0)
     assert final["ours_env_options"] == {"substeps": "unrolled"} and final["ours_config"]["overlap_env_step"]
+    assert final["ours_config"]["substeps"] == "unrolled"
     assert not final["ours_baseline_config"]["overlap_env_step"]
 
 
