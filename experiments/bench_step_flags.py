@@ -72,6 +72,17 @@ VARIANTS = {
     # validate refuses the combination; these two entries stay to reproduce it.
     "graphs-inline-cholesky": ("", {"gpu_graphs": True}, {"cholesky": "inline"}),
     "graphs-unrolled-inline": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled", "cholesky": "inline"}),
+    # Under the library Cholesky MJX's Newton loop stays on the host (XLA cannot record cuSOLVER's
+    # potrf nor cuBLAS's triangular solve into a graph), reading its predicate back and waiting for
+    # it at each trip: 20 device-to-host copies per env step in the H200's trace (trace_step.py).
+    # Inline, the loop records, but as a while node inside the loops the graphs unroll: the XLA
+    # error. With the Newton loop of fixed length, or no loop left in the env step, nothing stops
+    # the env step from becoming graph nodes.
+    "graphs-fixed-inline": ("", {"gpu_graphs": True}, {"solver_loop": "fixed", "cholesky": "inline"}),
+    "graphs-loopfree-inline": ("", {"gpu_graphs": True},
+                               {"solver_loop": "unrolled", "cholesky": "inline", "substeps": "unrolled"}),
+    "graphs-all-fixed-inline": ("", {"gpu_graphs": True, "overlap_env_step": True, "merged_twin_critics": True},
+                                {"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}),
     # brax's 4 substeps per env step written out instead of scanned: the saved H200 HLO has 15 copies
     # in each substep trip, 60 per env step (hlo_kernels.py), and XLA may then fuse across substeps.
     "graphs-unrolled-substeps": ("", {"gpu_graphs": True}, {"substeps": "unrolled"}),

@@ -5,6 +5,7 @@
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
 #        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates all_brax pair_brax
+#        inline_graphs
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -218,6 +219,15 @@ candidates() {  # the step options beside the product's step on one machine, tim
     --variants ${CANDIDATE_VARIANTS:-graphs,graphs-overlap,graphs-merged-critics,graphs-unrolled-substeps,graphs-all} \
     --save-hlo --log-dir "$logs" 2>&1 | quiet | tail -7
   tar czf "$out/step_flags_candidates_logs.tgz" -C "$logs" .
+}
+inline_graphs() {  # the inline Cholesky with the Newton loop of fixed length or gone, beside the solver
+  # loops alone under the library Cholesky (fixed_solver's), timing only; logs and HLO as candidates'.
+  local logs; logs=$(mktemp -d)
+  timeout ${INLINE_GRAPHS_S:-575} python3 experiments/bench_step_flags.py --no-bits --timeout ${VARIANT_S:-150} \
+    --out "$out/step_flags_inline.json" --save-hlo --log-dir "$logs" \
+    --variants ${INLINE_VARIANTS:-graphs,graphs-fixed-inline,graphs-all-fixed-inline,graphs-all,graphs-fixed-solver,graphs-loopfree-inline} \
+    2>&1 | quiet | tail -9
+  tar czf "$out/step_flags_inline_logs.tgz" -C "$logs" .
 }
 overlap_step() {  # on a cold H200 (2026-12-17) a variant took 44 s to init and prefill and 25 s to compile,
   # so 92 s per variant cut it before its timed chunks.

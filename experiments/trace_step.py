@@ -97,6 +97,8 @@ def summarize(events: list[dict], per: int, top: int) -> dict:
         "traced_wall_ms_per_step": wall / per / 1e6, "busy_ms_per_step": busy_ns(events) / per / 1e6,
         "kernel_sum_ms_per_step": sum(durations) / per / 1e6,
         "busy_fraction": busy_ns(events) / wall if wall else 0.0,
+        # A while loop of unknown length that stays on the host reads its predicate back at each trip.
+        "d2h_copies_per_step": sum(e["name"] == "MemcpyD2H" for e in events) / per,
         "kernel_us": {"median": durations[len(durations) // 2] / 1e3, "p90": durations[int(0.9 * len(durations))] / 1e3,
                       "mean": sum(durations) / len(durations) / 1e3},
         "by_kind": {k: {"count_per_step": len(d) / per, "total_ms_per_step": sum(d) / per / 1e6}
@@ -176,13 +178,15 @@ def main(argv=None) -> int:
 
 def print_report(title: str, report: dict, top: int) -> None:
     print(f"{title}: per training step, i.e. a chunk's step, its env step alone, its updates alone")
-    print(f"{'program':<8} {'kernel ms':>9} {'busy ms':>8} {'kernels':>8} {'median µs':>10} {'traced wall ms':>15}")
+    print(f"{'program':<8} {'kernel ms':>9} {'busy ms':>8} {'kernels':>8} {'median µs':>10} {'traced wall ms':>15} "
+          f"{'D2H copies':>10}")
     for name, r in report["programs"].items():
         if not r.get("kernels"):
             print(f"{name:<8} no GPU kernels in the trace")
             continue
         print(f"{name:<8} {r['kernel_sum_ms_per_step']:>9.3f} {r['busy_ms_per_step']:>8.3f} {r['kernels_per_step']:>8.0f} "
-              f"{r['kernel_us']['median']:>10.2f} {r['traced_wall_ms_per_step']:>15.3f}")
+              f"{r['kernel_us']['median']:>10.2f} {r['traced_wall_ms_per_step']:>15.3f} "
+              f"{r.get('d2h_copies_per_step', float('nan')):>10.1f}")
     for name, r in report["programs"].items():
         kinds = list(r.get("by_kind", {}).items())
         for k, v in kinds[:top]:

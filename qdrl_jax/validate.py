@@ -72,12 +72,17 @@ def _validate_step_options(config: Config, backend: str | None) -> None:
     if config.cholesky == "inline" and config.env != "walker2d":
         raise ConfigError(f"--cholesky inline writes out factorisations of up to {MAX_INLINE_SIZE} rows, for "
                           f"walker2d; {config.env}'s are larger: use --cholesky library")
-    if config.cholesky == "inline" and config.gpu_graphs and _backend(backend) == "gpu":
+    if (config.cholesky == "inline" and config.solver_loop == "while" and config.gpu_graphs
+            and _backend(backend) == "gpu"):
         # Measured on an H100 (jax 0.11.2, 2026-12-17; BENCHMARKS.md): the first program run under
-        # concurrent graphs stops with an XLA INTERNAL error, so refuse before a lease is spent.
-        raise ConfigError("--cholesky inline fails under concurrent CUDA graphs on the GPU (XLA: \"command executor "
-                          "can be recorded into the command buffer at most once\"): add --no-gpu-graphs or use "
-                          "--cholesky library")
+        # concurrent graphs stops with an XLA INTERNAL error, so refuse before a lease is spent. With
+        # no library call left in its body, MJX's Newton loop, of unknown length, records into the
+        # graph as a while node inside the loops the graphs unroll, once per unrolled trip under one
+        # record id, which XLA's CommandExecutor::RecordCreate rejects (read in XLA's source, not
+        # run). A Newton loop of fixed length is unrolled with the loops around it.
+        raise ConfigError("--cholesky inline fails under concurrent CUDA graphs on the GPU with MJX's Newton while "
+                          "loop (XLA: \"command executor can be recorded into the command buffer at most once\"): "
+                          "add --solver-loop fixed or --no-gpu-graphs, or use --cholesky library")
 
 
 def _backend(backend: str | None) -> str:

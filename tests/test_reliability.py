@@ -68,11 +68,13 @@ def test_inline_cholesky_is_refused_only_under_gpu_graphs_on_a_gpu():
     """On an H100 the inline factorisations under concurrent graphs stop the first program with an
     XLA INTERNAL error (BENCHMARKS.md); without the graphs, or off the GPU, the config stands."""
     inline = with_env_defaults(Config(), {"env": "walker2d", "cholesky": "inline"})
-    with pytest.raises(ConfigError, match="--no-gpu-graphs"):
+    with pytest.raises(ConfigError, match="--solver-loop fixed or --no-gpu-graphs"):
         validate(inline, backend="gpu")
     validate(inline, backend="cpu")
     validate(dataclasses.replace(inline, gpu_graphs=False), backend="gpu")
     validate(dataclasses.replace(inline, cholesky="library"), backend="gpu")
+    for loop in ("fixed", "unrolled"):  # no Newton loop of unknown length inside the unrolled loops
+        validate(dataclasses.replace(inline, solver_loop=loop), backend="gpu")
 
 
 def test_statevector_memory_estimate_refuses_with_numbers():
