@@ -64,9 +64,11 @@ def train_ours(config: Config, eval_every_steps: int, seconds: float = float("in
     options = graphs.compiler_options(config.gpu_graphs)  # as the CLI compiles them
     state = jax.block_until_ready(jax.jit(trainer.init, compiler_options=options)(key))
     prefill_s = time.perf_counter() - t0
+    print(f"  {name} {config.kind}: init and prefill {prefill_s:.1f} s", flush=True)  # where a cut came
     chunk = jax.jit(trainer.chunk, donate_argnums=0, compiler_options=options).lower(state).compile()
     evaluate = jax.jit(trainer.evaluate, compiler_options=options)
     compile_s = time.perf_counter() - t0 - prefill_s
+    print(f"  {name} {config.kind}: chunk compiled in {compile_s:.1f} s", flush=True)
     curve, train_s, next_eval = [], 0.0, eval_every_steps
     start_steps = int(state.env_steps)
     for c in range(trainer.num_chunks):
@@ -250,8 +252,8 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
         batch, eps = jax.tree_util.tree_map(lambda x: x[0], (batches, noise))
         return kernel_count(jax.jit(loss_of).lower(state.sac, batch, eps).compile())
 
-    env_step = jit(lambda es, a: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es, None,
-                                                  length=steps)[0])
+    env_step = jit(lambda es, a: trainer.env_loop(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es,
+                                                  steps)[0])  # as the chunk loops over env steps
     actions = jnp.zeros((config.num_envs, trainer.env.action_size))
     chunk_times = {}
     for unroll in unrolls:

@@ -110,14 +110,18 @@ def build(name: str, env_name: str, steps: int):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from bench_sac import BRAX_CONFIG, env_options_for_ours  # (experiments/, the script's own folder)
-    from qdrl_jax import graphs, train
+    from qdrl_jax import envs, graphs, train
     from qdrl_jax.config import Config
 
     # walker2d: brax's notebook config; other envs: their defaults. A small replay for both.
     settings = {**BRAX_CONFIG, **SMALL_REPLAY} if env_name == "walker2d" else SMALL_REPLAY
+    # The step options are Config fields, as the CLI sets them (env_loops' "auto" reads them); the
+    # other env options reach the envs through the envs.make patch.
+    options = env_options(name)
+    step_options = {k: v for k, v in options.items() if k in envs.STEP_CHOICES}
     config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
-                                                **settings, **VARIANTS[name][1]})
-    with env_options_for_ours(env_options(name)):  # make_train builds its envs
+                                                **settings, **VARIANTS[name][1], **step_options})
+    with env_options_for_ours({k: v for k, v in options.items() if k not in step_options}):  # make_train builds its envs
         trainer = train.make_train(config)
     return config, graphs.compiler_options(config.gpu_graphs), trainer
 
@@ -145,8 +149,8 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, 
     key = jax.random.PRNGKey(1)
     batches = replay.sample(state.buffer, key, (config.updates_per_step, config.batch_size))
     updates = jax.jit(lambda s: trainer.sac.update_many(s, batches, key)[0], compiler_options=options)
-    env_steps = jax.jit(lambda e: jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, jnp.zeros(
-        (config.num_envs, trainer.env.action_size))), None), e, None, length=8)[0], compiler_options=options)
+    env_steps = jax.jit(lambda e: trainer.env_loop(lambda e, _: (jax.vmap(trainer.env.step)(e, jnp.zeros(
+        (config.num_envs, trainer.env.action_size))), None), e, 8)[0], compiler_options=options)
 
     def params(s):
         critics = networks.twin_from_merged(s.critic_params) if config.merged_twin_critics else s.critic_params

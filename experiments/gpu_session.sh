@@ -5,7 +5,7 @@
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
 #        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates all_brax pair_brax
-#        inline_graphs
+#        inline_graphs inline_brax
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -201,7 +201,7 @@ all_brax() {  # bench_step_flags.py's graphs-all settings against brax's trainer
   # 2026-12-17: 494 s in all; ours took 164 s of it in init, prefill, compile and training, evals aside).
   OVERRIDES=${OVERRIDES:-'{"overlap_env_step": true, "merged_twin_critics": true}'} \
   ENV_OPTIONS=${ENV_OPTIONS:-'{"substeps": "unrolled"}'} \
-  OVERLAP_BRAX_S=${ALL_BRAX_S:-570} BRAX_JSON=brax_all overlap_brax
+  OVERLAP_BRAX_S=${ALL_BRAX_S:-570} BRAX_JSON=${BRAX_JSON:-brax_all} overlap_brax
 }
 pair_brax() {  # the product's defaults, then all_brax's options, then brax's trainer, in one command:
   # the options' gain and both ratios on one card. At 1M steps that is more than a call (H100,
@@ -220,14 +220,20 @@ candidates() {  # the step options beside the product's step on one machine, tim
     --save-hlo --log-dir "$logs" 2>&1 | quiet | tail -7
   tar czf "$out/step_flags_candidates_logs.tgz" -C "$logs" .
 }
-inline_graphs() {  # the inline Cholesky with the Newton loop of fixed length or gone, beside the solver
-  # loops alone under the library Cholesky (fixed_solver's), timing only; logs and HLO as candidates'.
+inline_graphs() {  # the inline Cholesky with the Newton loop of fixed length or gone (the env step then
+  # records whole, and --env-loops auto hides the lengths of the loops over env steps), beside the
+  # three options without it and the fixed Newton loop alone; timing only; logs and HLO as candidates'.
   local logs; logs=$(mktemp -d)
   timeout ${INLINE_GRAPHS_S:-575} python3 experiments/bench_step_flags.py --no-bits --timeout ${VARIANT_S:-150} \
     --out "$out/step_flags_inline.json" --save-hlo --log-dir "$logs" \
     --variants ${INLINE_VARIANTS:-graphs,graphs-fixed-inline,graphs-all-fixed-inline,graphs-all,graphs-fixed-solver,graphs-loopfree-inline} \
     2>&1 | quiet | tail -9
   tar czf "$out/step_flags_inline_logs.tgz" -C "$logs" .
+}
+inline_brax() {  # all_brax with the env step recorded whole (inline_graphs' graphs-all-fixed-inline) at
+  # 1M steps. On an H200 (2026-12-17), before --env-loops, 600k steps of it printed nothing in 480 s.
+  ENV_OPTIONS=${ENV_OPTIONS:-'{"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}'} \
+  BRAX_JSON=brax_inline all_brax
 }
 overlap_step() {  # on a cold H200 (2026-12-17) a variant took 44 s to init and prefill and 25 s to compile,
   # so 92 s per variant cut it before its timed chunks.

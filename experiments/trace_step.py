@@ -20,6 +20,7 @@ one (BENCHMARKS.md), so only the kernels' own lengths, not the gaps between them
 from __future__ import annotations
 
 import argparse
+import bisect
 import glob
 import gzip
 import json
@@ -66,6 +67,20 @@ def busy_ns(events: list[dict]) -> float:
     return total
 
 
+def d2h_waits_us(events: list[dict]) -> list[float]:
+    """For each device-to-host copy, the time until the next kernel starts on any line: the host
+    reading the copy back before it launches more work (in a trace, where launches are slower)."""
+    starts = sorted(e["start_ns"] for e in events)
+    waits = []
+    for e in events:
+        if e["name"] == "MemcpyD2H":
+            end = e["start_ns"] + e["dur_ns"]
+            later = starts[bisect.bisect_left(starts, end):]
+            if later:
+                waits.append((later[0] - end) / 1e3)
+    return waits
+
+
 def kind(name: str) -> str:
     """A kernel's kind, from the names XLA and the CUDA libraries give kernels."""
     if name.startswith("gemm_fusion") or name.startswith("triton"):
@@ -91,6 +106,7 @@ def summarize(events: list[dict], per: int, top: int) -> dict:
         by_kind.setdefault(kind(e["name"]), []).append(e["dur_ns"])
     largest = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]
     durations = sorted(e["dur_ns"] for e in events)
+    waits = d2h_waits_us(events)
     return {
         # Under CUDA graphs the profiler gives graph nodes lines of their own: not streams.
         "kernels": len(events), "kernels_per_step": len(events) / per, "trace_lines": len({e["stream"] for e in events}),
@@ -99,6 +115,8 @@ def summarize(events: list[dict], per: int, top: int) -> dict:
         "busy_fraction": busy_ns(events) / wall if wall else 0.0,
         # A while loop of unknown length that stays on the host reads its predicate back at each trip.
         "d2h_copies_per_step": sum(e["name"] == "MemcpyD2H" for e in events) / per,
+        "d2h_wait_ms_per_step": sum(waits) / per / 1e3,
+        "d2h_wait_us_median": sorted(waits)[len(waits) // 2] if waits else 0.0,
         "kernel_us": {"median": durations[len(durations) // 2] / 1e3, "p90": durations[int(0.9 * len(durations))] / 1e3,
                       "mean": sum(durations) / len(durations) / 1e3},
         "by_kind": {k: {"count_per_step": len(d) / per, "total_ms_per_step": sum(d) / per / 1e6}
@@ -142,8 +160,8 @@ def main(argv=None) -> int:
         return jax.lax.scan(lambda s, b: (trainer.sac.update_many(s, b, key)[0], None), sac_state, batches)[0]
 
     def env_steps(env_state, actions):
-        return jax.lax.scan(lambda e, _: (jax.vmap(trainer.env.step)(e, actions), None), env_state, None,
-                            length=args.steps)[0]
+        return trainer.env_loop(lambda e, _: (jax.vmap(trainer.env.step)(e, actions), None), env_state,
+                                args.steps)[0]  # as the chunk loops over env steps
 
     # Arguments, not closures, so that the batches do not become constants of the program.
     programs = {"chunk": (trainer.chunk, (state,)), "env": (env_steps, (state.env_state, zeros)),
@@ -179,14 +197,14 @@ def main(argv=None) -> int:
 def print_report(title: str, report: dict, top: int) -> None:
     print(f"{title}: per training step, i.e. a chunk's step, its env step alone, its updates alone")
     print(f"{'program':<8} {'kernel ms':>9} {'busy ms':>8} {'kernels':>8} {'median µs':>10} {'traced wall ms':>15} "
-          f"{'D2H copies':>10}")
+          f"{'D2H copies':>10} {'wait after them ms':>18}")
     for name, r in report["programs"].items():
         if not r.get("kernels"):
             print(f"{name:<8} no GPU kernels in the trace")
             continue
         print(f"{name:<8} {r['kernel_sum_ms_per_step']:>9.3f} {r['busy_ms_per_step']:>8.3f} {r['kernels_per_step']:>8.0f} "
               f"{r['kernel_us']['median']:>10.2f} {r['traced_wall_ms_per_step']:>15.3f} "
-              f"{r.get('d2h_copies_per_step', float('nan')):>10.1f}")
+              f"{r.get('d2h_copies_per_step', float('nan')):>10.1f} {r.get('d2h_wait_ms_per_step', float('nan')):>18.3f}")
     for name, r in report["programs"].items():
         kinds = list(r.get("by_kind", {}).items())
         for k, v in kinds[:top]:

@@ -61,9 +61,14 @@ class Config:
     solver_loop: str = _f("while", "MJX's Newton loop: while | fixed (a loop of solver_iterations trips) | unrolled "
                                    "(those trips and their line searches inlined)")
     cholesky: str = _f("library", "MJX's dense factorisations: library (jax.scipy) | inline (written out as "
-                                  "scalar arithmetic XLA can fuse; walker2d only, and on a GPU only with "
-                                  "--no-gpu-graphs: under the graphs XLA fails, BENCHMARKS.md)")
+                                  "scalar arithmetic XLA can fuse; walker2d only; under the GPU graphs only "
+                                  "with --solver-loop fixed or unrolled: with the while loop XLA fails, "
+                                  "BENCHMARKS.md)")
     substeps: str = _f("scan", "the physics substeps of an env step: scan (a loop, as brax) | unrolled")
+    env_loops: str = _f("auto", "the loops over env steps (prefill, a chunk's steps, evaluation): scan (of known "
+                                "length, which the GPU graphs unroll) | device (length hidden from XLA, so a "
+                                "graph records the loop once) | auto (device where the env step records "
+                                "whole: GPU graphs, --cholesky inline, --solver-loop fixed or unrolled)")
     actor_lr: float = _f(6e-4, "classical actor learning rate")
     critic_lr: float = _f(6e-4, "critic learning rate")
     alpha_lr: float = _f(6e-4, "entropy temperature learning rate")

@@ -15,11 +15,22 @@ Scheduling reorders GPU work; it is not meant to change what is computed. That c
 checked bit for bit on a GPU: there a chunk of training steps rerun from the same state differs
 already under XLA's defaults. The evidence is learning: 1M steps under these options reached
 the returns of earlier runs (BENCHMARKS.md).
+
+A loop stays on the host when its body holds a call XLA cannot record: MJX's Newton while loop
+does, with cuSOLVER's Cholesky and cuBLAS's triangular solves, and so it reads its predicate
+back and waits for it at every trip (20 device-to-host copies per walker2d step in an H200
+trace). With `--cholesky inline` and a Newton loop of fixed length the whole env step records.
+Then the loops over env steps (the prefill, a chunk's steps, an evaluation's episode, a run's
+chunks) would be unrolled into graphs of 64 to 1000 env steps and their updates, hundreds of
+thousands of nodes, while a loop of unknown length recorded inside an unrolled one is refused
+by XLA. `scan` with `hide_length` runs those loops as while loops whose length XLA cannot see:
+each records once, as a loop on the device.
 """
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 # XLA's default command types plus loops and conditionals: the value replaces the default list
 # (tests/test_graphs.py checks it against this jaxlib's defaults).
@@ -37,3 +48,48 @@ def compiler_options(enabled: bool, backend: str | None = None) -> dict:
     if enabled and (backend or jax.default_backend()) == "gpu":
         return dict(CONCURRENT_GRAPHS)
     return {}
+
+
+ENV_LOOPS = ("auto", "scan", "device")
+
+
+def device_env_loops(config, backend: str | None = None) -> bool:
+    """Whether the loops over env steps hide their length from XLA (config.env_loops; "auto":
+    where the graphs are on and the env step records whole, i.e. no Newton while loop and no
+    library factorisation in it)."""
+    if config.env_loops != "auto":
+        return config.env_loops == "device"
+    return (bool(compiler_options(config.gpu_graphs, backend)) and config.cholesky == "inline"
+            and config.solver_loop != "while")
+
+
+def scan(body, init, length: int, hide_length: bool, xs=None):
+    """``jax.lax.scan(body, init, xs, length)``; with ``hide_length`` the same trips as a while
+    loop whose bound passes an optimization barrier, so XLA finds no trip count to unroll by.
+    Rows of ``xs`` are read and rows of the outputs written by selecting on the trip's index, not
+    by dynamic slices: XLA records a slice whose offset moves with the trip only into a loop it
+    unrolls."""
+    if not hide_length:
+        return jax.lax.scan(body, init, xs, length=length)
+    rows = jnp.arange(length)
+
+    def at(i, a):  # the exact row: every other row selects to zero
+        hit = (rows == i).reshape((length,) + (1,) * (a.ndim - 1))
+        return jnp.sum(jnp.where(hit, a, jnp.zeros((), a.dtype)), axis=0, dtype=a.dtype)
+
+    def put(i, a, v):
+        return jnp.where((rows == i).reshape((length,) + (1,) * v.ndim), v[None], a)
+
+    x_at = lambda i: None if xs is None else jax.tree_util.tree_map(lambda a: at(i, a), xs)  # noqa: E731
+    y_shapes = jax.eval_shape(lambda c: body(c, None if xs is None else jax.tree_util.tree_map(lambda a: a[0], xs))[1],
+                              init)
+    ys = jax.tree_util.tree_map(lambda s: jnp.zeros((length, *s.shape), s.dtype), y_shapes)
+
+    def trip(loop):
+        i, bound, carry, ys = loop
+        carry, y = body(carry, x_at(i))
+        return i + 1, bound, carry, jax.tree_util.tree_map(lambda a, v: put(i, a, v), ys, y)
+
+    bound = jax.lax.optimization_barrier(jnp.int32(length))
+    _, _, carry, ys = jax.lax.while_loop(lambda loop: loop[0] < loop[1], trip, (jnp.int32(0), bound, init, ys))
+    return carry, ys

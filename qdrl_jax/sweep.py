@@ -110,7 +110,7 @@ def segment_fn(trainer, length: int, masked: bool = True):
 
     def segment(state, n_active):
         if not masked:
-            return jax.lax.scan(lambda s, _: trainer.chunk(s), state, None, length=length)
+            return trainer.env_loop(lambda s, _: trainer.chunk(s), state, length)
         _, out_shape = jax.eval_shape(trainer.chunk, state)
 
         def skip(s):
@@ -119,7 +119,7 @@ def segment_fn(trainer, length: int, masked: bool = True):
         def body(s, i):
             return jax.lax.cond(i < n_active, trainer.chunk, skip, s)
 
-        return jax.lax.scan(body, state, jnp.arange(length))
+        return trainer.env_loop(body, state, length, jnp.arange(length))
 
     return segment
 

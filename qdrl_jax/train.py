@@ -20,7 +20,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from qdrl_jax import envs, normalization, replay
+from qdrl_jax import envs, graphs, normalization, replay
 from qdrl_jax.config import ENV_DEFAULTS, Config
 from qdrl_jax.sac import SACState, make_sac
 
@@ -56,6 +56,7 @@ class Trainer(NamedTuple):
     prefill_steps: int  # vectorised steps of random actions in init
     env: Any
     sac: Any
+    env_loop: Callable  # (body, init, length, xs=None) -> scan's (carry, ys), as the loops of env steps compile
 
 
 def all_finite(tree) -> jax.Array:
@@ -97,6 +98,10 @@ def make_train(config: Config) -> Trainer:
     prefill_steps, num_chunks = schedule(config)
     n = config.num_envs
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+    hide_length = graphs.device_env_loops(config)  # each loop of env steps, as qdrl_jax/graphs.py says
+
+    def env_loop(body, init, length, xs=None):
+        return graphs.scan(body, init, length, hide_length, xs)
 
     def transition(env_state, action, next_state) -> replay.Transition:
         return replay.Transition(
@@ -145,10 +150,10 @@ def make_train(config: Config) -> Trainer:
             episodes=jnp.int32(0),
         )
         if not config.overlap_env_step:
-            return jax.lax.scan(prefill_step, state, None, length=prefill_steps)[0]
+            return env_loop(prefill_step, state, prefill_steps)[0]
         # The last prefill step's transitions are held back, as every train step's are (schedule
         # gives this mode at least one prefill step); the first updates see all the prefill's.
-        state, _ = jax.lax.scan(prefill_step, state, None, length=prefill_steps - 1)
+        state, _ = env_loop(prefill_step, state, prefill_steps - 1)
         state, _, pending = advance(*random_action(state))
         return OverlapTrainState(**{f.name: getattr(state, f.name) for f in dataclasses.fields(state)}, pending=pending)
 
@@ -177,7 +182,7 @@ def make_train(config: Config) -> Trainer:
         return state.replace(sac=learner.replace(obs_stats=state.sac.obs_stats)), (episodes, losses)
 
     def chunk(state: TrainState):
-        state, (episodes, losses) = jax.lax.scan(train_step, state, None, length=config.steps_per_chunk)
+        state, (episodes, losses) = env_loop(train_step, state, config.steps_per_chunk)
         state = state.replace(chunk=state.chunk + 1)
         out = {"episodes": episodes, "losses": jax.tree_util.tree_map(jnp.mean, losses),
                "env_steps": state.env_steps, "best_return": state.best_return,
@@ -207,17 +212,18 @@ def make_train(config: Config) -> Trainer:
             return (env_state, alive, ret, vel, length), None
 
         carry = (env_state, jnp.ones(config.eval_episodes), zeros, zeros, zeros)
-        (_, _, ret, vel, length), _ = jax.lax.scan(step, carry, None, length=config.episode_length)
+        (_, _, ret, vel, length), _ = env_loop(step, carry, config.episode_length)
         return {"return": ret, "forward_velocity": vel, "length": length}
 
     def train(rng, hparams=None):
         k_train, k_eval = jax.random.split(rng)
         state = init(k_train, hparams)
-        state, outs = jax.lax.scan(lambda s, _: chunk(s), state, None, length=num_chunks)
+        state, outs = env_loop(lambda s, _: chunk(s), state, num_chunks)
         return state, outs, evaluate(state, k_eval)
 
     return Trainer(config=config, init=init, chunk=chunk, evaluate=evaluate, evaluate_policy=evaluate_policy,
-                   train=train, num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac)
+                   train=train, num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac,
+                   env_loop=env_loop)
 
 
 def main(argv=None) -> int:

@@ -69,6 +69,10 @@ def _validate_step_options(config: Config, backend: str | None) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be one of {', '.join(choices)}, got {value!r}")
         if config.env == "point" and value != choices[0]:
             raise ConfigError(f"--{name.replace('_', '-')} {value} sets how MJX steps; the point env has no MJX")
+    from qdrl_jax.graphs import ENV_LOOPS
+
+    if config.env_loops not in ENV_LOOPS:
+        raise ConfigError(f"--env-loops must be one of {', '.join(ENV_LOOPS)}, got {config.env_loops!r}")
     if config.cholesky == "inline" and config.env != "walker2d":
         raise ConfigError(f"--cholesky inline writes out factorisations of up to {MAX_INLINE_SIZE} rows, for "
                           f"walker2d; {config.env}'s are larger: use --cholesky library")
@@ -83,6 +87,12 @@ def _validate_step_options(config: Config, backend: str | None) -> None:
         raise ConfigError("--cholesky inline fails under concurrent CUDA graphs on the GPU with MJX's Newton while "
                           "loop (XLA: \"command executor can be recorded into the command buffer at most once\"): "
                           "add --solver-loop fixed or --no-gpu-graphs, or use --cholesky library")
+    if (config.cholesky == "inline" and config.env_loops == "scan" and config.gpu_graphs
+            and _backend(backend) == "gpu"):
+        # The env step then records whole, and the graphs unroll every loop of env steps into
+        # itself (qdrl_jax/graphs.py): on an H200 (2026-12-17) such a run showed nothing in 480 s.
+        raise ConfigError("--env-loops scan with --cholesky inline under the GPU graphs unrolls whole chunks and "
+                          "evaluations into graphs: use --env-loops device (or auto)")
 
 
 def _backend(backend: str | None) -> str:

@@ -1,5 +1,6 @@
 """The GPU graph options: chosen only on a GPU, and the very settings the benchmarks set as flags."""
 
+import dataclasses
 import glob
 import os
 import subprocess
@@ -56,3 +57,60 @@ def test_options_equal_the_measured_flags(tmp_path):
     from_options = debug_options(tmp_path, "options", "")
     assert any("CONCURRENT" in line for line in from_flags)
     assert from_options == from_flags
+
+
+def _body(carry, x):
+    carry = jnp.sin(carry) * 1.1 + (0.3 if x is None else x)
+    return carry, {"sum": carry.sum(), "head": carry[:2]}
+
+
+def _whiles(compiled_text: str) -> list[str]:
+    return [line for line in compiled_text.splitlines() if " while(" in line]
+
+
+@pytest.mark.parametrize("with_xs", [False, True])
+def test_hidden_length_scan_is_scan_without_a_trip_count(with_xs):
+    """The same trips, bit for bit, and XLA no longer knows the loop's length: the property the GPU
+    graphs need in order not to unroll it (qdrl_jax/graphs.py)."""
+    init, xs = jnp.linspace(0.0, 1.0, 8), (jnp.arange(5.0) / 7 if with_xs else None)
+    plain = jax.jit(lambda c: graphs.scan(_body, c, 5, False, xs))
+    hidden = jax.jit(lambda c: graphs.scan(_body, c, 5, True, xs))
+    for a, b in zip(jax.tree_util.tree_leaves(plain(init)), jax.tree_util.tree_leaves(hidden(init))):
+        assert a.shape == b.shape and jnp.array_equal(a, b)
+    hidden_text = hidden.lower(init).compile().as_text()
+    (plain_loop,) = _whiles(plain.lower(init).compile().as_text())
+    (hidden_loop,) = _whiles(hidden_text)
+    assert '"known_trip_count":{"n":"5"}' in plain_loop
+    assert "known_trip_count" not in hidden_loop
+    assert "dynamic-slice" not in hidden_text and "dynamic-update-slice" not in hidden_text  # rows by select
+
+
+def test_env_loops_hide_their_length_where_the_env_step_records_whole():
+    from qdrl_jax.config import Config
+
+    step = Config(env="walker2d", cholesky="inline", solver_loop="fixed")
+    assert graphs.device_env_loops(step, backend="gpu")
+    assert graphs.device_env_loops(dataclasses.replace(step, solver_loop="unrolled"), backend="gpu")
+    assert not graphs.device_env_loops(dataclasses.replace(step, solver_loop="while"), backend="gpu")
+    assert not graphs.device_env_loops(dataclasses.replace(step, cholesky="library"), backend="gpu")
+    assert not graphs.device_env_loops(dataclasses.replace(step, gpu_graphs=False), backend="gpu")
+    assert not graphs.device_env_loops(step, backend="cpu")
+    assert graphs.device_env_loops(Config(env_loops="device"), backend="cpu")
+    assert not graphs.device_env_loops(dataclasses.replace(step, env_loops="scan"), backend="gpu")
+
+
+def test_device_env_loops_train_as_the_scans_do():
+    """On the CPU the hidden-length loops are the scans' computation: prefill, chunks and an
+    evaluation give bit-identical states and outputs."""
+    from qdrl_jax.train import make_train, with_env_defaults
+    from qdrl_jax.config import Config
+
+    results = []
+    for loops in ("scan", "device"):
+        config = with_env_defaults(Config(), {"env": "point", "env_loops": loops, "total_steps": 1300,
+                                              "steps_per_chunk": 10, "learning_starts": 256})
+        trainer = make_train(config)
+        state, outs, final = jax.jit(trainer.train)(jax.random.PRNGKey(3))
+        results.append(jax.tree_util.tree_leaves((state, outs, final)))
+    for a, b in zip(*results):
+        assert a.shape == b.shape and jnp.array_equal(a, b, equal_nan=True)

@@ -64,7 +64,7 @@ def test_bad_config_is_one_line_and_exit_2(flags, message, capsys):
     assert not os.path.exists("/nonexistent/never-written")
 
 
-def test_inline_cholesky_is_refused_only_under_gpu_graphs_on_a_gpu():
+def test_inline_cholesky_under_gpu_graphs_needs_a_fixed_newton_loop_and_device_env_loops():
     """On an H100 the inline factorisations under concurrent graphs stop the first program with an
     XLA INTERNAL error (BENCHMARKS.md); without the graphs, or off the GPU, the config stands."""
     inline = with_env_defaults(Config(), {"env": "walker2d", "cholesky": "inline"})
@@ -75,6 +75,11 @@ def test_inline_cholesky_is_refused_only_under_gpu_graphs_on_a_gpu():
     validate(dataclasses.replace(inline, cholesky="library"), backend="gpu")
     for loop in ("fixed", "unrolled"):  # no Newton loop of unknown length inside the unrolled loops
         validate(dataclasses.replace(inline, solver_loop=loop), backend="gpu")
+        with pytest.raises(ConfigError, match="--env-loops device"):  # whole chunks unrolled into graphs
+            validate(dataclasses.replace(inline, solver_loop=loop, env_loops="scan"), backend="gpu")
+        validate(dataclasses.replace(inline, solver_loop=loop, env_loops="scan"), backend="cpu")
+    with pytest.raises(ConfigError, match="--env-loops must be one of auto, scan, device"):
+        validate(dataclasses.replace(inline, env_loops="host"), backend="cpu")
 
 
 def test_statevector_memory_estimate_refuses_with_numbers():
