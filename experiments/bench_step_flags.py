@@ -68,8 +68,8 @@ VARIANTS = {
     "graphs-unrolled-solver": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled"}),
     # MJX's 28 Cholesky factorisations per walker2d step written out as scalar arithmetic: no
     # cuSOLVER call (196 kernels, 0.378 ms per env step in the H200's trace; qdrl_jax/cholesky.py).
-    # Under the graphs its init stopped with an XLA INTERNAL error on an H100 (BENCHMARKS.md), so
-    # validate refuses the combination; these two entries stay to reproduce it.
+    # With MJX's Newton while loop, under the graphs its init stopped with an XLA INTERNAL error on
+    # an H100 (BENCHMARKS.md), so validate refuses the combination; this entry stays to reproduce it.
     "graphs-inline-cholesky": ("", {"gpu_graphs": True}, {"cholesky": "inline"}),
     "graphs-unrolled-inline": ("", {"gpu_graphs": True}, {"solver_loop": "unrolled", "cholesky": "inline"}),
     # Under the library Cholesky MJX's Newton loop stays on the host (XLA cannot record cuSOLVER's
@@ -94,7 +94,7 @@ VARIANTS = {
                    {"substeps": "unrolled"}),
 }
 
-FAIL_ON_GPU = ("graphs-inline-cholesky", "graphs-unrolled-inline")  # the XLA error above
+FAIL_ON_GPU = ("graphs-inline-cholesky",)  # the XLA error above
 
 PARTS = ("chunk", "updates", "env")
 

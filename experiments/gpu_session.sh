@@ -223,6 +223,7 @@ candidates() {  # the step options beside the product's step on one machine, tim
 inline_graphs() {  # the inline Cholesky with the Newton loop of fixed length or gone (the env step then
   # records whole, and --env-loops auto hides the lengths of the loops over env steps), beside the
   # three options without it and the fixed Newton loop alone; timing only; logs and HLO as candidates'.
+  # Most wanted first: at 59 to 98 s a variant (H100, 2026-12-17) the last may be cut.
   local logs; logs=$(mktemp -d)
   timeout ${INLINE_GRAPHS_S:-575} python3 experiments/bench_step_flags.py --no-bits --timeout ${VARIANT_S:-150} \
     --out "$out/step_flags_inline.json" --save-hlo --log-dir "$logs" \
@@ -232,7 +233,7 @@ inline_graphs() {  # the inline Cholesky with the Newton loop of fixed length or
 }
 inline_brax() {  # all_brax with the env step recorded whole (inline_graphs' graphs-all-fixed-inline) at
   # 1M steps. On an H200 (2026-12-17), before --env-loops, 600k steps of it printed nothing in 480 s.
-  ENV_OPTIONS=${ENV_OPTIONS:-'{"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}'} \
+  ENV_OPTIONS=${INLINE_ENV_OPTIONS:-'{"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}'} \
   BRAX_JSON=brax_inline all_brax
 }
 overlap_step() {  # on a cold H200 (2026-12-17) a variant took 44 s to init and prefill and 25 s to compile,

@@ -68,8 +68,9 @@ def busy_ns(events: list[dict]) -> float:
 
 
 def d2h_waits_us(events: list[dict]) -> list[float]:
-    """For each device-to-host copy, the time until the next kernel starts on any line: the host
-    reading the copy back before it launches more work (in a trace, where launches are slower)."""
+    """For each device-to-host copy, the time until the next event (kernel or copy) starts on any
+    line after the copy ends: the host reading the copy back before it launches more work (in a
+    trace, where launches are slower; work that started during the copy is not counted)."""
     starts = sorted(e["start_ns"] for e in events)
     waits = []
     for e in events:

@@ -62,10 +62,11 @@ class Config:
                                    "(those trips and their line searches inlined)")
     cholesky: str = _f("library", "MJX's dense factorisations: library (jax.scipy) | inline (written out as "
                                   "scalar arithmetic XLA can fuse; walker2d only; under the GPU graphs only "
-                                  "with --solver-loop fixed or unrolled: with the while loop XLA fails, "
-                                  "BENCHMARKS.md)")
+                                  "with --solver-loop fixed or unrolled, as with the while loop XLA fails "
+                                  "(BENCHMARKS.md), and not with --env-loops scan)")
     substeps: str = _f("scan", "the physics substeps of an env step: scan (a loop, as brax) | unrolled")
-    env_loops: str = _f("auto", "the loops over env steps (prefill, a chunk's steps, evaluation): scan (of known "
+    env_loops: str = _f("auto", "the loops over env steps (prefill, a chunk's steps, evaluation, a run's or "
+                                "a sweep segment's chunks): scan (of known "
                                 "length, which the GPU graphs unroll) | device (length hidden from XLA, so a "
                                 "graph records the loop once) | auto (device where the env step records "
                                 "whole: GPU graphs, --cholesky inline, --solver-loop fixed or unrolled)")

@@ -23,8 +23,9 @@ trace). With `--cholesky inline` and a Newton loop of fixed length the whole env
 Then the loops over env steps (the prefill, a chunk's steps, an evaluation's episode, a run's
 chunks) would be unrolled into graphs of 64 to 1000 env steps and their updates, hundreds of
 thousands of nodes, while a loop of unknown length recorded inside an unrolled one is refused
-by XLA. `scan` with `hide_length` runs those loops as while loops whose length XLA cannot see:
-each records once, as a loop on the device.
+by XLA (read in XLA's source). `scan` with `hide_length` runs those loops as while loops whose
+length XLA cannot see, so that each should record once, as a loop on the device (checked in
+XLA:CPU's HLO; on a GPU not yet run).
 """
 
 from __future__ import annotations
@@ -71,18 +72,30 @@ def scan(body, init, length: int, hide_length: bool, xs=None):
     unrolls."""
     if not hide_length:
         return jax.lax.scan(body, init, xs, length=length)
+    for a in jax.tree_util.tree_leaves(xs):
+        if a.shape[:1] != (length,):
+            raise ValueError(f"scan: xs rows {a.shape[:1]} do not match length {length}")
     rows = jnp.arange(length)
 
-    def at(i, a):  # the exact row: every other row selects to zero
-        hit = (rows == i).reshape((length,) + (1,) * (a.ndim - 1))
-        return jnp.sum(jnp.where(hit, a, jnp.zeros((), a.dtype)), axis=0, dtype=a.dtype)
+    def hit(i, ndim):
+        return (rows == i).reshape((length,) + (1,) * ndim)
+
+    def at(i, a):  # the row's exact bits: every other row selects to zero before the sum
+        if a.dtype == jnp.bool_:
+            return jnp.any(hit(i, a.ndim - 1) & a, axis=0)
+        if jnp.issubdtype(a.dtype, jnp.complexfloating):
+            raise TypeError("scan with hide_length reads no complex xs")
+        bits = a if jnp.issubdtype(a.dtype, jnp.integer) else jax.lax.bitcast_convert_type(
+            a, jnp.dtype(f"uint{8 * a.dtype.itemsize}"))
+        row = jnp.sum(jnp.where(hit(i, a.ndim - 1), bits, jnp.zeros((), bits.dtype)), axis=0, dtype=bits.dtype)
+        return row if bits is a else jax.lax.bitcast_convert_type(row, a.dtype)
 
     def put(i, a, v):
-        return jnp.where((rows == i).reshape((length,) + (1,) * v.ndim), v[None], a)
+        return jnp.where(hit(i, jnp.ndim(v)), jnp.asarray(v, a.dtype)[None], a)
 
     x_at = lambda i: None if xs is None else jax.tree_util.tree_map(lambda a: at(i, a), xs)  # noqa: E731
-    y_shapes = jax.eval_shape(lambda c: body(c, None if xs is None else jax.tree_util.tree_map(lambda a: a[0], xs))[1],
-                              init)
+    x_shape = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), xs)
+    y_shapes = jax.eval_shape(lambda c, x: body(c, x)[1], init, x_shape)
     ys = jax.tree_util.tree_map(lambda s: jnp.zeros((length, *s.shape), s.dtype), y_shapes)
 
     def trip(loop):

@@ -104,9 +104,10 @@ def plan(config: Config, grid: dict[str, list[float]], seeds: list[int]) -> list
 
 
 def segment_fn(trainer, length: int, masked: bool = True):
-    """``length`` chunks as one scan. With ``masked``, chunks at index >= n_active are skipped, so a
-    shorter last segment reuses the same compiled program (n_active is not vmapped, so the cond
-    stays a branch); without it n_active is ignored and XLA sees the plain scan of chunks."""
+    """``length`` chunks as one loop (the trainer's env_loop: a scan, or one of hidden length). With
+    ``masked``, chunks at index >= n_active are skipped, so a shorter last segment reuses the same
+    compiled program (n_active is not vmapped, so the cond stays a branch); without it n_active is
+    ignored and XLA sees the plain loop of chunks."""
 
     def segment(state, n_active):
         if not masked:

@@ -86,13 +86,14 @@ def _validate_step_options(config: Config, backend: str | None) -> None:
         # run). A Newton loop of fixed length is unrolled with the loops around it.
         raise ConfigError("--cholesky inline fails under concurrent CUDA graphs on the GPU with MJX's Newton while "
                           "loop (XLA: \"command executor can be recorded into the command buffer at most once\"): "
-                          "add --solver-loop fixed or --no-gpu-graphs, or use --cholesky library")
+                          "add --solver-loop fixed (or unrolled) or --no-gpu-graphs, or use --cholesky library")
     if (config.cholesky == "inline" and config.env_loops == "scan" and config.gpu_graphs
             and _backend(backend) == "gpu"):
-        # The env step then records whole, and the graphs unroll every loop of env steps into
-        # itself (qdrl_jax/graphs.py): on an H200 (2026-12-17) such a run showed nothing in 480 s.
-        raise ConfigError("--env-loops scan with --cholesky inline under the GPU graphs unrolls whole chunks and "
-                          "evaluations into graphs: use --env-loops device (or auto)")
+        # The env step then records whole, and the graphs would unroll every loop of env steps
+        # into themselves (qdrl_jax/graphs.py, inferred): on an H200 (2026-12-17) such a run
+        # showed nothing in 480 s.
+        raise ConfigError("--env-loops scan with --cholesky inline under the GPU graphs would unroll whole chunks "
+                          "and evaluations into graphs: use --env-loops device (or auto)")
 
 
 def _backend(backend: str | None) -> str:

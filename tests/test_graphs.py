@@ -85,6 +85,26 @@ def test_hidden_length_scan_is_scan_without_a_trip_count(with_xs):
     assert "dynamic-slice" not in hidden_text and "dynamic-update-slice" not in hidden_text  # rows by select
 
 
+def test_hidden_length_scan_reads_and_writes_rows_exactly():
+    """Rows of every dtype come back bit for bit (-0.0 and NaN included), and no trips is a scan's
+    no trips."""
+    xs = {"f": jnp.array([1.5, -0.0, jnp.nan, -2.0]), "i": jnp.array([3, -1, 7, 0], jnp.int32),
+          "b": jnp.array([True, False, True, False])}
+
+    def body(carry, x):
+        return carry + 1, {"f": x["f"], "i": x["i"] * 2, "b": ~x["b"], "scalar": 2.0}
+
+    for length, rows in ((4, xs), (0, jax.tree_util.tree_map(lambda a: a[:0], xs))):
+        want = jax.lax.scan(body, jnp.int32(0), rows, length=length)
+        got = jax.jit(lambda r: graphs.scan(body, jnp.int32(0), length, True, r))(rows)
+        for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
+            assert a.dtype == b.dtype and a.shape == b.shape
+            assert jnp.array_equal(jax.lax.bitcast_convert_type(a, jnp.uint32) if a.dtype == jnp.float32 else a,
+                                   jax.lax.bitcast_convert_type(b, jnp.uint32) if b.dtype == jnp.float32 else b)
+    with pytest.raises(ValueError, match="do not match length"):
+        graphs.scan(body, jnp.int32(0), 3, True, xs)
+
+
 def test_env_loops_hide_their_length_where_the_env_step_records_whole():
     from qdrl_jax.config import Config
 
@@ -107,8 +127,10 @@ def test_device_env_loops_train_as_the_scans_do():
 
     results = []
     for loops in ("scan", "device"):
-        config = with_env_defaults(Config(), {"env": "point", "env_loops": loops, "total_steps": 1300,
-                                              "steps_per_chunk": 10, "learning_starts": 256})
+        config = with_env_defaults(Config(), {"env": "point", "env_loops": loops, "total_steps": 200,
+                                              "num_envs": 4, "batch_size": 16, "updates_per_step": 1,
+                                              "steps_per_chunk": 5, "learning_starts": 64, "eval_episodes": 2,
+                                              "hidden": (8,), "buffer_size": 256})
         trainer = make_train(config)
         state, outs, final = jax.jit(trainer.train)(jax.random.PRNGKey(3))
         results.append(jax.tree_util.tree_leaves((state, outs, final)))
