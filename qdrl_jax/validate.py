@@ -83,7 +83,7 @@ def _validate_step_options(config: Config, backend: str | None) -> None:
         # no library call left in its body, MJX's Newton loop, of unknown length, records into the
         # graph as a while node inside the loops the graphs unroll, once per unrolled trip under one
         # record id, which XLA's CommandExecutor::RecordCreate rejects (read in XLA's source, not
-        # run). A Newton loop of fixed length is unrolled with the loops around it.
+        # run). A Newton loop of fixed length is unrolled into the graph instead.
         raise ConfigError("--cholesky inline fails under concurrent CUDA graphs on the GPU with MJX's Newton while "
                           "loop (XLA: \"command executor can be recorded into the command buffer at most once\"): "
                           "add --solver-loop fixed (or unrolled) or --no-gpu-graphs, or use --cholesky library")
