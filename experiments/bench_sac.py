@@ -53,6 +53,14 @@ def env_options_for_ours(options: dict):
         envs.make = make
 
 
+def split_env_options(options: dict) -> tuple[dict, dict]:
+    """(the step options, which are Config fields as the CLI's flags set them, so validate checks
+    them and the JSON records them with the config; the rest, e.g. ls_iterations, which reach the
+    envs through env_options_for_ours)."""
+    step = {k: v for k, v in options.items() if k in envs.STEP_CHOICES}
+    return step, {k: v for k, v in options.items() if k not in step}
+
+
 def device_name() -> str:
     return jax.devices()[0].device_kind
 
@@ -146,10 +154,7 @@ def speedups(result: dict, theirs: dict) -> dict:
 def mode_brax(args) -> dict:
     # --overrides reach ours only, for implementation knobs such as update_unroll.
     env_options = json.loads(args.env_options)
-    # The step options are Config fields (as the CLI's flags set them, checked and recorded with the
-    # config); the rest, e.g. ls_iterations, reach the envs through env_options_for_ours.
-    step_options = {k: v for k, v in env_options.items() if k in envs.STEP_CHOICES}
-    other_options = {k: v for k, v in env_options.items() if k not in envs.STEP_CHOICES}
+    step_options, other_options = split_env_options(env_options)
     config = brax_mode_config(args.steps, {**json.loads(args.overrides), **step_options})
     validate(config)  # the CLI's checks, e.g. the inline Cholesky under GPU graphs
     result = {"brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config),

@@ -109,19 +109,16 @@ def build(name: str, env_name: str, steps: int):
     """(config, jit compiler options, trainer) of a variant, its XLA flags aside (read at start-up)."""
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    from bench_sac import BRAX_CONFIG, env_options_for_ours  # (experiments/, the script's own folder)
-    from qdrl_jax import envs, graphs, train
+    from bench_sac import BRAX_CONFIG, env_options_for_ours, split_env_options  # (experiments/, the script's own folder)
+    from qdrl_jax import graphs, train
     from qdrl_jax.config import Config
 
     # walker2d: brax's notebook config; other envs: their defaults. A small replay for both.
     settings = {**BRAX_CONFIG, **SMALL_REPLAY} if env_name == "walker2d" else SMALL_REPLAY
-    # The step options are Config fields, as the CLI sets them (env_loops' "auto" reads them); the
-    # other env options reach the envs through the envs.make patch.
-    options = env_options(name)
-    step_options = {k: v for k, v in options.items() if k in envs.STEP_CHOICES}
+    step_options, other_options = split_env_options(env_options(name))  # env_loops' "auto" reads the first
     config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
                                                 **settings, **VARIANTS[name][1], **step_options})
-    with env_options_for_ours({k: v for k, v in options.items() if k not in step_options}):  # make_train builds its envs
+    with env_options_for_ours(other_options):  # make_train builds its envs
         trainer = train.make_train(config)
     return config, graphs.compiler_options(config.gpu_graphs), trainer
 

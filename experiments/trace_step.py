@@ -76,9 +76,9 @@ def d2h_waits_us(events: list[dict]) -> list[float]:
     for e in events:
         if e["name"] == "MemcpyD2H":
             end = e["start_ns"] + e["dur_ns"]
-            later = starts[bisect.bisect_left(starts, end):]
-            if later:
-                waits.append((later[0] - end) / 1e3)
+            following = bisect.bisect_left(starts, end)
+            if following < len(starts):
+                waits.append((starts[following] - end) / 1e3)
     return waits
 
 

@@ -76,8 +76,8 @@ def _validate_step_options(config: Config, backend: str | None) -> None:
     if config.cholesky == "inline" and config.env != "walker2d":
         raise ConfigError(f"--cholesky inline writes out factorisations of up to {MAX_INLINE_SIZE} rows, for "
                           f"walker2d; {config.env}'s are larger: use --cholesky library")
-    if (config.cholesky == "inline" and config.solver_loop == "while" and config.gpu_graphs
-            and _backend(backend) == "gpu"):
+    inline_under_graphs = config.cholesky == "inline" and config.gpu_graphs and _backend(backend) == "gpu"
+    if inline_under_graphs and config.solver_loop == "while":
         # Measured on an H100 (jax 0.11.2, 2026-12-17; BENCHMARKS.md): the first program run under
         # concurrent graphs stops with an XLA INTERNAL error, so refuse before a lease is spent. With
         # no library call left in its body, MJX's Newton loop, of unknown length, records into the
@@ -87,8 +87,7 @@ def _validate_step_options(config: Config, backend: str | None) -> None:
         raise ConfigError("--cholesky inline fails under concurrent CUDA graphs on the GPU with MJX's Newton while "
                           "loop (XLA: \"command executor can be recorded into the command buffer at most once\"): "
                           "add --solver-loop fixed (or unrolled) or --no-gpu-graphs, or use --cholesky library")
-    if (config.cholesky == "inline" and config.env_loops == "scan" and config.gpu_graphs
-            and _backend(backend) == "gpu"):
+    if inline_under_graphs and config.env_loops == "scan":
         # The env step then records whole, and the graphs would unroll every loop of env steps
         # into themselves (qdrl_jax/graphs.py, inferred): on an H200 (2026-12-17) such a run
         # showed nothing in 480 s.
