@@ -257,8 +257,7 @@ def profile_kind(quantum: bool, overrides: dict, unrolls=(1, 8, 32)) -> dict:
         batch, eps = jax.tree_util.tree_map(lambda x: x[0], (batches, noise))
         return kernel_count(jax.jit(loss_of).lower(state.sac, batch, eps).compile())
 
-    env_step = jit(lambda es, a: trainer.env_loop(lambda e, _: (jax.vmap(trainer.env.step)(e, a), None), es,
-                                                  steps)[0])  # as the chunk loops over env steps
+    env_step = jit(lambda es, a: trainer.env_steps(es, a, steps))
     actions = jnp.zeros((config.num_envs, trainer.env.action_size))
     chunk_times = {}
     for unroll in unrolls:

@@ -146,8 +146,8 @@ def child(name: str, env_name: str, steps: int, repeats: int, params_file: str, 
     key = jax.random.PRNGKey(1)
     batches = replay.sample(state.buffer, key, (config.updates_per_step, config.batch_size))
     updates = jax.jit(lambda s: trainer.sac.update_many(s, batches, key)[0], compiler_options=options)
-    env_steps = jax.jit(lambda e: trainer.env_loop(lambda e, _: (jax.vmap(trainer.env.step)(e, jnp.zeros(
-        (config.num_envs, trainer.env.action_size))), None), e, 8)[0], compiler_options=options)
+    env_steps = jax.jit(lambda e: trainer.env_steps(e, jnp.zeros((config.num_envs, trainer.env.action_size)), 8),
+                        compiler_options=options)
 
     def params(s):
         critics = networks.twin_from_merged(s.critic_params) if config.merged_twin_critics else s.critic_params

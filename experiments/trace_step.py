@@ -161,8 +161,7 @@ def main(argv=None) -> int:
         return jax.lax.scan(lambda s, b: (trainer.sac.update_many(s, b, key)[0], None), sac_state, batches)[0]
 
     def env_steps(env_state, actions):
-        return trainer.env_loop(lambda e, _: (jax.vmap(trainer.env.step)(e, actions), None), env_state,
-                                args.steps)[0]  # as the chunk loops over env steps
+        return trainer.env_steps(env_state, actions, args.steps)
 
     # Arguments, not closures, so that the batches do not become constants of the program.
     programs = {"chunk": (trainer.chunk, (state,)), "env": (env_steps, (state.env_state, zeros)),

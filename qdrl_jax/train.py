@@ -57,6 +57,7 @@ class Trainer(NamedTuple):
     env: Any
     sac: Any
     env_loop: Callable  # (body, init, length, xs=None) -> scan's (carry, ys), as the loops of env steps compile
+    env_steps: Callable  # (env_state, actions, length) -> env_state: the chunk's env loop, learning aside (benchmarks)
 
 
 def all_finite(tree) -> jax.Array:
@@ -102,6 +103,9 @@ def make_train(config: Config) -> Trainer:
 
     def env_loop(body, init, length, xs=None):
         return graphs.scan(body, init, length, hide_length, xs)
+
+    def env_steps(env_state, actions, length):
+        return env_loop(lambda e, _: (v_step(e, actions), None), env_state, length)[0]
 
     def transition(env_state, action, next_state) -> replay.Transition:
         return replay.Transition(
@@ -223,7 +227,7 @@ def make_train(config: Config) -> Trainer:
 
     return Trainer(config=config, init=init, chunk=chunk, evaluate=evaluate, evaluate_policy=evaluate_policy,
                    train=train, num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac,
-                   env_loop=env_loop)
+                   env_loop=env_loop, env_steps=env_steps)
 
 
 def main(argv=None) -> int:

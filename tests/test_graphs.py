@@ -120,8 +120,8 @@ def test_env_loops_hide_their_length_where_the_env_step_records_whole():
 
 
 def test_device_env_loops_train_as_the_scans_do():
-    """On the CPU the hidden-length loops are the scans' computation: prefill, chunks and an
-    evaluation give bit-identical states and outputs."""
+    """On the CPU the hidden-length loops are the scans' computation: prefill, chunks, an
+    evaluation and the benchmarks' loop of env steps give bit-identical states and outputs."""
     from qdrl_jax.train import make_train, with_env_defaults
     from qdrl_jax.config import Config
 
@@ -133,6 +133,13 @@ def test_device_env_loops_train_as_the_scans_do():
                                               "hidden": (8,), "buffer_size": 256})
         trainer = make_train(config)
         state, outs, final = jax.jit(trainer.train)(jax.random.PRNGKey(3))
-        results.append(jax.tree_util.tree_leaves((state, outs, final)))
+        actions = jnp.full((config.num_envs, trainer.env.action_size), 0.5)
+        stepped = jax.jit(trainer.env_steps, static_argnums=2)(state.env_state, actions, 3)
+        by_hand = state.env_state  # the benchmarks' env loop is three plain vectorised steps
+        for _ in range(3):
+            by_hand = jax.jit(jax.vmap(trainer.env.step))(by_hand, actions)
+        for a, b in zip(jax.tree_util.tree_leaves(stepped), jax.tree_util.tree_leaves(by_hand)):
+            assert jnp.array_equal(a, b, equal_nan=True)
+        results.append(jax.tree_util.tree_leaves((state, outs, final, stepped)))
     for a, b in zip(*results):
         assert a.shape == b.shape and jnp.array_equal(a, b, equal_nan=True)
