@@ -43,7 +43,8 @@ def main(argv=None) -> int:
     for (path, a), (_, b) in zip(runs["scan"], runs["device"]):
         if not (a.shape == b.shape and jnp.array_equal(a, b, equal_nan=True)):
             differing += 1
-            print(f"{jax.tree_util.keystr(path)}  max |diff| {float(jnp.max(jnp.abs(a - b))):.3g}"
+            gap = jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32))  # bool leaves too (params_finite)
+            print(f"{jax.tree_util.keystr(path)}  max |diff| {float(jnp.max(gap)):.3g}"
                   f"  scan {a.ravel()[:4]}  device {b.ravel()[:4]}")
     print(f"{differing} of {len(runs['scan'])} leaves differ ([0] final state, [1] chunk outputs, [2] evaluation)")
     return 0
