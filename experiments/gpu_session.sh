@@ -5,7 +5,7 @@
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
 #        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates all_brax pair_brax
-#        inline_graphs inline_brax
+#        inline_graphs inline_brax inline_pair
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -235,6 +235,12 @@ inline_brax() {  # all_brax with the env step recorded whole (inline_graphs' gra
   # 1M steps. On an H200 (2026-12-17), before --env-loops, 600k steps of it printed nothing in 480 s.
   ENV_OPTIONS=${INLINE_ENV_OPTIONS:-'{"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}'} \
   BRAX_JSON=brax_inline all_brax
+}
+inline_pair() {  # pair_brax with the env step recorded whole: the product's defaults, the options with
+  # inline_brax's env options, and brax's trainer at 400k steps in one command (estimated, not run:
+  # about 450 s on an H100 from the 2026-12-17 timings), for a machine that comes late in a session.
+  ENV_OPTIONS=${INLINE_ENV_OPTIONS:-'{"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}'} \
+  pair_brax
 }
 overlap_step() {  # on a cold H200 (2026-12-17) a variant took 44 s to init and prefill and 25 s to compile,
   # so 92 s per variant cut it before its timed chunks.
