@@ -59,10 +59,12 @@ _CACHE: dict = {}
 
 def _jitted(trainer):
     # One compile per function shared by all members: hparams enter as arguments, not constants.
+    # The entry holds the trainer too: otherwise a collected trainer's id could be reused by a new
+    # one, which would then get the old one's functions (a fresh-clone suite once did, 2026-12-18).
     if id(trainer) not in _CACHE:
-        _CACHE[id(trainer)] = {name: jax.jit(getattr(trainer, name), compiler_options=FAST_COMPILE)
-                               for name in ("init", "chunk", "evaluate")}
-    return _CACHE[id(trainer)]
+        _CACHE[id(trainer)] = (trainer, {name: jax.jit(getattr(trainer, name), compiler_options=FAST_COMPILE)
+                                         for name in ("init", "chunk", "evaluate")})
+    return _CACHE[id(trainer)][1]
 
 
 def leaves(tree):
