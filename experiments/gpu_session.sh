@@ -231,15 +231,17 @@ inline_graphs() {  # the inline Cholesky with the Newton loop of fixed length or
     2>&1 | quiet | tail -9
   tar czf "$out/step_flags_inline_logs.tgz" -C "$logs" .
 }
+# The env step recorded whole (inline_graphs' graphs-all-fixed-inline), for inline_brax and inline_pair.
+inline_env_options=${INLINE_ENV_OPTIONS:-'{"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}'}
 inline_brax() {  # all_brax with the env step recorded whole (inline_graphs' graphs-all-fixed-inline) at
   # 1M steps. On an H200 (2026-12-17), before --env-loops, 600k steps of it printed nothing in 480 s.
-  ENV_OPTIONS=${INLINE_ENV_OPTIONS:-'{"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}'} \
+  ENV_OPTIONS=$inline_env_options \
   BRAX_JSON=brax_inline all_brax
 }
 inline_pair() {  # pair_brax with the env step recorded whole: the product's defaults, the options with
   # inline_brax's env options, and brax's trainer at 400k steps in one command (estimated, not run:
   # about 450 s on an H100 from the 2026-12-17 timings), for a machine that comes late in a session.
-  ENV_OPTIONS=${INLINE_ENV_OPTIONS:-'{"solver_loop": "fixed", "cholesky": "inline", "substeps": "unrolled"}'} \
+  ENV_OPTIONS=$inline_env_options \
   pair_brax
 }
 overlap_step() {  # on a cold H200 (2026-12-17) a variant took 44 s to init and prefill and 25 s to compile,
