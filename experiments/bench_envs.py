@@ -36,6 +36,8 @@ SOLVER_VARIANTS = {
     "tuned": {},
     "tuned_explicit_damping": dict(euler_damping=False),
     "tuned_ls3": dict(ls_iterations=3),  # one line-search step less: near, not equal (BENCHMARKS.md)
+    # The trainer's walker2d step options (config.ENV_DEFAULTS): the same physics, another program.
+    "tuned_fixed_inline": dict(solver_loop="fixed", cholesky="inline"),
 }
 
 
@@ -119,11 +121,18 @@ def main():
     p.add_argument("--steps", type=int, default=200, help="scan length K")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--parts", default="throughput,reset,solver,physics")
+    p.add_argument("--variants", help="comma list of solver variants to time and physics-check (default: "
+                                      "xml,tuned_explicit_damping timed, all checked): " + ", ".join(SOLVER_VARIANTS))
     args = p.parse_args()
     names = args.envs.split(",")
     counts = [int(n) for n in args.num_envs.split(",")]
     steps, repeats, phys = args.steps, args.repeats, (256, 200)
     reset_envs, solver_variants, physics_variants = names, ("xml", "tuned_explicit_damping"), list(SOLVER_VARIANTS)
+    if args.variants:
+        unknown = sorted(set(args.variants.split(",")) - set(SOLVER_VARIANTS))
+        if unknown:
+            p.error(f"unknown --variants {', '.join(unknown)}; choose from {', '.join(SOLVER_VARIANTS)}")
+        solver_variants = physics_variants = tuple(args.variants.split(","))
     if args.quick:  # every code path once, at toy sizes
         counts, steps, repeats, phys = [4], 4, 2, (4, 10)
         reset_envs, solver_variants, physics_variants = names[:1], ("xml",), ("xml", "tuned")

@@ -16,6 +16,8 @@ graphs-unrolled-substeps: equal to f32 rounding only; graphs-ls3, graphs-no-rese
 (updates on one env step staler data), graphs-merged-critics (the same function, another initial
 draw of the critics; tests/test_sac.py checks the update from one converted state) and graphs-all
 (the overlap, the merged critics and the unrolled substeps) differ from the first variant by design.
+Every variant starts from MJX's own step (solver_loop "while", cholesky "library", substeps "scan"),
+not from the trainer's walker2d defaults, which are graphs-fixed-inline's since 2026-12-22.
 Prints a table and writes JSON; each variant's log (and with --save-hlo its chunk's HLO) goes to --log-dir.
 """
 
@@ -79,6 +81,7 @@ VARIANTS = {
     # error. With the Newton loop of fixed length, or no loop left in the env step, nothing stops
     # the env step from becoming graph nodes.
     "graphs-fixed-inline": ("", {"gpu_graphs": True}, {"solver_loop": "fixed", "cholesky": "inline"}),
+    "q-graphs-fixed-inline": ("", {"gpu_graphs": True, "quantum": True}, {"solver_loop": "fixed", "cholesky": "inline"}),
     "graphs-loopfree-inline": ("", {"gpu_graphs": True},
                                {"solver_loop": "unrolled", "cholesky": "inline", "substeps": "unrolled"}),
     "graphs-all-fixed-inline": ("", {"gpu_graphs": True, "overlap_env_step": True, "merged_twin_critics": True},
@@ -110,14 +113,18 @@ def build(name: str, env_name: str, steps: int):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from bench_sac import BRAX_CONFIG, env_options_for_ours, split_env_options  # (experiments/, the script's own folder)
-    from qdrl_jax import graphs, train
+    from qdrl_jax import envs, graphs, train
     from qdrl_jax.config import Config
 
     # walker2d: brax's notebook config; other envs: their defaults. A small replay for both.
     settings = {**BRAX_CONFIG, **SMALL_REPLAY} if env_name == "walker2d" else SMALL_REPLAY
     step_options, other_options = split_env_options(env_options(name))  # env_loops' "auto" reads the first
+    # Every variant starts from MJX's own step, whatever the trainer's per-env defaults, so that a
+    # variant's name means the same program in every table (walker2d's defaults since 2026-12-22:
+    # graphs-fixed-inline).
+    mjx_step = {option: choices[0] for option, choices in envs.STEP_CHOICES.items()}
     config = train.with_env_defaults(Config(), {"env": env_name, "steps_per_chunk": steps, "total_steps": 10**9,
-                                                **settings, **VARIANTS[name][1], **step_options})
+                                                **settings, **VARIANTS[name][1], **mjx_step, **step_options})
     with env_options_for_ours(other_options):  # make_train builds its envs
         trainer = train.make_train(config)
     return config, graphs.compiler_options(config.gpu_graphs), trainer

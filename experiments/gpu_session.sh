@@ -5,7 +5,7 @@
 # parts: parity parity_kernel circuit_a circuit_ip profile profile_kernel brax quantum circuit_bc paper sweep heis heis_bc
 #        heis_pl heis_quick pl_ratio profile_heis qtune qconfirm graphs step_flags step_flags_humanoid brax_flags
 #        trace fixed_solver solver_brax overlap overlap_brax overlap_step candidates all_brax pair_brax
-#        inline_graphs inline_brax inline_pair
+#        inline_graphs inline_brax inline_pair defaults_cli
 # Run on the GPU machine from the repository root after the install line of
 # experiments/gpu_wheels.sh; results go to $OUT (default bench_out/). UNROLL sets update_unroll
 # (gradient updates per loop iteration) for the SAC benchmarks, PAPER_UNROLL (default 1) for the
@@ -57,11 +57,22 @@ profile_kernel() {  # the quantum step with the Pallas light cone: does its acto
     --overrides '{"buffer_size": 20000, "learning_starts": 1024, "circuit_method": "lightcone_kernel"}' \
     --out "$out/profile_kernel.json" 2>&1 | quiet | tail -12
 }
-brax() {
+brax() {  # the product's walker2d defaults against brax's trainer (since 2026-12-22 the env step
+  # recorded whole: on an H100 the 1M-step call took 360 s, BENCHMARKS.md).
   # Needs a call of its own: at 420 s brax's half was cut at 603k of 1M steps (H100, 2026-12-13);
   # both halves of 1M steps took 305 s on an H200 the same night.
   timeout 570 python3 experiments/bench_sac.py brax --steps 1000000 --evals 10 \
     --overrides "{\"update_unroll\": $unroll}" --out "$out/brax.json" 2>&1 | quiet | tail -26
+}
+defaults_cli() {  # `python -m qdrl_jax.train --env walker2d [--quantum]` at the product's defaults, as a
+  # user runs it (progress, evaluations, the final checkpoint); each run's config and metrics come back.
+  local kind flag
+  for kind in ${CLI_KINDS:-quantum classical}; do
+    flag=""; [ "$kind" = quantum ] && flag=--quantum
+    timeout ${CLI_S:-150} python3 -m qdrl_jax.train --env walker2d $flag --total-steps ${CLI_STEPS:-303104} \
+      --eval-every ${CLI_EVAL_EVERY:-12} --checkpoint-every 1000 --out "/tmp/cli-$kind" 2>&1 | quiet | tr '\r' '\n' | tail -8
+    mkdir -p "$out/cli-$kind" && cp "/tmp/cli-$kind/config.json" "/tmp/cli-$kind/metrics.jsonl" "$out/cli-$kind/" 2>/dev/null
+  done
 }
 quantum() {
   timeout 110 python3 experiments/bench_sac.py quantum --seconds 25 --evals 4 --steps 2000000 \

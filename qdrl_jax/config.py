@@ -57,7 +57,8 @@ class Config:
                                           "[in, 2, width]: the same function, without the per-update weight "
                                           "transpose XLA adds on the GPU (untimed; BENCHMARKS.md)")
     # How MJX computes walker2d's and humanoid's step: the same physics to float32 rounding
-    # (qdrl_jax/envs.py's options table and its tests), not the same speed.
+    # (qdrl_jax/envs.py's options table and its tests), not the same speed. The class defaults
+    # are MJX's own; ENV_DEFAULTS below gives walker2d's.
     solver_loop: str = _f("while", "MJX's Newton loop: while | fixed (a loop of solver_iterations trips) | unrolled "
                                    "(those trips and their line searches inlined)")
     cholesky: str = _f("library", "MJX's dense factorisations: library (jax.scipy) | inline (written out as "
@@ -111,7 +112,13 @@ class Config:
 
 # Defaults that differ by env; the CLI applies them unless a flag overrides the value.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
-    "walker2d": {},
+    # MJX's Newton loop of fixed length and the factorisations written out: the same physics to
+    # f32 rounding (qdrl_jax/envs.py's table), and with them the GPU graphs record the whole env
+    # step. On an H100 80GB HBM3 that took the walker2d training step from 5.90 to 4.80 ms and
+    # ran 1.69x brax's trainer in one command (BENCHMARKS.md, "The env step recorded whole"). On
+    # the 2-core CPU machine the env step alone ran 16% slower (every Newton trip runs); there
+    # --solver-loop while --cholesky library are MJX's own. Humanoid's factorisations are too large.
+    "walker2d": {"solver_loop": "fixed", "cholesky": "inline"},
     # Brax's humanoid SAC settings (brax/training/learner.py era configs): larger replay and
     # reward scale 1 since humanoid rewards are already large per step.
     "humanoid": {"reward_scale": 1.0, "num_envs": 256, "batch_size": 256, "updates_per_step": 32},

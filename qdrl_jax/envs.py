@@ -70,6 +70,10 @@ auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
                                        physics (benchmarks only)
 =================  ========  ========  ===========================================
 
+These are `make`'s defaults. The trainer's walker2d defaults (config.ENV_DEFAULTS) are
+solver_loop "fixed" and cholesky "inline": under the GPU graphs its env step then records
+whole (qdrl_jax/graphs.py).
+
 Walker2d solver evidence.  The line search almost always converges within 2
 steps, so capping it at 4 reproduces the XML settings' physics to f32
 rounding: over 4800 random-action transitions with contacts (`bench_envs.py`

@@ -31,7 +31,7 @@ def test_env_options_apply_inside_the_block_only():
 
 
 def test_baseline_runs_the_product_defaults_before_the_options(tmp_path, monkeypatch):
-    """--baseline trains ours at the defaults (no overrides, MJX's own env step), then with the
+    """--baseline trains ours at the defaults (no overrides, the trainer's walker2d step), then with the
     options, then brax, and the JSON keeps every finished run with both ratios."""
     runs, saved = [], []
 
@@ -68,6 +68,18 @@ def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch):
 
     monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    monkeypatch.setattr(sys, "argv", ["bench_sac.py", "brax", "--env-options", '{"cholesky": "inline"}'])
+    monkeypatch.setattr(sys, "argv", ["bench_sac.py", "brax", "--env-options", '{"cholesky": "inline", "solver_loop": "while"}'])
     with pytest.raises(ConfigError, match="--no-gpu-graphs"):
         bench_sac.main()
+
+
+def test_brax_mode_trains_what_the_cli_trains_for_walker2d():
+    """The 2026-12-22 H100 run (--overrides '{}' --env-options with the fixed Newton loop and the
+    inline Cholesky, BENCHMARKS.md) trained the config `python -m qdrl_jax.train --env walker2d`
+    trains by default, so its ratio is the product's."""
+    from qdrl_jax.cli import build_parser, explicit_flags
+    from qdrl_jax.config import Config
+
+    cli = train.with_env_defaults(Config(), explicit_flags(build_parser().parse_args(["--env", "walker2d"])))
+    run = bench_sac.brax_mode_config(1_000_000, {"solver_loop": "fixed", "cholesky": "inline"})
+    assert run == cli == bench_sac.brax_mode_config(1_000_000, {})

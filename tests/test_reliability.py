@@ -67,7 +67,7 @@ def test_bad_config_is_one_line_and_exit_2(flags, message, capsys):
 def test_inline_cholesky_under_gpu_graphs_needs_a_fixed_newton_loop_and_device_env_loops():
     """On an H100 the inline factorisations under concurrent graphs stop the first program with an
     XLA INTERNAL error (BENCHMARKS.md); without the graphs, or off the GPU, the config stands."""
-    inline = with_env_defaults(Config(), {"env": "walker2d", "cholesky": "inline"})
+    inline = with_env_defaults(Config(), {"env": "walker2d", "cholesky": "inline", "solver_loop": "while"})
     with pytest.raises(ConfigError, match=r"--solver-loop fixed \(or unrolled\) or --no-gpu-graphs"):
         validate(inline, backend="gpu")
     validate(inline, backend="cpu")

@@ -19,7 +19,7 @@ from qdrl_jax.train import make_env, with_env_defaults
 
 TINY = {"env": "walker2d", "num_envs": 2, "batch_size": 8, "updates_per_step": 1, "learning_starts": 8,
         "buffer_size": 64, "steps_per_chunk": 2, "total_steps": 8, "hidden": (8, 8), "eval_episodes": 1,
-        "episode_length": 10}
+        "episode_length": 10, "solver_loop": "while", "cholesky": "library"}  # MJX's own step: compiles faster
 
 
 @pytest.fixture(scope="module")

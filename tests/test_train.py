@@ -86,8 +86,29 @@ def test_step_option_flags_reach_the_training_envs():
     env = train.make_env(config)
     assert (env.solver_loop, env.cholesky, env.substeps) == ("fixed", "inline", "unrolled")
     assert train.make_env(config, substeps="scan").substeps == "scan"
-    default = train.make_env(Config())
-    assert (default.solver_loop, default.cholesky, default.substeps) == ("while", "library", "scan")
+    mjx_own = train.make_env(Config())  # the class defaults, as envs.make's
+    assert (mjx_own.solver_loop, mjx_own.cholesky, mjx_own.substeps) == ("while", "library", "scan")
+
+
+def test_walker2d_defaults_record_the_env_step_whole_and_humanoid_keeps_mjx_own():
+    """`--env walker2d` trains with the fixed Newton loop and the inline factorisations, which on a
+    GPU pass validate and make the loops over env steps hide their length (so the whole env step
+    records into the graphs); humanoid, too large to inline, keeps MJX's own step."""
+    from qdrl_jax import graphs
+
+    walker = with_env_defaults(Config(), explicit_flags(build_parser().parse_args(["--env", "walker2d"])))
+    assert (walker.solver_loop, walker.cholesky, walker.substeps) == ("fixed", "inline", "scan")
+    env = train.make_env(walker)
+    assert (env.solver_loop, env.cholesky) == ("fixed", "inline")
+    validate(walker, backend="gpu")
+    assert graphs.device_env_loops(walker, backend="gpu") and not graphs.device_env_loops(walker, backend="cpu")
+    humanoid = with_env_defaults(Config(), explicit_flags(build_parser().parse_args(["--env", "humanoid"])))
+    assert (humanoid.solver_loop, humanoid.cholesky) == ("while", "library")
+    validate(humanoid, backend="gpu")
+    assert not graphs.device_env_loops(humanoid, backend="gpu")
+    back = with_env_defaults(Config(), explicit_flags(build_parser().parse_args(
+        ["--env", "walker2d", "--solver-loop", "while", "--cholesky", "library"])))
+    assert (back.solver_loop, back.cholesky) == ("while", "library")  # flags still win
 
 
 def test_overlap_env_step_only_delays_the_insert():
