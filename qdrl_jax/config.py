@@ -113,8 +113,8 @@ class Config:
 # Defaults that differ by env; the CLI applies them unless a flag overrides the value.
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     # MJX's Newton loop of fixed length and the factorisations written out: the same physics to
-    # f32 rounding (qdrl_jax/envs.py's table), and with them the GPU graphs record the whole env
-    # step. On an H100 80GB HBM3 that took the walker2d training step from 5.90 to 4.80 ms and
+    # f32 rounding, which contacts amplify (one-step qvel up to 1.4e-3 apart on the CPU, rollout
+    # statistics equal; BENCHMARKS.md), and with them the GPU graphs record the whole env step. On an H100 80GB HBM3 that took the walker2d training step from 5.90 to 4.80 ms and
     # ran 1.69x brax's trainer in one command (BENCHMARKS.md, "The env step recorded whole"). On
     # the 2-core CPU machine the env step alone ran 16% slower (every Newton trip runs); there
     # --solver-loop while --cholesky library are MJX's own. Humanoid's factorisations are too large.
