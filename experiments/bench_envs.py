@@ -36,7 +36,7 @@ SOLVER_VARIANTS = {
     "tuned": {},
     "tuned_explicit_damping": dict(euler_damping=False),
     "tuned_ls3": dict(ls_iterations=3),  # one line-search step less: near, not equal (BENCHMARKS.md)
-    # The trainer's walker2d step options (config.ENV_DEFAULTS): the same physics, another program.
+    # The trainer's walker2d step options (config.ENV_DEFAULTS): the same physics to f32 rounding.
     "tuned_fixed_inline": dict(solver_loop="fixed", cholesky="inline"),
 }
 

@@ -114,10 +114,11 @@ class Config:
 ENV_DEFAULTS: dict[str, dict[str, Any]] = {
     # MJX's Newton loop of fixed length and the factorisations written out: the same physics to
     # f32 rounding, which contacts amplify (one-step qvel up to 1.4e-3 apart on the CPU, rollout
-    # statistics equal; BENCHMARKS.md), and with them the GPU graphs record the whole env step. On an H100 80GB HBM3 that took the walker2d training step from 5.90 to 4.80 ms and
-    # ran 1.69x brax's trainer in one command (BENCHMARKS.md, "The env step recorded whole"). On
-    # the 2-core CPU machine the env step alone ran 16% slower (every Newton trip runs); there
-    # --solver-loop while --cholesky library are MJX's own. Humanoid's factorisations are too large.
+    # statistics equal), and with them the GPU graphs record the whole env step. On an H100 80GB
+    # HBM3 that took the training step from 5.90 to 4.80 ms and ran 1.69x brax's trainer in one
+    # command (BENCHMARKS.md, "The env step recorded whole"). On the 2-core CPU machine the env
+    # step alone ran 16% slower; --solver-loop while --cholesky library give MJX's own step.
+    # Humanoid's factorisations are too large to write out.
     "walker2d": {"solver_loop": "fixed", "cholesky": "inline"},
     # Brax's humanoid SAC settings (brax/training/learner.py era configs): larger replay and
     # reward scale 1 since humanoid rewards are already large per step.
