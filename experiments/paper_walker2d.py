@@ -9,10 +9,12 @@
 Each method is one `python -m qdrl_jax.sweep` program (all seeds vmapped), trained for the same
 env-step budget with the same SAC settings; only the actor differs (the paper's 17-qubit,
 2-layer re-uploading circuit vs the (256, 256) MLP). Deterministic evaluation runs on separate
-envs every --eval-every chunks. Raw logs and checkpoints go to experiments/results/<name>/raw/
-<method>/ (git-ignored), the exact commands to commands.txt, and experiments/report.py then writes
-REPORT.md, report.json and the figures into experiments/results/<name>/ (GIFs named
-classical.gif / quantum.gif placed there are embedded).
+envs every --eval-every chunks. Each sweep writes experiments/results/<name>/raw/<method>/
+(sweep.json, summary.json, and per member config.json, params.json, metrics.jsonl,
+episodes.csv and policy.msgpack, which a study commits for --report-only and
+eval_gymnasium.py; its checkpoints/ and tb/ are git-ignored), the exact commands go to
+commands.txt, and experiments/report.py then writes REPORT.md, report.json and the figures into
+experiments/results/<name>/ (GIFs named classical.gif / quantum.gif placed there are embedded).
 """
 
 from __future__ import annotations
@@ -70,13 +72,13 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
     os.makedirs(rel, exist_ok=True)
     commands = []
     if not args.report_only:
-        from qdrl_jax import sweep
+        from qdrl_jax import sweep_cli
 
         for method in methods:
             s_argv = sweep_argv(env, method, args, extra, os.path.join(rel, "raw", method))
             commands.append("python -m qdrl_jax.sweep " + shlex.join(s_argv))
             print(f"== {method}: {commands[-1]}", flush=True)
-            code = sweep.main(s_argv)
+            code = sweep_cli.main(s_argv)
             if code:
                 return code
         with open(os.path.join(rel, "commands.txt"), "a") as f:

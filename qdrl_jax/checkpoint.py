@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -17,11 +19,24 @@ def _placeholders(tree):
     return jax.tree_util.tree_map(lambda x: np.zeros((1,), x.dtype) if np.prod(x.shape) == 0 else x, tree)
 
 
+class CheckpointError(OSError):
+    """A checkpoint could not be written (a full disk, say); the one before it stays valid."""
+
+
+def _reason(err: BaseException) -> str:
+    text = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
+    return f"{type(err).__name__}: {text}" if text else type(err).__name__
+
+
 class Checkpointer:
+    """The newest `max_to_keep` checkpoints of a run, each written to a temporary directory that
+    orbax renames only once complete, so a failed or killed write leaves the previous ones valid."""
+
     def __init__(self, directory: str, max_to_keep: int = 3):
         self.directory = os.path.abspath(directory)
         options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
         self._manager = ocp.CheckpointManager(self.directory, options=options)
+        self._pending: int | None = None
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
@@ -30,26 +45,86 @@ class Checkpointer:
         return list(self._manager.all_steps())
 
     def save(self, step: int, state) -> None:
-        # Orbax copies device arrays to host before returning, then writes in the background
-        # into a temporary directory that it renames only once complete.
-        self._manager.save(step, args=ocp.args.StandardSave(_placeholders(state)))
+        # Orbax copies device arrays to host before returning, then writes in the background;
+        # a failed write surfaces at the next save or wait.
+        try:
+            self._manager.save(step, args=ocp.args.StandardSave(_placeholders(state)))
+        except Exception as err:  # noqa: BLE001 - orbax wraps the OSError in its own types
+            raise self._failed(step, err) from None
+        self._pending = step
         if os.environ.get("QDRL_FAULT_KILL_IN_SAVE") == str(step):
             # Fault injection for the crash-safety tests: die while the write is in flight.
             os.kill(os.getpid(), signal.SIGKILL)
 
+    def _failed(self, step, err) -> CheckpointError:
+        try:  # the write before this one may still be in flight
+            self._manager.wait_until_finished()
+        except Exception:  # noqa: BLE001 - reported as this error
+            pass
+        done = [s for s in self.all_steps() if s != step]
+        kept = f"checkpoint {max(done)} is the last complete one" if done else "no checkpoint is complete"
+        return CheckpointError(f"could not write checkpoint {step} in {self.directory} ({_reason(err)}); "
+                               f"training stopped; {kept}")
+
+    def move_aside(self, step: int) -> str:
+        """Rename checkpoint `step` to <step>.damaged (never deleted), out of orbax's sight."""
+        path = os.path.join(self.directory, str(step))
+        target = path + ".damaged"
+        suffix = 1
+        while os.path.exists(target):
+            target, suffix = f"{path}.damaged.{suffix}", suffix + 1
+        os.rename(path, target)
+        self._manager.reload()
+        return target
+
     def restore(self, step: int, like):
         """Restore into the structure of `like` (arrays or ShapeDtypeStructs)."""
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _placeholders(like))
-        stored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        try:
+            stored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        except Exception:
+            _quiet_abandoned_reads(os.path.join(self.directory, str(step)))
+            raise
         return jax.tree_util.tree_map(
             lambda x, target: jnp.zeros(target.shape, target.dtype) if np.prod(target.shape) == 0 else x, stored, like)
 
     def wait(self) -> None:
-        self._manager.wait_until_finished()
+        try:
+            self._manager.wait_until_finished()
+        except Exception as err:  # noqa: BLE001
+            raise self._failed(self._pending, err) from None
 
-    def close(self) -> None:
-        self._manager.wait_until_finished()
-        self._manager.close()
+    def close(self, raise_errors: bool = True) -> None:
+        """Finish the writes in flight and stop orbax's threads; with raise_errors=False (on a
+        path that is already failing) a write error is dropped rather than raised."""
+        try:
+            self.wait()
+        except CheckpointError:
+            if raise_errors:
+                raise
+        finally:
+            self._manager.close()
+
+
+def _quiet_abandoned_reads(path: str) -> None:
+    """A failed restore leaves orbax's other reads of that checkpoint running on tensorstore's
+    threads. When they end, their callbacks find orbax's event loop closed (an unraisable
+    RuntimeError each) and their tasks' errors go unretrieved (logged by asyncio when collected).
+    Both only repeat, on stderr, that the checkpoint is damaged, which the caller reports; this
+    drops exactly those two and passes everything else on."""
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        if not (isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed"):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+
+    def keep(record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return not (message.startswith("Task exception was never retrieved") and path in message)
+
+    logging.getLogger("asyncio").addFilter(keep)
 
 
 POLICY_FILE = "policy.msgpack"

@@ -10,7 +10,6 @@ against an independent implementation: PennyLane's default.qubit.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -274,8 +273,9 @@ def _checkpoint_circuit(directory: str):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m qdrl_jax.circuit_diagram",
-                                     description=__doc__.split("\n")[0])
+    from qdrl_jax.flags import Parser
+
+    parser = Parser(prog="python -m qdrl_jax.circuit_diagram", description=__doc__.split("\n")[0])
     parser.add_argument("--n-qubits", type=int, default=4)
     parser.add_argument("--n-layers", type=int, default=2)
     parser.add_argument("--entangler", choices=ENTANGLERS, default="cz")

@@ -1,4 +1,4 @@
-"""`python -m qdrl_jax.train`: flags, run directory, the host loop over compiled chunks, resume."""
+"""`qdrl-train` (`python -m qdrl_jax.train`): flags, run directory, the host loop over compiled chunks, resume."""
 
 from __future__ import annotations
 
@@ -8,21 +8,21 @@ import json
 import os
 import signal
 import sys
+import threading
 import time
 
 import jax
 import numpy as np
 
-from qdrl_jax import graphs, networks
-from qdrl_jax.checkpoint import Checkpointer, save_policy
-from qdrl_jax.config import ENV_DEFAULTS, Config
+from qdrl_jax import cuda_graphs, networks
+from qdrl_jax.checkpoint import CheckpointError, Checkpointer, save_policy
+from qdrl_jax.config import Config
+from qdrl_jax.flags import Parser, add_config_flags, explicit_flags
 from qdrl_jax.precision import use_training_precision
 from qdrl_jax.runlog import Progress, RunLog, completed_episodes, read_jsonl
-from qdrl_jax.sac import resolve_qubits
+from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.train import make_train, with_env_defaults
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
-
-LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
 
 
 class UsageError(Exception):
@@ -35,6 +35,176 @@ class NonFiniteError(FloatingPointError):
 
 class Interrupted(Exception):
     """Ctrl-C: the current chunk finished and a checkpoint was written."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="qdrl-train", description="Train classical or quantum SAC on an MJX environment.")
+    add_config_flags(parser)
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its newest checkpoint that restores (default: False)")
+    return parser
+
+
+# -- the run ----------------------------------------------------------------------------------
+def default_run_dir(config: Config) -> str:
+    return os.path.join("runs", f"{config.env}-{config.kind}-{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+def circuit_methods(config: Config) -> str:
+    """The simulator each circuit runs, as quantum.select_method resolves "auto" here."""
+    parts = [f"{role} {circuit_method(config, n)}" for role, n in named_circuit_qubits(config)]
+    return ", ".join(parts) + (" (auto)" if config.circuit_method == "auto" else "")
+
+
+def param_counts(sac_state) -> dict:
+    return {"actor": networks.count_params(sac_state.actor_params),
+            "critic": networks.count_params(sac_state.critic_params)}
+
+
+def writable_dir(path: str, flag: str = "--out") -> None:
+    """Create `path` and check that files can be written there, before anything compiles."""
+    probe = os.path.join(path, f".write-check-{os.getpid()}")
+    try:
+        os.makedirs(path, exist_ok=True)
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as err:
+        raise UsageError(f"{flag} {path}: cannot write there ({err.strerror or err})") from None
+
+
+def chunk_row(out: dict, chunk: int, episodes_before: int, config: Config) -> tuple[dict, list]:
+    """One metrics.jsonl row and the episodes.csv rows of a chunk's (host) outputs."""
+    steps_before = int(out["env_steps"]) - config.steps_per_chunk * config.num_envs
+    rows = completed_episodes(out["episodes"], steps_before, episodes_before)
+    returns = np.array([r[2] for r in rows])
+    nan = float("nan")
+    row = {
+        "chunk": chunk, "env_steps": int(out["env_steps"]), "episodes": episodes_before + len(rows),
+        "chunk_episodes": len(rows),
+        "avg_return": float(returns.mean()) if rows else nan,
+        "chunk_max_return": float(returns.max()) if rows else nan,
+        "max_return": float(out["best_return"]),
+        "avg_length": float(np.mean([r[3] for r in rows])) if rows else nan,
+        "forward_velocity": float(np.mean([r[4] for r in rows])) if rows else nan,
+        "nonfinite_resets": int(out["nonfinite_resets"]),
+        **{k: float(out["losses"][k]) for k in METRICS},
+    }
+    return row, rows
+
+
+def restore_newest(checkpoints: Checkpointer, like, log=print):
+    """The newest checkpoint that restores. One that does not is moved aside as <step>.damaged,
+    never deleted, and named in one line; with none left the resume is refused."""
+    steps = sorted(checkpoints.all_steps(), reverse=True)
+    where = checkpoints.directory
+    if not steps:
+        raise UsageError(f"--resume: no checkpoint in {where} to resume from; to start over, train into a new --out")
+    for i, step in enumerate(steps):
+        try:
+            state = checkpoints.restore(step, like)
+        except Exception as err:  # noqa: BLE001 - orbax raises many types for unreadable or mismatched data
+            moved = checkpoints.move_aside(step)
+            reason = str(err).strip().splitlines()[0][:160] if str(err).strip() else type(err).__name__
+            later = f"trying checkpoint {steps[i + 1]}" if i + 1 < len(steps) else "none is left"
+            log(f"warning: checkpoint {step} in {where} cannot be restored ({type(err).__name__}: {reason}); "
+                f"moved aside as {os.path.basename(moved)}; {later}")
+            continue
+        return state
+    raise UsageError(f"--resume: no checkpoint in {where} restores (each was moved aside as <step>.damaged); "
+                     "to start over, train into a new --out")
+
+
+def run(config: Config, resume: bool = False, log=print) -> dict:
+    """Train (or resume) into config.out; returns the last metrics row."""
+    run_dir = config.out or default_run_dir(config)
+    config = dataclasses.replace(config, out=run_dir)
+    config_path = os.path.join(run_dir, "config.json")
+    if not resume and os.path.exists(config_path):
+        raise UsageError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+    writable_dir(run_dir)
+
+    trainer = make_train(config)
+    k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
+    t_start = time.perf_counter()
+    options = cuda_graphs.compiler_options()
+    checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    runlog = progress = stop = None
+    try:  # every exit, refused or not, closes the checkpointer: no orbax thread outlives the run
+        if resume:
+            state = restore_newest(checkpoints, jax.eval_shape(trainer.init, k_train), log)
+            log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
+        else:
+            state = jax.jit(trainer.init, compiler_options=options)(k_train)
+        start_chunk, episodes_so_far = int(state.chunk), int(state.episodes)
+        runlog = RunLog(run_dir, keep_chunks=start_chunk if resume else None,
+                        keep_episodes=episodes_so_far if resume else None)
+        counts = param_counts(state.sac)
+        if not resume:
+            with open(config_path, "w") as f:
+                f.write(config.to_json())
+            with open(os.path.join(run_dir, "params.json"), "w") as f:
+                json.dump(counts, f, indent=2)
+            if config.quantum:
+                from qdrl_jax.circuit_diagram import write_circuit_diagram
+
+                n_qubits = resolve_qubits(config, trainer.env.observation_size)[0]
+                write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params)
+        log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
+        if config.quantum or config.quantum_critic:  # "auto" depends on the backend: say what runs
+            log("circuit simulator: " + circuit_methods(config))
+        log("parameters: " + "; ".join(f"{m} " + ", ".join(f"{k}={v:,}" for k, v in c.items())
+                                       for m, c in counts.items()))
+
+        t0 = time.perf_counter()
+        chunk_fn = jax.jit(trainer.chunk, donate_argnums=0, compiler_options=options).lower(state).compile()
+        eval_fn = jax.jit(trainer.evaluate, compiler_options=options)
+        log(f"compiled chunk of {config.steps_per_chunk} steps x {config.num_envs} envs in "
+            f"{time.perf_counter() - t0:.1f} s")
+
+        # Signal handlers can only be installed from the main thread (tests may call run() elsewhere).
+        stop = _StopFlag() if threading.current_thread() is threading.main_thread() else None
+        per_chunk = config.steps_per_chunk * config.num_envs
+        progress = Progress(trainer.num_chunks * per_chunk + trainer.prefill_steps * config.num_envs)
+        logged = read_jsonl(runlog.metrics_path)
+        summary = logged[-1] if logged else {}
+        if start_chunk >= trainer.num_chunks:
+            log(f"{run_dir} already holds all {trainer.num_chunks} chunks; pass a larger --total-steps to train on")
+        if stop is not None:
+            stop.install()
+        for c in range(start_chunk, trainer.num_chunks):
+            t0 = time.perf_counter()
+            state, out = chunk_fn(state)
+            out = jax.device_get(out)
+            row, rows = chunk_row(out, c + 1, episodes_so_far, config)
+            row.update(sps=per_chunk / (time.perf_counter() - t0), wall_s=time.perf_counter() - t_start)
+            episodes_so_far = row["episodes"]
+            last = c + 1 == trainer.num_chunks
+            if last or (config.eval_every and (c + 1) % config.eval_every == 0):
+                ev = jax.device_get(eval_fn(state, jax.random.fold_in(k_eval, c + 1)))
+                row["eval_return"] = float(np.mean(ev["return"]))
+                row["eval_forward_velocity"] = float(np.mean(ev["forward_velocity"]))
+            _check_finite(row, out, checkpoints)
+            runlog.write(row, rows)
+            progress.update(row["env_steps"], row["sps"], row["avg_return"])
+            interrupted = stop is not None and stop.requested
+            if last or interrupted or (c + 1) % config.checkpoint_every == 0:
+                checkpoints.save(c + 1, state)
+                save_policy(run_dir, state.sac, row["env_steps"], c + 1)
+            summary = row
+            if interrupted and not last:
+                raise Interrupted(f"stopped after chunk {c + 1} ({row['env_steps']:,} env steps); "
+                                  f"continue with --resume --out {run_dir}")
+        checkpoints.wait()  # a failed background write surfaces here, before the run counts as done
+    finally:
+        if stop is not None:
+            stop.uninstall()
+        if progress is not None:
+            progress.close()
+        if runlog is not None:
+            runlog.close()
+        checkpoints.close(raise_errors=False)
+    return summary
 
 
 class _StopFlag:
@@ -57,175 +227,9 @@ class _StopFlag:
         signal.signal(signal.SIGINT, self._previous)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m qdrl_jax.train",
-        description="Train classical or quantum SAC on an MJX environment.",
-    )
-    for field in dataclasses.fields(Config):
-        flag = "--" + field.name.replace("_", "-")
-        help_text = field.metadata.get("help", "")
-        per_env = {env: d[field.name] for env, d in ENV_DEFAULTS.items() if field.name in d}
-        if per_env:
-            help_text += " [per-env default: " + ", ".join(f"{e}={v}" for e, v in per_env.items()) + "]"
-        default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-        if field.type == "bool" or isinstance(default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None,
-                                help=f"{help_text} (default: {default})")
-        elif isinstance(default, tuple):
-            parser.add_argument(flag, type=_int_tuple, default=None, help=f"{help_text} (default: {','.join(map(str, default))})")
-        else:
-            parser.add_argument(flag, type=type(default), default=None, help=f"{help_text} (default: {default})")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the run in --out from its latest checkpoint (default: False)")
-    return parser
-
-
-def _int_tuple(text: str) -> tuple[int, ...]:
-    return tuple(int(t) for t in text.split(",") if t)
-
-
-def explicit_flags(args) -> dict:
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None}
-
-
-def default_run_dir(config: Config) -> str:
-    return os.path.join("runs", f"{config.env}-{config.kind}-{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-
-
-def circuit_methods(config: Config) -> str:
-    """The simulator each circuit runs, as quantum.select_method resolves "auto" here."""
-    parts = [f"{role} {circuit_method(config, n)}" for role, n in named_circuit_qubits(config)]
-    return ", ".join(parts) + (" (auto)" if config.circuit_method == "auto" else "")
-
-
-def param_counts(state) -> dict:
-    return {"actor": networks.count_params(state.sac.actor_params),
-            "critic": networks.count_params(state.sac.critic_params)}
-
-
-def run(config: Config, resume: bool = False, log=print) -> dict:
-    """Train (or resume) into config.out; returns the final summary."""
-    run_dir = config.out or default_run_dir(config)
-    config = dataclasses.replace(config, out=run_dir)
-    config_path = os.path.join(run_dir, "config.json")
-    if not resume and os.path.exists(config_path):
-        raise UsageError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
-    os.makedirs(run_dir, exist_ok=True)
-
-    trainer = make_train(config)
-    key = jax.random.PRNGKey(config.seed)
-    k_train, k_eval = jax.random.split(key)
-    t_start = time.perf_counter()
-    options = graphs.compiler_options(config.gpu_graphs)
-    init_fn = jax.jit(trainer.init, compiler_options=options)
-    chunk_fn = jax.jit(trainer.chunk, donate_argnums=0, compiler_options=options)
-    eval_fn = jax.jit(trainer.evaluate, compiler_options=options)
-    checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"), config.max_checkpoints)
-
-    if resume and checkpoints.latest_step() is not None:
-        like = jax.eval_shape(trainer.init, k_train)
-        step = checkpoints.latest_step()
-        try:
-            state = checkpoints.restore(step, like)
-        except Exception as err:  # orbax raises many types for unreadable or mismatched data
-            reason = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
-            raise UsageError(f"--resume: checkpoint {step} in {checkpoints.directory} cannot be restored "
-                             f"({type(err).__name__}: {reason})") from None
-        log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
-    else:
-        state = init_fn(k_train)
-    start_chunk = int(state.chunk)
-    episodes_so_far = int(state.episodes)
-    runlog = RunLog(run_dir, keep_chunks=start_chunk if resume else None,
-                    keep_episodes=episodes_so_far if resume else None)
-
-    counts = param_counts(state)
-    if not resume:
-        with open(config_path, "w") as f:
-            f.write(config.to_json())
-        with open(os.path.join(run_dir, "params.json"), "w") as f:
-            json.dump(counts, f, indent=2)
-        if config.quantum:
-            from qdrl_jax.circuit_diagram import write_circuit_diagram
-
-            n_qubits = resolve_qubits(config, trainer.env.observation_size)[0]
-            write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params)
-    log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
-    if config.quantum or config.quantum_critic:  # "auto" depends on the backend: say what runs
-        log("circuit simulator: " + circuit_methods(config))
-    log("parameters: " + "; ".join(f"{m} " + ", ".join(f"{k}={v:,}" for k, v in c.items()) for m, c in counts.items()))
-
-    t0 = time.perf_counter()
-    chunk_fn = chunk_fn.lower(state).compile()
-    log(f"compiled chunk of {config.steps_per_chunk} steps x {config.num_envs} envs in {time.perf_counter() - t0:.1f} s")
-
-    # Signal handlers can only be installed from the main thread (tests may call run() elsewhere).
-    stop = _StopFlag() if _main_thread() else None
-    progress = Progress(trainer.num_chunks * config.steps_per_chunk * config.num_envs + trainer.prefill_steps * config.num_envs)
-    logged = read_jsonl(runlog.metrics_path)
-    summary = logged[-1] if logged else {}
-    if start_chunk >= trainer.num_chunks:
-        log(f"{run_dir} already holds all {trainer.num_chunks} chunks; pass a larger --total-steps to train on")
-    if stop is not None:
-        stop.install()
-    try:
-        for c in range(start_chunk, trainer.num_chunks):
-            steps_before = int(state.env_steps)
-            t0 = time.perf_counter()
-            state, out = chunk_fn(state)
-            out = jax.device_get(out)
-            dt = time.perf_counter() - t0
-            rows = completed_episodes(out["episodes"], steps_before, episodes_so_far)
-            episodes_so_far += len(rows)
-            returns = np.array([r[2] for r in rows])
-            row = {
-                "chunk": c + 1, "env_steps": int(out["env_steps"]), "episodes": episodes_so_far,
-                "chunk_episodes": len(rows),
-                "avg_return": float(returns.mean()) if len(rows) else float("nan"),
-                "chunk_max_return": float(returns.max()) if len(rows) else float("nan"),
-                "max_return": float(out["best_return"]),
-                "avg_length": float(np.mean([r[3] for r in rows])) if rows else float("nan"),
-                "forward_velocity": float(np.mean([r[4] for r in rows])) if rows else float("nan"),
-                "sps": (int(out["env_steps"]) - steps_before) / dt,
-                "wall_s": time.perf_counter() - t_start,
-                "nonfinite_resets": int(out["nonfinite_resets"]),
-                **{k: float(out["losses"][k]) for k in LOSS_KEYS},
-            }
-            last = c + 1 == trainer.num_chunks
-            if last or (config.eval_every and (c + 1) % config.eval_every == 0):
-                ev = jax.device_get(eval_fn(state, jax.random.fold_in(k_eval, c + 1)))
-                row["eval_return"] = float(np.mean(ev["return"]))
-                row["eval_forward_velocity"] = float(np.mean(ev["forward_velocity"]))
-            _check_finite(row, out, checkpoints)
-            runlog.write(row, rows)
-            progress.update(row["env_steps"], row["sps"], row["avg_return"])
-            interrupted = stop is not None and stop.requested
-            if last or interrupted or (c + 1) % config.checkpoint_every == 0:
-                checkpoints.save(c + 1, state)
-                save_policy(run_dir, state.sac, row["env_steps"], c + 1)
-            summary = row
-            if interrupted and not last:
-                raise Interrupted(f"stopped after chunk {c + 1} ({row['env_steps']:,} env steps); "
-                                  f"continue with --resume --out {run_dir}")
-    finally:
-        if stop is not None:
-            stop.uninstall()
-        progress.close()
-        checkpoints.close()
-        runlog.close()
-    return summary
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
-
-
 def _check_finite(row: dict, out: dict, checkpoints: Checkpointer) -> None:
     """Stop before a NaN reaches the logs or a checkpoint, naming where it appeared."""
-    bad = [key for key in LOSS_KEYS if not np.isfinite(row[key])]
+    bad = [key for key in METRICS if not np.isfinite(row[key])]
     if not bool(out["params_finite"]):
         bad.append("parameters")
     if bad:
@@ -237,26 +241,28 @@ def _check_finite(row: dict, out: dict, checkpoints: Checkpointer) -> None:
 
 
 def load_for_resume(run_dir: str, overrides: dict) -> Config:
-    """The run's saved config; only the budget (--total-steps) may change on resume."""
+    """The config saved in `run_dir`, with out=run_dir whatever it says; only the budget
+    (--total-steps) may change on resume."""
     config_path = os.path.join(run_dir, "config.json")
     if not os.path.exists(config_path):
         raise UsageError(f"--resume: no run to resume in {run_dir} (no config.json)")
     try:
-        saved = Config.from_dict(json.load(open(config_path)))
+        with open(config_path) as f:
+            data = json.load(f)
+        if not isinstance(data, dict) or "env" not in data:
+            raise ValueError("it holds no env")
+        saved = Config.from_dict(data)
     except (ValueError, TypeError) as err:
         raise UsageError(f"--resume: {config_path} is not a qdrl-jax config ({err})") from None
     for name, value in overrides.items():
         if name not in ("total_steps", "out") and getattr(saved, name) != value:
             raise UsageError(f"--resume: the run in {run_dir} has {name}={getattr(saved, name)!r}, "
                              f"not {value!r}; only --total-steps may change on resume")
-    if "total_steps" in overrides:
-        saved = dataclasses.replace(saved, total_steps=overrides["total_steps"])
-    return saved
+    return dataclasses.replace(saved, out=run_dir, total_steps=overrides.get("total_steps", saved.total_steps))
 
 
-def run_cli(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     overrides = explicit_flags(args)
     try:
         if args.resume:
@@ -274,6 +280,9 @@ def run_cli(argv=None) -> int:
     except NonFiniteError as err:
         print(f"error: {err}", file=sys.stderr)
         return 3
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     except Interrupted as err:
         print(f"interrupted: {err}", file=sys.stderr)
         return 130

@@ -22,81 +22,38 @@ walker2d  Gymnasium Walker2d-v4's definition on brax's walker2d model: obs,
 humanoid  brax's Humanoid unchanged (obs 244 includes CoM inertia/velocity and
           actuator forces; reward 1.25*CoM x-velocity + 5 - 0.1*|ctrl|^2).
 
-Options (keyword arguments of `make`)
--------------------------------------
+Physics options (keyword arguments of `make`; defaults in config.ENVS)
+---------------------------------------------------------------------
 =================  ========  ========  ===========================================
 option             walker2d  humanoid  what it changes
 =================  ========  ========  ===========================================
-episode_length     1000      1000      steps until `truncated`
 reset_noise_scale  5e-3      1e-2      U(-s, s) noise on qpos0 and on qvel
-solver_iterations  4 (XML)   1 (brax)  max Newton iterations per substep (a while
-                                       loop: under vmap the slowest env decides;
-                                       1 skips the loop altogether)
-ls_iterations      4 (XML:   4 (brax)  line-search steps per Newton iteration; MJX
-                   50)                 runs all of them (a scan), so cost is
-                                       linear in it
+solver_iterations  4 (XML)   1 (brax)  max Newton iterations per substep
+ls_iterations      4 (XML:   4 (brax)  line-search steps per Newton iteration (MJX
+                   50)                 runs all of them, so cost is linear in it)
 euler_damping      True      False     implicit joint damping in the Euler step
-                   (XML)     (brax)    (False: explicit, one factorisation less)
-solver_loop        "while"   "while"   "while": MJX's Newton loop as it is;
-                                       "fixed": the same iterations as a loop of
-                                       solver_iterations trips (same physics, a
-                                       program XLA can unroll; solver_loop.py);
-                                       "unrolled": those trips and each one's
-                                       line search inlined (no solver loop
-                                       left; equal to f32 rounding, not bit for
-                                       bit; CPU test within 1e-5). Only in the
-                                       step's physics: not in pipeline_init
-                                       (auto_reset "full"). With 1 iteration
-                                       MJX runs no Newton loop: "fixed" leaves
-                                       the step as it is, "unrolled" inlines
-                                       the line search
-cholesky           "library" "library" "library": jax.scipy's Cholesky (cuSOLVER
-                                       on a GPU); "inline": MJX's dense
-                                       factorisations of up to 16 rows written
-                                       out as scalar arithmetic XLA can fuse
-                                       (cholesky.py; equal to f32 rounding).
-                                       walker2d only (humanoid's 23 rows: an
-                                       error). Only in the step's physics, as
-                                       solver_loop
-substeps           "scan"    "scan"    "scan": brax's 4 (walker2d) or 5 (humanoid)
-                                       physics substeps per env step as a loop;
-                                       "unrolled": written out one after
-                                       another, so no loop carries buffers
-                                       between them (same physics; XLA may
-                                       fuse across substeps)
-auto_reset         "fast"    "fast"    "fast": exact fresh reset redoing only
-                                       kinematics; "full": brax's pipeline_init
-                                       (a whole mjx.forward); "off": never reset
-                                       physics (benchmarks only)
+solver_loop        "fixed"   "while"   "while": MJX's Newton while loop; "fixed":
+                                       the same iterations as a loop of known
+                                       length (mjx_patches.py; same physics)
+cholesky           "inline"  "library" "library": jax.scipy's Cholesky; "inline":
+                                       written out as scalar arithmetic XLA can
+                                       fuse (mjx_patches.py; equal to f32
+                                       rounding; at most 16 rows: walker2d only)
 =================  ========  ========  ===========================================
 
-These are `make`'s defaults. The trainer's walker2d defaults (config.ENV_DEFAULTS) are
-solver_loop "fixed" and cholesky "inline": under the GPU graphs its env step then records
-whole (qdrl_jax/graphs.py).
+`make(..., mjx_step=True)` (the trainer's `--mjx-step`) gives MJX's own solver_loop and
+cholesky. With "fixed" and "inline" nothing in the step needs the host, so the GPU graphs
+record it whole (cuda_graphs.py). The line search converges within 2 steps almost always, so
+capping it at 4 reproduces the XML settings' physics to f32 rounding, while 3 does not; Newton
+iterations cannot be cut (BENCHMARKS.md, "Env step").
 
-Walker2d solver evidence.  The line search almost always converges within 2
-steps, so capping it at 4 reproduces the XML settings' physics to f32
-rounding: over 4800 random-action transitions with contacts (`bench_envs.py`
-physics part, 32 envs x 150 steps, CPU) the largest one-step differences were
-6e-8 in qpos and 2e-6 in qvel (over 51,200, its default 256 x 200: 1.2e-7 and
-4.4e-5; `python experiments/bench_envs.py --parts physics --envs walker2d`),
-and the rollouts' statistics agree to 1e-9.  Against
-converged f64 CPU MuJoCo (300 contact states) both give a median relative
-error of 2e-6 in the per-step qvel change (p99 9e-5).  Newton iterations
-cannot be cut: 3 gives p99 13%, 2 gives 57%.  euler_damping=False changes the
-per-step qvel change by 0.4% (p99 1.2%) with similar rollout statistics; it
-is there if speed needs it.  ls_iterations=3 is near but not equal (largest
-one-step qvel difference 4e-3 against 4e-5 for 4, same command, variant
-tuned_ls3) and made the H200's training step slower, so 4 stays (BENCHMARKS.md).
-
-Why "fast" is exact: `mjx.step` recomputes every derived field from qpos,
-qvel, ctrl, act and qacc_warmstart, and `pipeline_init` leaves qacc_warmstart
-at zero.  So the just-stepped state with fresh qpos/qvel, zeroed warmstart and
-recomputed kinematics (humanoid's obs and brax's `x`/`xd` need them) steps
-exactly like `pipeline_init`'s state, at the cost of kinematics instead of a
-whole forward pass.  Only contact/constraint diagnostics of a just-reset
-pipeline_state are stale (finite) until the next step.  Under vmap the reset
-is evaluated every step (a select), so its cost is what matters.
+The auto-reset is exact and cheap: `mjx.step` recomputes every derived field from qpos,
+qvel, ctrl, act and qacc_warmstart, and `pipeline_init` leaves qacc_warmstart at zero. So the
+just-stepped state with fresh qpos/qvel, zeroed warmstart and recomputed kinematics (humanoid's
+obs and brax's `x`/`xd` need them) steps exactly like `pipeline_init`'s state, at the cost of
+kinematics instead of a whole forward pass. Only contact/constraint diagnostics of a just-reset
+pipeline_state are stale (finite) until the next step. Under vmap the reset is evaluated every
+step (a select), so its cost is what matters.
 """
 
 import contextlib
@@ -111,20 +68,11 @@ from brax.base import Motion, Transform
 from brax.envs.base import State as BraxState
 from mujoco import mjx
 
-from qdrl_jax.cholesky import MAX_INLINE_SIZE, inline_cholesky
-from qdrl_jax.solver_loop import fixed_newton_loop
+from qdrl_jax.config import ENVS, MJX_SOLVER
+from qdrl_jax.mjx_patches import MAX_INLINE_SIZE, fixed_newton_loop, inline_cholesky
 
 NAMES = ("walker2d", "humanoid")
-
-_DEFAULTS = {
-    "walker2d": dict(reset_noise_scale=5e-3, solver_iterations=4, ls_iterations=4, euler_damping=True),
-    "humanoid": dict(reset_noise_scale=1e-2, solver_iterations=1, ls_iterations=4, euler_damping=False),
-}
-_AUTO_RESET = ("fast", "full", "off")
-# How the step is computed (each first choice is MJX's or brax's own): Config fields of those names.
-STEP_CHOICES = {"solver_loop": ("while", "fixed", "unrolled"), "cholesky": ("library", "inline"),
-                "substeps": ("scan", "unrolled")}
-_STEP_OPTIONS = {"episode_length", "auto_reset", *STEP_CHOICES}
+SOLVER_CHOICES = {"solver_loop": ("while", "fixed"), "cholesky": ("library", "inline")}
 
 # Gymnasium Walker2d-v4 constants.
 _WALKER_HEALTHY_Z = (0.8, 2.0)
@@ -189,19 +137,14 @@ class Env:
     """Single-env MJX task; `reset` and `step` are pure and jit/vmap-able."""
 
     def __init__(self, name, *, reset_noise_scale, solver_iterations, ls_iterations, euler_damping,
-                 episode_length=1000, auto_reset="fast", solver_loop="while", cholesky="library",
-                 substeps="scan"):
-        if auto_reset not in _AUTO_RESET:
-            raise ValueError(f"auto_reset must be one of {_AUTO_RESET}, got {auto_reset!r}")
-        for option, value in dict(solver_loop=solver_loop, cholesky=cholesky, substeps=substeps).items():
-            if value not in STEP_CHOICES[option]:
-                raise ValueError(f"{option} must be one of {STEP_CHOICES[option]}, got {value!r}")
-        self.substeps = substeps
+                 solver_loop, cholesky, episode_length=1000):
+        for option, value in dict(solver_loop=solver_loop, cholesky=cholesky).items():
+            if value not in SOLVER_CHOICES[option]:
+                raise ValueError(f"{option} must be one of {SOLVER_CHOICES[option]}, got {value!r}")
         self.solver_loop = solver_loop
         self.cholesky = cholesky
         self.name = name
         self.episode_length = int(episode_length)
-        self.auto_reset = auto_reset
         self.reset_noise_scale = float(reset_noise_scale)
         self.solver = dict(solver_iterations=solver_iterations, ls_iterations=ls_iterations, euler_damping=euler_damping)
         brax_env = brax_envs.get_environment(name, backend="mjx", reset_noise_scale=self.reset_noise_scale)
@@ -227,42 +170,23 @@ class Env:
             return jnp.concatenate([height, ps.qpos[2:], jnp.clip(ps.qvel, -10.0, 10.0)])
         return self._brax._get_obs(ps, action)  # private, but brax is pinned (0.14.2)
 
-    def _physics(self, ps0, action):
-        """-> (next pipeline_state, obs, reward, fell, forward velocity)."""
-        # With one iteration MJX runs no Newton loop: "fixed" has nothing to fix, "unrolled" still
-        # inlines the line search.
-        iterations, unroll = self.solver["solver_iterations"], self.solver_loop == "unrolled"
-        swap = unroll or (self.solver_loop == "fixed" and iterations > 1)
-        with contextlib.ExitStack() as swaps:
-            if swap:
-                swaps.enter_context(fixed_newton_loop(iterations, unroll=unroll))
+    @property
+    def records_whole(self) -> bool:
+        """Whether nothing in the step needs the host: no Newton while loop (with one iteration
+        MJX runs none) and no library factorisation."""
+        no_loop = self.solver_loop == "fixed" or self.solver["solver_iterations"] == 1
+        return no_loop and self.cholesky == "inline"
+
+    def physics(self, ps0, action):
+        """One step of the task without resets or quarantine (a render shows the fall itself):
+        -> (next pipeline_state, obs, reward, fell, forward velocity)."""
+        iterations = self.solver["solver_iterations"]
+        with contextlib.ExitStack() as patches:
+            if self.solver_loop == "fixed" and iterations > 1:  # one iteration: MJX runs no loop
+                patches.enter_context(fixed_newton_loop(iterations))
             if self.cholesky == "inline":
-                swaps.enter_context(inline_cholesky())
-            if self.substeps == "unrolled":
-                swaps.enter_context(self._unrolled_substeps())
+                patches.enter_context(inline_cholesky())
             return self._task_step(ps0, action)
-
-    @contextlib.contextmanager
-    def _unrolled_substeps(self):
-        """brax's env steps call its `pipeline_step`, a scan over the substeps (humanoid's from
-        inside brax's own `step`); within the block an instance attribute shadows it with the
-        same substeps written out."""
-        brax_env = self._brax
-
-        def pipeline_step(state, action):
-            for _ in range(brax_env._n_frames):
-                state = brax_env._pipeline.step(brax_env.sys, state, action, brax_env._debug)
-            return state
-
-        shadowed = vars(brax_env).get("pipeline_step")  # an enclosing block's, if any
-        brax_env.pipeline_step = pipeline_step
-        try:
-            yield
-        finally:
-            if shadowed is None:
-                del brax_env.pipeline_step
-            else:
-                brax_env.pipeline_step = shadowed
 
     def _task_step(self, ps0, action):
         if self.name == "walker2d":
@@ -288,14 +212,11 @@ class Env:
     def _restart(self, ps, key):
         """Fresh state built on `ps` (see module docstring for why this is exact)."""
         qpos, qvel = self._sample(key)
-        if self.auto_reset == "full":
-            ps = self._brax.pipeline_init(qpos, qvel)
-        else:
-            zero = jnp.zeros_like
-            d = ps.replace(qpos=qpos, qvel=qvel, qacc_warmstart=zero(ps.qacc_warmstart),
-                           ctrl=zero(ps.ctrl), act=zero(ps.act), time=zero(ps.time))
-            d = mjx.com_vel(self.sys, mjx.com_pos(self.sys, mjx.kinematics(self.sys, d)))
-            ps = d.replace(q=d.qpos, qd=d.qvel, **_brax_frames(self.sys, d))
+        zero = jnp.zeros_like
+        d = ps.replace(qpos=qpos, qvel=qvel, qacc_warmstart=zero(ps.qacc_warmstart),
+                       ctrl=zero(ps.ctrl), act=zero(ps.act), time=zero(ps.time))
+        d = mjx.com_vel(self.sys, mjx.com_pos(self.sys, mjx.kinematics(self.sys, d)))
+        ps = d.replace(q=d.qpos, qd=d.qvel, **_brax_frames(self.sys, d))
         return ps, self._obs(ps, jnp.zeros(self.action_size))
 
     def reset_to(self, rng: jax.Array, qpos: jax.Array, qvel: jax.Array) -> EnvState:
@@ -311,7 +232,7 @@ class Env:
         return self.reset_to(rng, *self._sample(key))
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
-        ps1, obs1, reward, fell, fwd_vel = self._physics(state.pipeline_state, action)
+        ps1, obs1, reward, fell, fwd_vel = self.physics(state.pipeline_state, action)
         finite = (jnp.isfinite(ps1.qpos).all() & jnp.isfinite(ps1.qvel).all()
                   & jnp.isfinite(obs1).all() & jnp.isfinite(reward) & jnp.isfinite(fwd_vel))
         steps = state.step_count + 1
@@ -327,10 +248,7 @@ class Env:
         reward = jnp.where(finite, reward, 0.0).astype(jnp.float32)
         fwd_vel = jnp.where(finite, fwd_vel, 0.0)
         next_rng, key = jax.random.split(state.rng)
-        if self.auto_reset == "off":
-            fresh_ps, fresh_obs = ps1, obs1
-        else:
-            fresh_ps, fresh_obs = self._restart(ps1, key)
+        fresh_ps, fresh_obs = self._restart(ps1, key)
         pick = lambda a, b: jnp.where(restart, a, b)
         ps = jax.tree_util.tree_map(pick, fresh_ps, ps1)
         final_obs = jnp.where(finite, obs1, fresh_obs)
@@ -366,11 +284,14 @@ def _brax_frames(sys, d):
     return dict(x=Transform(pos=d.xpos[1:], rot=d.xquat[1:]), xd=Motion(vel=vel, ang=ang))
 
 
-def make(name: str, **options) -> Env:
-    """Builds `name` (one of NAMES) with the options in this module's docstring table."""
+def make(name: str, *, episode_length: int = 1000, mjx_step: bool = False, **physics) -> Env:
+    """Builds `name` (one of NAMES) with config.ENVS[name].physics, MJX's own solver where
+    `mjx_step`, then the `physics` overrides (the options in this module's docstring table)."""
     if name not in NAMES:
         raise ValueError(f"unknown env {name!r}; valid names: {', '.join(NAMES)}")
-    unknown = set(options) - set(_DEFAULTS[name]) - _STEP_OPTIONS
+    defaults = ENVS[name].physics
+    unknown = set(physics) - set(defaults)
     if unknown:
         raise ValueError(f"unknown options {sorted(unknown)} for {name}")
-    return Env(name, **{**_DEFAULTS[name], **options})
+    return Env(name, episode_length=episode_length, **{**defaults, **(MJX_SOLVER if mjx_step else {}), **physics})
+

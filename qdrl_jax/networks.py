@@ -93,66 +93,6 @@ class QuantumQ(nn.Module):
         return nn.Dense(1, name="head")(z)[..., 0]
 
 
-class MergedTwinMLP(nn.Module):
-    """Two MLPs on one input, their first layers stored as one [in, 2, width] weight.
-
-    Under nn.vmap the twins' first-layer weight is [2, in, width]; XLA merges the two first layers
-    into one gemm by transposing that weight at every use, on the GPU a kernel in each update's
-    chain (BENCHMARKS.md). Stored merged, the gemm reads it as it lies. Same function and the
-    same initial distribution (lecun-normal over each layer's fan-in, zero biases) as twin(MLP).
-    """
-
-    hidden: Sequence[int]
-    out: int
-
-    @nn.compact
-    def __call__(self, x):
-        lead = x.shape[:-1]
-        widths = (*self.hidden, self.out)
-        w = self.param("kernel_0", nn.initializers.lecun_normal(in_axis=0, out_axis=-1, batch_axis=(1,)),
-                       (x.shape[-1], 2, widths[0]))
-        b = self.param("bias_0", nn.initializers.zeros, (2, widths[0]))
-        h = jnp.einsum("...i,ito->t...o", x, w) + b.reshape((2,) + (1,) * len(lead) + (widths[0],))
-        for layer, (width_in, width) in enumerate(zip(widths, widths[1:]), start=1):
-            h = nn.relu(h)
-            w = self.param(f"kernel_{layer}", nn.initializers.lecun_normal(batch_axis=(0,)), (2, width_in, width))
-            b = self.param(f"bias_{layer}", nn.initializers.zeros, (2, width))
-            h = jnp.einsum("t...i,tio->t...o", h, w) + b.reshape((2,) + (1,) * len(lead) + (width,))
-        return h
-
-
-class MergedTwinQ(nn.Module):
-    """Twin classical critics as one module, Q of shape [2, ...] as twin(ClassicalQ) gives."""
-
-    hidden: Sequence[int] = (256, 256)
-
-    @nn.compact
-    def __call__(self, obs, action):
-        return MergedTwinMLP(self.hidden, 1, name="mlp")(jnp.concatenate([obs, action], -1))[..., 0]
-
-
-def merged_from_twin(params):
-    """twin(ClassicalQ)'s params in MergedTwinQ's layout, to compare the two (tests/test_sac.py)."""
-    mlp = params["params"]["mlp"]
-    merged = {}
-    for layer in range(len(mlp)):
-        dense = mlp[f"Dense_{layer}"]
-        kernel = jnp.transpose(dense["kernel"], (1, 0, 2)) if layer == 0 else dense["kernel"]
-        merged[f"kernel_{layer}"], merged[f"bias_{layer}"] = kernel, dense["bias"]
-    return {"params": {"mlp": merged}}
-
-
-def twin_from_merged(params):
-    """MergedTwinQ's params in twin(ClassicalQ)'s layout: merged_from_twin's inverse."""
-    mlp = params["params"]["mlp"]
-    dense = {}
-    for layer in range(len(mlp) // 2):
-        kernel = mlp[f"kernel_{layer}"]
-        dense[f"Dense_{layer}"] = {"kernel": jnp.transpose(kernel, (1, 0, 2)) if layer == 0 else kernel,
-                                   "bias": mlp[f"bias_{layer}"]}
-    return {"params": {"mlp": dense}}
-
-
 def twin(module_cls, **kwargs):
     """Two independently initialised critics evaluated as one batched module: Q of shape [2, ...]."""
     return nn.vmap(
@@ -165,7 +105,10 @@ def twin(module_cls, **kwargs):
     )(**kwargs)
 
 
-def clamp_log_std(raw, log_std_min: float, log_std_max: float):
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # CleanRL's bounds of the tanh-Gaussian's log-std
+
+
+def clamp_log_std(raw, log_std_min: float = LOG_STD_MIN, log_std_max: float = LOG_STD_MAX):
     # Smooth clamp (CleanRL): keeps gradients alive at the bounds, unlike jnp.clip.
     return log_std_min + 0.5 * (log_std_max - log_std_min) * (jnp.tanh(raw) + 1.0)
 

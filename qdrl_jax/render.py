@@ -1,4 +1,4 @@
-"""`python -m qdrl_jax.render RUN_DIR`: MP4 and GIF of a run's deterministic policy.
+"""`qdrl-render RUN_DIR` (`python -m qdrl_jax.render`): MP4 and GIF of a run's deterministic policy.
 
 The policy is rolled out on the device as one compiled program (vmap over episodes, lax.scan
 over steps); only the qpos/qvel trajectories come to the host, where MuJoCo's classic
@@ -141,19 +141,23 @@ def _forward_x(env, ps):
 
 
 def rollout(env, sac, sac_state, episodes: int, max_steps: int, seed: int = 0) -> dict:
-    """Host arrays [episodes, max_steps + 1, ...] of qpos, qvel, reward, x, and end flags."""
+    """Host arrays [episodes, max_steps + 1, ...] of qpos, qvel, reward, x, and end flags. The
+    env steps without its auto-reset, so the frame at termination shows the fall."""
 
     def episode(state, key):
         s0 = env.reset(key)
-        record = lambda s: (s.pipeline_state.qpos, s.pipeline_state.qvel, s.reward,  # noqa: E731
-                            _forward_x(env, s.pipeline_state), s.done, s.valid)
+        ps0 = s0.pipeline_state
+        first = (ps0.qpos, ps0.qvel, jnp.float32(0), _forward_x(env, ps0), jnp.float32(0), jnp.float32(1))
 
-        def step(s, _):
-            s = env.step(s, sac.deterministic_policy(state, s.obs))
-            return s, record(s)
+        def step(carry, _):
+            ps, obs = carry
+            ps, obs, reward, fell, _ = env.physics(ps, sac.deterministic_policy(state, obs))
+            finite = jnp.isfinite(ps.qpos).all() & jnp.isfinite(ps.qvel).all() & jnp.isfinite(reward)
+            f32 = lambda b: b.astype(jnp.float32)  # noqa: E731
+            return (ps, obs), (ps.qpos, ps.qvel, f32(reward), _forward_x(env, ps), f32(fell), f32(finite))
 
-        _, traj = jax.lax.scan(step, s0, None, length=max_steps)
-        return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), record(s0), traj)
+        _, traj = jax.lax.scan(step, (ps0, s0.obs), None, length=max_steps)
+        return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), first, traj)
 
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     out = jax.jit(jax.vmap(episode, in_axes=(None, 0)))(sac_state, keys)
@@ -218,8 +222,7 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
     if config.env == "point":
         raise ValueError("the point task has no MuJoCo model to render")
     max_steps = max_steps or config.episode_length
-    # No auto-reset: the frame at termination shows the fall, not a fresh start.
-    env = make_env(dataclasses.replace(config, episode_length=max_steps), auto_reset="off")
+    env = make_env(dataclasses.replace(config, episode_length=max_steps))
     sac, sac_state, step, env_steps = load_policy(run_dir, config, env)
     traj = rollout(env, sac, sac_state, episodes, max_steps, seed)
     lengths = [episode_length(traj, k) for k in range(episodes)]
@@ -255,7 +258,7 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
         imageio.mimsave(stem + ".gif", gif, duration=1000.0 / fps, loop=0)
         written.append(stem + ".gif")
     # The CLI line that redoes this rendering, whoever called, so a report can cite it.
-    command = ["python", "-m", "qdrl_jax.render", run_dir, "--episodes", str(episodes), "--out", stem + ext,
+    command = ["qdrl-render", run_dir, "--episodes", str(episodes), "--out", stem + ext,
                "--max-steps", str(max_steps), "--width", str(width), "--height", str(height),
                "--stride", str(stride), "--gif-downsample", str(gif_downsample), "--seed", str(seed)]
     with open(stem + ".json", "w") as f:
@@ -269,8 +272,10 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m qdrl_jax.render", description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from qdrl_jax.flags import Parser
+
+    parser = Parser(prog="qdrl-render", description=__doc__.split("\n")[0],
+                    formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("run_dir", help="run directory (config.json, checkpoints/)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes, rendered back to back")
     parser.add_argument("--out", default=None,

@@ -6,6 +6,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import sys
 import time
 
@@ -30,9 +31,11 @@ def read_jsonl(path: str) -> list[dict]:
 
 class RunLog:
     def __init__(self, run_dir: str, keep_chunks: int | None = None, keep_episodes: int | None = None):
-        """Open the run's logs; on resume keep only rows up to the restored checkpoint."""
+        """Open the run's logs; on resume keep only rows up to the restored checkpoint (TensorBoard's
+        event files, which only append, are written anew from the rows kept)."""
         self.metrics_path = os.path.join(run_dir, "metrics.jsonl")
         self.episodes_path = os.path.join(run_dir, "episodes.csv")
+        rows = []
         if keep_chunks is not None:
             rows = [r for r in read_jsonl(self.metrics_path) if r["chunk"] <= keep_chunks]
             _rewrite(self.metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
@@ -46,10 +49,20 @@ class RunLog:
             self._episode_writer.writerow(EPISODE_FIELDS)
         try:
             from tensorboardX import SummaryWriter
-
-            self._tb = SummaryWriter(os.path.join(run_dir, "tb"))
         except ImportError:  # TensorBoard logging is optional; the JSONL log is the record
             self._tb = None
+            return
+        tb_dir = os.path.join(run_dir, "tb")
+        if keep_chunks is not None:
+            shutil.rmtree(tb_dir, ignore_errors=True)
+        self._tb = SummaryWriter(tb_dir)
+        for row in rows:
+            self._tb_row(row)
+
+    def _tb_row(self, row: dict) -> None:
+        for key, value in row.items():
+            if isinstance(value, (int, float)) and key != "env_steps":
+                self._tb.add_scalar(key, value, row["env_steps"])
 
     def write(self, row: dict, episodes: list[tuple]) -> None:
         row = {k: _clean(v) for k, v in row.items()}
@@ -58,9 +71,7 @@ class RunLog:
         self._episode_writer.writerows(episodes)
         self._episodes.flush()
         if self._tb is not None:
-            for key, value in row.items():
-                if isinstance(value, (int, float)) and key != "env_steps":
-                    self._tb.add_scalar(key, value, row["env_steps"])
+            self._tb_row(row)
             self._tb.flush()
 
     def close(self) -> None:

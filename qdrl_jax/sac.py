@@ -35,9 +35,7 @@ class SAC(NamedTuple):
     init: Callable  # (key, hparams) -> SACState
     policy: Callable  # (state, obs, key) -> stochastic action, for acting in the envs
     deterministic_policy: Callable  # (state, obs) -> tanh(mean), for evaluation
-    update: Callable  # (state, batch, key) -> (state, metrics)
-    update_many: Callable  # (state, batches [G, B, ...], key, unroll) -> (state, mean metrics)
-    actor_update: Callable  # (state, batch, eps_next, eps_actor) -> (actor params, actor opt, loss)
+    update_many: Callable  # (state, batches [G, B, ...], key) -> (state, mean metrics)
     actor: Any
     critic: Any
 
@@ -76,8 +74,6 @@ def build_networks(config: Config, obs_dim: int, act_dim: int):
     if config.quantum_critic:
         critic = networks.twin(networks.QuantumQ, n_qubits=critic_qubits(config, obs_dim, act_dim), n_layers=config.n_layers,
                                method=config.circuit_method)
-    elif config.merged_twin_critics:
-        critic = networks.MergedTwinQ(hidden=tuple(config.hidden))
     else:
         critic = networks.twin(networks.ClassicalQ, hidden=tuple(config.hidden))
     return actor, critic
@@ -102,7 +98,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
 
     def distribution(actor_params, obs):
         mean, raw_log_std = actor.apply(actor_params, obs)
-        return mean, networks.clamp_log_std(raw_log_std, config.log_std_min, config.log_std_max)
+        return mean, networks.clamp_log_std(raw_log_std)
 
     def init(key, hparams=None):
         hp = default_hparams(config) if hparams is None else hparams
@@ -124,7 +120,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         )
 
     def normalize(state, obs):
-        return normalization.normalize(state.obs_stats, obs) if config.normalize_observations else obs
+        return normalization.normalize(state.obs_stats, obs)
 
     def policy(state, obs, key):
         mean, log_std = distribution(state.actor_params, normalize(state, obs))
@@ -165,12 +161,6 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
             a_grad, state.actor_opt, state.actor_params)
         return optax.apply_updates(state.actor_params, a_updates), actor_opt, a_loss
 
-    def actor_update(state: SACState, batch: Transition, eps_next, eps_actor):
-        """The actor's share of an update alone (its pass, loss and optimiser step) against the
-        state's critics, on a batch normalised as update_normalized takes it; for profiling."""
-        out = policy_pass(state.actor_params, batch.obs, batch.next_obs, eps_next, eps_actor)
-        return actor_step(state, state.critic_params, batch.obs, batch.valid, out)
-
     def update_normalized(state: SACState, batch: Transition, eps_next, eps_actor):
         """One SAC update on an already normalised batch, with the policy noise given."""
         hp = state.hparams
@@ -192,10 +182,8 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         c_updates, critic_opt = critic_tx(hp).update(c_grad, state.critic_opt, state.critic_params)
         critic_params = optax.apply_updates(state.critic_params, c_updates)
 
-        # Updated critics: CleanRL and SB3. The critics from before the step (brax) leave the actor's
-        # step independent of the critics'; concurrent CUDA graphs still ran that slower (BENCHMARKS.md).
-        actor_critics = critic_params if config.actor_uses_updated_critics else state.critic_params
-        actor_params, actor_opt, a_loss = actor_step(state, actor_critics, obs, weight, pass_out)
+        # Against the critics after this update's step, as CleanRL and SB3 (brax: those before it).
+        actor_params, actor_opt, a_loss = actor_step(state, critic_params, obs, weight, pass_out)
 
         entropy_gap = jax.lax.stop_gradient(logp + target_entropy)
         alpha_loss_fn = lambda la: -weighted_mean(weight, la * entropy_gap)  # noqa: E731
@@ -215,7 +203,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         }
         return new_state, metrics
 
-    def update_many(state: SACState, batches: Transition, key, unroll: int = 1):
+    def update_many(state: SACState, batches: Transition, key):
         """len(batches) sequential updates (leaves [G, B, ...]); metrics are their means.
 
         The observation statistics do not change between these updates, so every batch is
@@ -232,14 +220,8 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
             return (sac_state, jax.tree_util.tree_map(jnp.add, total, metrics)), None
 
         zeros = {name: jnp.float32(0) for name in METRICS}
-        (state, total), _ = jax.lax.scan(body, (state, zeros), (batches, noise[0], noise[1]),
-                                         unroll=max(1, min(unroll, num)))
+        (state, total), _ = jax.lax.scan(body, (state, zeros), (batches, noise[0], noise[1]))
         return state, jax.tree_util.tree_map(lambda x: x / num, total)
 
-    def update(state: SACState, batch: Transition, key):
-        """One SAC update on a raw replay batch [B, ...]."""
-        one = jax.tree_util.tree_map(lambda x: x[None], batch)
-        return update_many(state, one, key)
-
     return SAC(init=init, policy=policy, deterministic_policy=deterministic_policy,
-               update=update, update_many=update_many, actor_update=actor_update, actor=actor, critic=critic)
+               update_many=update_many, actor=actor, critic=critic)

@@ -50,12 +50,8 @@ def replicate(tree, mesh: Mesh):
 
 
 def shard_envs(state, mesh: Mesh):
-    """A TrainState with its env states (and held-back transitions, with overlap_env_step) split
-    along the env axis and everything else replicated."""
-    state = replicate(state, mesh).replace(env_state=shard_leading(state.env_state, mesh))
-    if hasattr(state, "pending"):
-        state = state.replace(pending=shard_leading(state.pending, mesh))
-    return state
+    """A TrainState with its env states split along the env axis and everything else replicated."""
+    return replicate(state, mesh).replace(env_state=shard_leading(state.env_state, mesh))
 
 
 def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,

@@ -1,44 +1,30 @@
-"""`python -m qdrl_jax.sweep`: S seeds x H hyper-parameter settings trained as ONE compiled program.
+"""S seeds x H hyper-parameter settings trained as ONE compiled program (`qdrl-sweep`'s core).
 
 Static fields of Config (env, actor kind, qubits, layers, envs, batch, ...) select the program;
 the vmappable ones (``config.VMAPPABLE``: learning rates, tau, gamma, reward scale, initial
 alpha) live in the training state, so every member of the grid shares a single ``jax.vmap``
-of the trainer. The host runs ``segment_chunks`` chunks per call and between calls logs each
-member, prints a progress line and runs the vmapped deterministic evaluation.
+of the trainer. ``make_sweep`` builds the jitted init, segment (``segment_chunks`` chunks per
+call) and evaluation; qdrl_jax/sweep_cli.py drives them from the host.
 
-Each member is keyed exactly like ``python -m qdrl_jax.train --seed S`` (``PRNGKey(S)`` split
-into train and eval keys, evaluation key folded with the chunk number), and its directory
-``members/<name>/`` is a regular run directory (config.json, params.json, metrics.jsonl,
-episodes.csv, tb/, checkpoints/, policy.msgpack), so a member can be reported, evaluated or
-resumed like any run.
+Each member is keyed exactly like ``qdrl-train --seed S`` (``PRNGKey(S)`` split into train and
+eval keys, evaluation key folded with the chunk number), so a member equals its run alone.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import itertools
-import json
 import math
-import os
-import sys
-import time
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from qdrl_jax import graphs, networks, quantum, sharding, stats
-from qdrl_jax.config import ENV_DEFAULTS, VMAPPABLE, Config
-from qdrl_jax.precision import use_training_precision
-from qdrl_jax.runlog import RunLog, completed_episodes
+from qdrl_jax import cuda_graphs, quantum, sharding
+from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.sac import default_hparams
-from qdrl_jax.train import make_train, with_env_defaults
+from qdrl_jax.train import make_train
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
-
-LOSS_KEYS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean")
-SUMMARY_METRICS = ("final_eval_return", "avg_return", "max_return", "episodes", "forward_velocity")
 
 
 class SweepError(Exception):
@@ -127,10 +113,9 @@ def segment_fn(trainer, length: int, masked: bool = True):
 
 def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,
                compiler_options: dict | None = None) -> Sweep:
-    """The members' compiled functions; ``compiler_options`` go to every jax.jit after the
-    config's GPU graph options (tests use ``{"xla_backend_optimization_level": 0}`` to halve
-    XLA:CPU compile times)."""
-    compiler_options = {**graphs.compiler_options(config.gpu_graphs), **(compiler_options or {})}
+    """The members' compiled functions; ``compiler_options`` go to every jax.jit after the GPU
+    graph options."""
+    compiler_options = {**cuda_graphs.compiler_options(), **(compiler_options or {})}
     members = plan(config, dict(grid or {}), list(seeds))
     trainer = make_train(config)
     n = trainer.num_chunks
@@ -164,63 +149,6 @@ def member_slice(tree, i: int):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
-def chunk_row(out: dict, chunk: int, episodes_before: int, config: Config) -> tuple[dict, list]:
-    """One metrics.jsonl row and the episodes.csv rows of one member's chunk (cf. cli.run)."""
-    steps_before = int(out["env_steps"]) - config.steps_per_chunk * config.num_envs
-    rows = completed_episodes(out["episodes"], steps_before, episodes_before)
-    returns = np.array([r[2] for r in rows])
-    nan = float("nan")
-    row = {
-        "chunk": chunk, "env_steps": int(out["env_steps"]), "episodes": episodes_before + len(rows),
-        "chunk_episodes": len(rows),
-        "avg_return": float(returns.mean()) if rows else nan,
-        "chunk_max_return": float(returns.max()) if rows else nan,
-        "max_return": float(out["best_return"]),
-        "avg_length": float(np.mean([r[3] for r in rows])) if rows else nan,
-        "forward_velocity": float(np.mean([r[4] for r in rows])) if rows else nan,
-        "nonfinite_resets": int(out["nonfinite_resets"]),
-        "params_finite": bool(out.get("params_finite", True)),
-        **{k: float(out["losses"][k]) for k in LOSS_KEYS},
-    }
-    return row, rows
-
-
-class _MemberLog:
-    """Host-side record of one member: its RunLog and running totals for the summary."""
-
-    def __init__(self, member: Member, run_dir: str):
-        self.member, self.dir = member, run_dir
-        self.log = RunLog(run_dir)
-        self.episodes = 0
-        self.return_sum = self.velocity_sum = 0.0
-        self.last: dict = {}
-        self.evals: list = []
-        self.diverged_at = None
-
-    def add(self, row: dict, rows: list) -> None:
-        self.episodes = row["episodes"]
-        self.return_sum += sum(r[2] for r in rows)
-        self.velocity_sum += sum(r[4] for r in rows)
-        finite = row.pop("params_finite", True) and all(np.isfinite(row[k]) for k in LOSS_KEYS)
-        if self.diverged_at is None and not finite:
-            self.diverged_at = row["chunk"]
-        self.log.write(row, rows)
-        self.last = row
-
-    def summary(self) -> dict:
-        n = max(self.episodes, 1)
-        return {
-            "name": self.member.name, "seed": self.member.seed, "config_index": self.member.config_index,
-            "label": self.member.label, "hparams": self.member.swept, "dir": self.dir,
-            "env_steps": self.last.get("env_steps", 0), "episodes": self.episodes,
-            "avg_return": self.return_sum / n if self.episodes else float("nan"),
-            "max_return": self.last.get("max_return", float("nan")),
-            "forward_velocity": self.velocity_sum / n if self.episodes else float("nan"),
-            "final_eval_return": self.evals[-1]["eval_return"] if self.evals else float("nan"),
-            "evals": self.evals, "diverged_at_chunk": self.diverged_at,
-        }
-
-
 def shardable_circuits(config: Config, member_count: int, devices=None, log=print) -> Config:
     """config, with "auto" resolved to the light cone where members are sharded over several devices
     and it would otherwise pick a Pallas kernel: XLA's SPMD partitioner cannot split a kernel (one
@@ -240,294 +168,7 @@ def shardable_circuits(config: Config, member_count: int, devices=None, log=prin
     return config
 
 
-def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,
-              checkpoints: bool = True, command: list | None = None, log=print, progress=None,
-              sweep: Sweep | None = None, devices=None) -> dict:
-    """Train the whole grid into config.out; returns the summary also written to summary.json.
+if __name__ == "__main__":  # python -m qdrl_jax.sweep: the host driver, as qdrl-sweep
+    from qdrl_jax.sweep_cli import main
 
-    ``sweep``: a ``make_sweep`` result to use (and reuse the compiled init of) instead of building one
-    from config, grid, seeds and segment_chunks. ``devices``: where the members run, sharded along
-    the member axis (default: every local device that divides the member count evenly).
-    """
-    progress = progress or (lambda line: print(line, file=sys.stderr, flush=True))
-    out_dir = config.out or os.path.join("runs", f"sweep-{config.env}-{config.kind}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if any(os.path.exists(os.path.join(out_dir, p)) for p in ("sweep.json", "members")):
-        raise SweepError(f"{out_dir} already holds a sweep; choose another --out")
-    if sweep is None:
-        config = shardable_circuits(config, len(plan(config, dict(grid or {}), list(seeds))), devices, log)
-        sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
-    config = dataclasses.replace(sweep.config, out=out_dir)
-    grid = {k: list(dict.fromkeys(m.swept[k] for m in sweep.members)) for k in sweep.members[0].swept}
-    seeds = list(dict.fromkeys(m.seed for m in sweep.members))
-    members, trainer, m_count = sweep.members, sweep.trainer, len(sweep.members)
-    logs = []
-    for m in members:
-        run_dir = os.path.join(out_dir, "members", m.name)
-        os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
-            f.write(dataclasses.replace(m.config, out=run_dir).to_json())
-        logs.append(_MemberLog(m, run_dir))
-
-    mesh = sharding.mesh_for(m_count, devices)
-    eval_keys = sharding.shard_leading(sweep.eval_keys, mesh)
-    t_start = time.perf_counter()
-    state = sweep.init(*sharding.shard_leading((sweep.train_keys, sweep.hparams), mesh))
-    state = jax.block_until_ready(sharding.shard_leading(state, mesh))
-    init_s = time.perf_counter() - t_start
-    counts = {"actor": networks.count_params(member_slice(state.sac.actor_params, 0)),
-              "critic": networks.count_params(member_slice(state.sac.critic_params, 0))}
-    for ml in logs:
-        with open(os.path.join(ml.dir, "params.json"), "w") as f:
-            json.dump(counts, f, indent=2)
-    meta = {
-        "config": json.loads(config.to_json()), "grid": grid,
-        "seeds": [int(s) for s in seeds], "segment_chunks": sweep.segment_chunks, "num_chunks": trainer.num_chunks,
-        "members": [{"name": m.name, "seed": m.seed, "config_index": m.config_index, "label": m.label,
-                     "hparams": m.swept} for m in members],
-        "params": counts, "command": command, "device": jax.devices()[0].device_kind,
-        "num_devices": int(mesh.devices.size),
-    }
-    with open(os.path.join(out_dir, "sweep.json"), "w") as f:
-        json.dump(meta, f, indent=2)
-    log(f"sweep {out_dir}: {config.env} {config.kind}, {m_count} members "
-        f"({len(members) // len(seeds)} configs x {len(seeds)} seeds), {trainer.num_chunks} chunks in "
-        f"{sweep.num_segments} segments of {sweep.segment_chunks} on {mesh.devices.size} device(s); "
-        f"init+prefill {init_s:.1f} s")
-
-    t0 = time.perf_counter()
-    segment = sweep.segment.lower(state, jnp.int32(sweep.segment_chunks)).compile()
-    evaluate = sweep.evaluate.lower(state, eval_keys, jnp.int32(0)).compile()
-    compile_s = time.perf_counter() - t0
-    log(f"compiled segment ({sweep.segment_chunks} chunks x {config.steps_per_chunk} steps x "
-        f"{config.num_envs} envs x {m_count} members) and evaluation in {compile_s:.1f} s")
-
-    per_chunk = config.steps_per_chunk * config.num_envs
-    total_steps = trainer.prefill_steps * config.num_envs + trainer.num_chunks * per_chunk
-    train_s = eval_s = 0.0
-    try:
-        for seg in range(sweep.num_segments):
-            start = seg * sweep.segment_chunks
-            n_active = min(sweep.segment_chunks, trainer.num_chunks - start)
-            t0 = time.perf_counter()
-            state, outs = segment(state, jnp.int32(n_active))
-            outs = jax.device_get(outs)
-            dt = time.perf_counter() - t0
-            train_s += dt
-            end = start + n_active
-            evals = None
-            if end == trainer.num_chunks or (config.eval_every and end % config.eval_every == 0):
-                t0 = time.perf_counter()
-                evals = jax.device_get(evaluate(state, eval_keys, jnp.int32(end)))
-                eval_s += time.perf_counter() - t0
-            sps = n_active * per_chunk / dt
-            for i, ml in enumerate(logs):
-                for j in range(n_active):
-                    row, rows = chunk_row(member_slice(member_slice(outs, i), j), start + j + 1,
-                                          ml.episodes, config)
-                    row.update(sps=sps, wall_s=time.perf_counter() - t_start)
-                    if evals is not None and j == n_active - 1:
-                        row["eval_return"] = float(np.mean(evals["return"][i]))
-                        row["eval_forward_velocity"] = float(np.mean(evals["forward_velocity"][i]))
-                        ml.evals.append({"chunk": end, "env_steps": row["env_steps"],
-                                         "eval_return": row["eval_return"],
-                                         "eval_returns": [float(r) for r in evals["return"][i]]})
-                    ml.add(row, rows)
-            progress(_progress_line(seg, sweep, end, logs, total_steps, sps * m_count))
-    finally:
-        for ml in logs:
-            ml.log.close()
-
-    member_summaries = [ml.summary() for ml in logs]
-    summary = {
-        "members": member_summaries,
-        "configs": aggregate(member_summaries),
-        "env_steps_per_member": member_summaries[0]["env_steps"],
-        "init_s": init_s, "compile_s": compile_s, "train_s": train_s, "eval_s": eval_s,
-        "sps_total": m_count * trainer.num_chunks * per_chunk / max(train_s, 1e-9),
-        "device": meta["device"],
-    }
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump(_json_clean(summary), f, indent=2)
-    for ml in logs:
-        if ml.diverged_at is not None:
-            log(f"warning: member {ml.member.name} had non-finite losses or parameters from chunk {ml.diverged_at}")
-    log(format_table(summary))
-    save_members(state, logs, trainer.num_chunks, checkpoints, config.max_checkpoints, log)
-    return summary
-
-
-def save_members(state, logs, step: int, checkpoints: bool, max_to_keep: int, log) -> None:
-    """Into each member's run dir, after the logs so that a failed save loses no results: its
-    policy.msgpack (actor params, observation statistics; written even without checkpoints, and
-    enough to render or evaluate the member on another machine) and, with `checkpoints`, its
-    final TrainState, restorable like a train run's."""
-    from qdrl_jax.checkpoint import Checkpointer, save_policy
-
-    for i, ml in enumerate(logs):
-        member = member_slice(state, i)  # once per member: it slices the replay buffer too
-        try:
-            save_policy(ml.dir, member.sac, int(member.env_steps), step)
-        except Exception as err:  # noqa: BLE001 - the training results are already on disk
-            log(f"warning: no policy file for member {ml.member.name}: {type(err).__name__}: {err}")
-        if not checkpoints:
-            continue
-        try:
-            ckpt = Checkpointer(os.path.join(ml.dir, "checkpoints"), max_to_keep)
-            ckpt.save(step, member)
-            ckpt.close()
-        except Exception as err:  # noqa: BLE001
-            log(f"warning: no checkpoint for member {ml.member.name}: {type(err).__name__}: {err}")
-
-
-def aggregate(member_summaries: list[dict]) -> list[dict]:
-    """Per grid point, across its seeds: mean, IQM and 95% bootstrap CIs of each summary metric."""
-    groups: dict[int, list] = {}
-    for s in member_summaries:
-        groups.setdefault(s["config_index"], []).append(s)
-    result = []
-    for index, group in sorted(groups.items()):
-        entry = {"config_index": index, "label": group[0]["label"], "hparams": group[0]["hparams"],
-                 "seeds": [s["seed"] for s in group]}
-        for metric in SUMMARY_METRICS:
-            entry[metric] = stats.summarize([s[metric] for s in group])
-        result.append(entry)
-    return result
-
-
-def format_table(summary: dict) -> str:
-    lines = [f"{'config':<32} {'seeds':>5} {'final eval (mean [95% CI])':>30} {'IQM':>9} "
-             f"{'avg return':>10} {'max return':>10} {'episodes':>9}"]
-    for c in summary["configs"]:
-        ev = c["final_eval_return"]
-        lines.append(f"{c['label'][:32]:<32} {ev['n']:>5} {ev['mean']:>10.1f} [{ev['mean_ci'][0]:>8.1f}, "
-                     f"{ev['mean_ci'][1]:>8.1f}] {ev['iqm']:>9.1f} {c['avg_return']['mean']:>10.1f} "
-                     f"{c['max_return']['mean']:>10.1f} {c['episodes']['mean']:>9.0f}")
-    lines.append(f"{summary['sps_total']:,.0f} env steps/s over all members (compile {summary['compile_s']:.0f} s, "
-                 f"train {summary['train_s']:.0f} s, eval {summary['eval_s']:.0f} s)")
-    return "\n".join(lines)
-
-
-def _progress_line(seg, sweep, end, logs, total_steps, sps_total) -> str:
-    steps = logs[0].last.get("env_steps", 0)
-    per_sps = sps_total / len(logs)
-    eta = (total_steps - steps) / per_sps if per_sps > 0 else float("inf")
-    by_config: dict[str, list] = {}
-    for ml in logs:
-        by_config.setdefault(ml.member.label, []).append(ml)
-    parts = []
-    for label, group in by_config.items():
-        avgs = [v for v in (ml.last.get("avg_return", np.nan) for ml in group) if np.isfinite(v)]
-        avg = np.mean(avgs) if avgs else np.nan
-        ev = [ml.evals[-1]["eval_return"] for ml in group if ml.evals and ml.evals[-1]["chunk"] == end]
-        parts.append(f"{label}: train {avg:.1f}" + (f" eval {np.mean(ev):.1f}" if ev else ""))
-    return (f"[segment {seg + 1}/{sweep.num_segments}] chunk {end}/{sweep.trainer.num_chunks} | "
-            f"{steps:,}/{total_steps:,} steps per member | {sps_total:,.0f} sps total | "
-            f"ETA {_duration(eta)} | " + "; ".join(parts))
-
-
-def _duration(seconds: float) -> str:
-    if not math.isfinite(seconds):
-        return "--:--"
-    m, s = divmod(int(seconds), 60)
-    return f"{m // 60}:{m % 60:02d}:{s:02d}"
-
-
-def _json_clean(obj):
-    if isinstance(obj, dict):
-        return {k: _json_clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_clean(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
-
-
-# ---------------------------------------------------------------- command line
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m qdrl_jax.sweep",
-        description="Train S seeds x H hyper-parameter settings of classical or quantum SAC as one compiled "
-                    "program. Vmappable fields (" + ", ".join(VMAPPABLE) + ") take comma lists; their "
-                    "cartesian product is the grid. Other flags are those of python -m qdrl_jax.train.",
-    )
-    for field in dataclasses.fields(Config):
-        flag = "--" + field.name.replace("_", "-")
-        default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-        per_env = {e: d[field.name] for e, d in ENV_DEFAULTS.items() if field.name in d}
-        help_text = field.metadata.get("help", "") + f" (default: {default}"
-        help_text += "; per env: " + ", ".join(f"{e}={v}" for e, v in per_env.items()) + ")" if per_env else ")"
-        if field.name == "seed":
-            parser.add_argument(flag, type=int, default=None, help="first seed when --seeds is a count (default: 0)")
-        elif isinstance(default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
-        else:
-            listed = " (comma list to sweep)" if field.name in VMAPPABLE else ""
-            parser.add_argument(flag, type=str, default=None, help=help_text + listed)
-    parser.add_argument("--seeds", default="5", help="number of seeds (from --seed on) or a comma list (default: 5)")
-    parser.add_argument("--segment-chunks", type=int, default=None,
-                        help="chunks per compiled call; the host logs between calls (default: --eval-every, "
-                             "else about 20 segments per run)")
-    parser.add_argument("--devices", type=int, default=None,
-                        help="use the first N local devices, members sharded over them (default: all that "
-                             "divide the member count)")
-    parser.add_argument("--checkpoints", action=argparse.BooleanOptionalAction, default=True,
-                        help="save each member's final training state (default: True; policy.msgpack, "
-                             "the policy alone, is written either way)")
-    return parser
-
-
-def parse_args(argv=None) -> tuple[Config, dict, list[int], argparse.Namespace]:
-    """(base config, grid of vmappable lists, seeds, args); the base config holds each list's first value."""
-    args = build_parser().parse_args(argv)
-    overrides, grid = {}, {}
-    for field in dataclasses.fields(Config):
-        value = getattr(args, field.name)
-        if value is None:
-            continue
-        default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
-        if field.name == "out" or isinstance(value, (bool, int)):
-            overrides[field.name] = value
-            continue
-        if isinstance(default, tuple):
-            overrides[field.name] = tuple(int(t) for t in value.split(",") if t)
-            continue
-        try:
-            values = [type(default)(t) for t in value.split(",") if t.strip()]
-        except ValueError as err:
-            raise SweepError(f"--{field.name.replace('_', '-')}: {err}") from None
-        if not values:
-            raise SweepError(f"--{field.name.replace('_', '-')}: no value given")
-        if len(values) > 1:
-            if field.name not in VMAPPABLE:
-                raise SweepError(f"--{field.name.replace('_', '-')} {value}: {field.name} is static (it selects the "
-                                 f"compiled program); sweep only {', '.join(VMAPPABLE)}, or run one sweep per value")
-            grid[field.name] = values
-        overrides[field.name] = values[0]
-    base = args.seed or 0
-    try:
-        seeds = [int(s) for s in args.seeds.split(",")] if "," in args.seeds else list(range(base, base + int(args.seeds)))
-    except ValueError:
-        raise SweepError(f"--seeds {args.seeds}: give a count or a comma list of integers") from None
-    return with_env_defaults(Config(), overrides), grid, seeds, args
-
-
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    try:
-        config, grid, seeds, args = parse_args(argv)
-        devices = jax.devices()[:args.devices] if args.devices else None
-        print(f"float32 matmul precision: {use_training_precision()}")
-        run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
-                  command=["python", "-m", "qdrl_jax.sweep", *argv], devices=devices)
-    except SweepError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
     raise SystemExit(main())

@@ -5,14 +5,12 @@
 ``chunk(state)`` runs ``steps_per_chunk`` fused steps, ``evaluate(state, rng)`` runs
 deterministic episodes on separate envs and ``train(rng)`` does the whole run, so that
 ``jax.vmap(train)`` over seeds is one program. The CLI (``main``) drives ``chunk`` from the
-host, which is touched only between chunks for logging, progress and checkpoints.
-With ``config.overlap_env_step`` each step's transitions are inserted at the next step's start,
-so a step's updates do not wait for its env step.
+host, which is touched only between chunks for logging, progress and checkpoints
+(qdrl_jax/cli.py).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, Callable, NamedTuple
 
@@ -20,8 +18,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from qdrl_jax import envs, graphs, normalization, replay
-from qdrl_jax.config import ENV_DEFAULTS, Config
+from qdrl_jax import cuda_graphs, envs, normalization, replay
+from qdrl_jax.config import ENVS, Config
 from qdrl_jax.sac import SACState, make_sac
 
 
@@ -37,14 +35,6 @@ class TrainState:
     episodes: jax.Array  # int32 episodes completed after the random prefill (those in episodes.csv)
 
 
-@flax.struct.dataclass
-class OverlapTrainState(TrainState):
-    """The state with config.overlap_env_step (a class of its own, so that TrainState's checkpoints,
-    written before the option existed, still restore)."""
-
-    pending: replay.Transition  # the last env step's transitions, inserted at the next step's start
-
-
 class Trainer(NamedTuple):
     config: Config
     init: Callable  # (rng, hparams=None) -> TrainState
@@ -57,26 +47,26 @@ class Trainer(NamedTuple):
     env: Any
     sac: Any
     env_loop: Callable  # (body, init, length, xs=None) -> scan's (carry, ys), as the loops of env steps compile
-    env_steps: Callable  # (env_state, actions, length) -> env_state: the chunk's env loop, learning aside (benchmarks)
 
 
 def all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)]))
 
 
-def make_env(config: Config, **options):
+def make_env(config: Config):
+    """The env a Config trains on (the point env included)."""
     if config.env == "point":
         from qdrl_jax.point_env import PointEnv
 
         return PointEnv(episode_length=config.episode_length)
-    step_options = {name: getattr(config, name) for name in envs.STEP_CHOICES}
-    return envs.make(config.env, episode_length=config.episode_length, **{**step_options, **options})
+    return envs.make(config.env, episode_length=config.episode_length, mjx_step=config.mjx_step)
 
 
 def with_env_defaults(config: Config, overrides: dict[str, Any] | None = None) -> Config:
-    """Config defaults, then the env's defaults, then explicit overrides."""
+    """Config defaults, then the env's defaults (config.ENVS), then explicit overrides."""
     overrides = dict(overrides or {})
-    values = dict(ENV_DEFAULTS.get(overrides.get("env", config.env), {}))
+    spec = ENVS.get(overrides.get("env", config.env))
+    values = dict(spec.training if spec else {})
     values.update(overrides)
     return Config(**{**config.__dict__, **values})
 
@@ -84,14 +74,14 @@ def with_env_defaults(config: Config, overrides: dict[str, Any] | None = None) -
 def schedule(config: Config) -> tuple[int, int]:
     """(prefill vectorised steps, number of chunks) for the config's env-step budget."""
     prefill = math.ceil(config.learning_starts / config.num_envs)
-    if config.overlap_env_step:
-        prefill = max(prefill, 1)  # its last step's transitions are the first ones held back
     per_chunk = config.steps_per_chunk * config.num_envs
     remaining = max(config.total_steps - prefill * config.num_envs, 0)
     return prefill, max(math.ceil(remaining / per_chunk), 1)
 
 
-def make_train(config: Config) -> Trainer:
+def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
+    """The trainer of `config`. ``hide_env_loops`` (default: on a GPU where the env step records
+    whole) runs the loops over env steps with their length hidden from XLA (cuda_graphs.py)."""
     env = make_env(config)
     eval_env = make_env(config)
     obs_dim, act_dim = env.observation_size, env.action_size
@@ -99,13 +89,11 @@ def make_train(config: Config) -> Trainer:
     prefill_steps, num_chunks = schedule(config)
     n = config.num_envs
     v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
-    hide_length = graphs.device_env_loops(config)  # each loop of env steps, as qdrl_jax/graphs.py says
+    if hide_env_loops is None:
+        hide_env_loops = bool(cuda_graphs.compiler_options()) and getattr(env, "records_whole", False)
 
     def env_loop(body, init, length, xs=None):
-        return graphs.scan(body, init, length, hide_length, xs)
-
-    def env_steps(env_state, actions, length):
-        return env_loop(lambda e, _: (v_step(e, actions), None), env_state, length)[0]
+        return cuda_graphs.scan(body, init, length, hide_env_loops, xs)
 
     def transition(env_state, action, next_state) -> replay.Transition:
         return replay.Transition(
@@ -113,23 +101,16 @@ def make_train(config: Config) -> Trainer:
             next_obs=next_state.final_obs, terminated=next_state.terminated, valid=next_state.valid,
         )
 
-    def advance(state: TrainState, action) -> tuple[TrainState, Any, replay.Transition]:
-        """One vectorised env step: (state without the insert, finished episodes, transitions)."""
-        next_env = v_step(state.env_state, action)
-        stats = state.sac.obs_stats
-        if config.normalize_observations:
-            stats = normalization.update(stats, next_env.obs, next_env.valid)
-        new = transition(state.env_state, action, next_env)
-        state = state.replace(sac=state.sac.replace(obs_stats=stats), env_state=next_env, env_steps=state.env_steps + n)
-        done = next_env.done * next_env.valid
-        m = next_env.metrics
-        episodes = {"done": done, "return": m.completed_return, "length": m.completed_length,
-                    "forward_velocity": m.completed_forward_velocity}
-        return state, episodes, new
-
     def collect(state: TrainState, action) -> tuple[TrainState, Any]:
-        state, episodes, new = advance(state, action)
-        return state.replace(buffer=replay.insert(state.buffer, new)), episodes
+        """One vectorised env step, its transitions inserted: (state, finished episodes)."""
+        next_env = v_step(state.env_state, action)
+        stats = normalization.update(state.sac.obs_stats, next_env.obs, next_env.valid)
+        state = state.replace(sac=state.sac.replace(obs_stats=stats), env_state=next_env, env_steps=state.env_steps + n,
+                              buffer=replay.insert(state.buffer, transition(state.env_state, action, next_env)))
+        m = next_env.metrics
+        episodes = {"done": next_env.done * next_env.valid, "return": m.completed_return,
+                    "length": m.completed_length, "forward_velocity": m.completed_forward_velocity}
+        return state, episodes
 
     def random_action(state: TrainState):
         rng, key = jax.random.split(state.rng)
@@ -145,45 +126,26 @@ def make_train(config: Config) -> Trainer:
         example = transition(jax.tree_util.tree_map(lambda x: x[0], env_state), jnp.zeros(act_dim),
                              jax.tree_util.tree_map(lambda x: x[0], env_state))
         sac_state = sac.init(k_sac, hparams)
-        if config.normalize_observations:
-            sac_state = sac_state.replace(
-                obs_stats=normalization.update(sac_state.obs_stats, env_state.obs, jnp.ones(n)))
+        sac_state = sac_state.replace(obs_stats=normalization.update(sac_state.obs_stats, env_state.obs, jnp.ones(n)))
         state = TrainState(
             sac=sac_state, env_state=env_state, buffer=replay.init(config.buffer_size, example),
             rng=k_run, env_steps=jnp.int32(0), chunk=jnp.int32(0), best_return=jnp.float32(-jnp.inf),
             episodes=jnp.int32(0),
         )
-        if not config.overlap_env_step:
-            return env_loop(prefill_step, state, prefill_steps)[0]
-        # The last prefill step's transitions are held back, as every train step's are (schedule
-        # gives this mode at least one prefill step); the first updates see all the prefill's.
-        state, _ = env_loop(prefill_step, state, prefill_steps - 1)
-        state, _, pending = advance(*random_action(state))
-        return OverlapTrainState(**{f.name: getattr(state, f.name) for f in dataclasses.fields(state)}, pending=pending)
+        return env_loop(prefill_step, state, prefill_steps)[0]
 
     def train_step(state: TrainState, _):
         rng, k_act, k_upd = jax.random.split(state.rng, 3)
         action = sac.policy(state.sac, state.env_state.obs, k_act)
-        if config.overlap_env_step:
-            # The updates learn from the replay with the previous step's transitions and from the
-            # statistics before this env step; nothing links them to this env step, which then
-            # runs beside them under concurrent graphs. (Sampling before inserting this step's
-            # transitions would have XLA copy the whole replay at every step.)
-            state = state.replace(buffer=replay.insert(state.buffer, state.pending))
-            learner = state.sac
-            state, episodes, pending = advance(state.replace(rng=rng), action)
-            state = state.replace(pending=pending)
-        else:
-            state, episodes = collect(state.replace(rng=rng), action)
-            learner = state.sac
+        state, episodes = collect(state.replace(rng=rng), action)
         finished = jnp.where(episodes["done"] > 0, episodes["return"], -jnp.inf)
         state = state.replace(episodes=state.episodes + jnp.sum(episodes["done"]).astype(jnp.int32),
                               best_return=jnp.maximum(state.best_return, jnp.max(finished)))
 
         k_sample, k_loss = jax.random.split(k_upd)
         batches = replay.sample(state.buffer, k_sample, (config.updates_per_step, config.batch_size))
-        learner, losses = sac.update_many(learner, batches, k_loss, config.update_unroll)
-        return state.replace(sac=learner.replace(obs_stats=state.sac.obs_stats)), (episodes, losses)
+        sac_state, losses = sac.update_many(state.sac, batches, k_loss)
+        return state.replace(sac=sac_state), (episodes, losses)
 
     def chunk(state: TrainState):
         state, (episodes, losses) = env_loop(train_step, state, config.steps_per_chunk)
@@ -227,14 +189,10 @@ def make_train(config: Config) -> Trainer:
 
     return Trainer(config=config, init=init, chunk=chunk, evaluate=evaluate, evaluate_policy=evaluate_policy,
                    train=train, num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac,
-                   env_loop=env_loop, env_steps=env_steps)
+                   env_loop=env_loop)
 
 
-def main(argv=None) -> int:
-    from qdrl_jax.cli import run_cli
+if __name__ == "__main__":  # python -m qdrl_jax.train: the CLI, as qdrl-train
+    from qdrl_jax.cli import main
 
-    return run_cli(argv)
-
-
-if __name__ == "__main__":
     raise SystemExit(main())

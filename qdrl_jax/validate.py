@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import os
 
-from qdrl_jax.config import Config
-
-ENVS = {"walker2d": (17, 6), "humanoid": (244, 17), "point": (4, 2)}  # (obs_dim, act_dim)
+from qdrl_jax.config import ENVS, Config
 
 
 class ConfigError(ValueError):
@@ -22,14 +20,12 @@ def device_memory_bytes() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # CPU: the host's memory
 
 
-def validate(config: Config, memory_bytes: int | None = None, backend: str | None = None) -> None:
-    """Raises ConfigError for a config that cannot run; ``backend`` (default: jax's) decides the
-    checks that depend on the device."""
+def validate(config: Config, memory_bytes: int | None = None) -> None:
+    """Raises ConfigError for a config that cannot run."""
     if config.env not in ENVS:
         raise ConfigError(f"unknown env {config.env!r}; choose one of {', '.join(ENVS)}")
     for name in ("total_steps", "num_envs", "batch_size", "updates_per_step", "buffer_size", "steps_per_chunk",
-                 "learning_starts", "update_unroll", "episode_length", "n_layers", "eval_episodes", "checkpoint_every",
-                 "max_checkpoints"):
+                 "learning_starts", "episode_length", "n_layers", "eval_episodes", "checkpoint_every"):
         if getattr(config, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
     if config.n_qubits < 0:
@@ -44,63 +40,16 @@ def validate(config: Config, memory_bytes: int | None = None, backend: str | Non
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
     if not 0 < config.gamma <= 1 or not 0 < config.tau <= 1:
         raise ConfigError(f"--gamma and --tau must lie in (0, 1], got {config.gamma} and {config.tau}")
-    if not config.log_std_min < config.log_std_max:
-        raise ConfigError(f"--log-std-min {config.log_std_min} must be below --log-std-max {config.log_std_max}")
     if any(w <= 0 for w in config.hidden):
         raise ConfigError(f"--hidden widths must be positive, got {config.hidden}")
     from qdrl_jax.quantum import METHODS
 
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
-    _validate_step_options(config, backend)
-    if config.merged_twin_critics and config.quantum_critic:
-        raise ConfigError("--merged-twin-critics applies to classical critics; drop it or --quantum-critic")
+    if config.mjx_step and config.env == "point":
+        raise ConfigError("--mjx-step sets how MJX steps; the point env has no MJX")
     if config.quantum or config.quantum_critic:
         _validate_circuits(config, memory_bytes)
-
-
-def _validate_step_options(config: Config, backend: str | None) -> None:
-    from qdrl_jax.cholesky import MAX_INLINE_SIZE
-    from qdrl_jax.envs import STEP_CHOICES
-
-    for name, choices in STEP_CHOICES.items():
-        value = getattr(config, name)
-        if value not in choices:
-            raise ConfigError(f"--{name.replace('_', '-')} must be one of {', '.join(choices)}, got {value!r}")
-        if config.env == "point" and value != choices[0]:
-            raise ConfigError(f"--{name.replace('_', '-')} {value} sets how MJX steps; the point env has no MJX")
-    from qdrl_jax.graphs import ENV_LOOPS
-
-    if config.env_loops not in ENV_LOOPS:
-        raise ConfigError(f"--env-loops must be one of {', '.join(ENV_LOOPS)}, got {config.env_loops!r}")
-    if config.cholesky == "inline" and config.env != "walker2d":
-        raise ConfigError(f"--cholesky inline writes out factorisations of up to {MAX_INLINE_SIZE} rows, for "
-                          f"walker2d; {config.env}'s are larger: use --cholesky library")
-    inline_under_graphs = config.cholesky == "inline" and config.gpu_graphs and _backend(backend) == "gpu"
-    if inline_under_graphs and config.solver_loop == "while":
-        # Measured on an H100 (jax 0.11.2, 2026-12-17; BENCHMARKS.md): the first program run under
-        # concurrent graphs stops with an XLA INTERNAL error, so refuse before a lease is spent. With
-        # no library call left in its body, MJX's Newton loop, of unknown length, records into the
-        # graph as a while node inside the loops the graphs unroll, once per unrolled trip under one
-        # record id, which XLA's CommandExecutor::RecordCreate rejects (read in XLA's source, not
-        # run). A Newton loop of fixed length is unrolled into the graph instead.
-        raise ConfigError("--cholesky inline fails under concurrent CUDA graphs on the GPU with MJX's Newton while "
-                          "loop (XLA: \"command executor can be recorded into the command buffer at most once\"): "
-                          "add --solver-loop fixed (or unrolled) or --no-gpu-graphs, or use --cholesky library")
-    if inline_under_graphs and config.env_loops == "scan":
-        # The env step then records whole, and the graphs would unroll every loop of env steps
-        # into themselves (qdrl_jax/graphs.py, inferred): on an H200 (2026-12-17) such a run
-        # showed nothing in 480 s.
-        raise ConfigError("--env-loops scan with --cholesky inline under the GPU graphs would unroll whole chunks "
-                          "and evaluations into graphs: use --env-loops device (or auto)")
-
-
-def _backend(backend: str | None) -> str:
-    if backend is not None:
-        return backend
-    import jax
-
-    return jax.default_backend()
 
 
 def circuit_qubits(config: Config) -> list[int]:
@@ -112,7 +61,7 @@ def named_circuit_qubits(config: Config) -> list[tuple[str, int]]:
     """("actor" | "critics", qubits) of each circuit the config builds."""
     from qdrl_jax.sac import critic_qubits, resolve_qubits
 
-    obs_dim, act_dim = ENVS[config.env]
+    obs_dim, act_dim = ENVS[config.env].obs_dim, ENVS[config.env].act_dim
     sizes = []
     if config.quantum:
         sizes.append(("actor", resolve_qubits(config, obs_dim)[0]))
@@ -135,13 +84,6 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
         if not 1 <= n <= quantum.MAX_QUBITS:
             raise ConfigError(f"a circuit of {n} qubits is outside what the simulator supports (1..{quantum.MAX_QUBITS})")
         method = circuit_method(config, n)
-        if method == "lightcone_kernel":
-            from qdrl_jax.quantum.lightcone_kernel import MAX_LAYERS, supports
-
-            if not supports(n, config.n_layers):
-                raise ConfigError(f"--circuit-method lightcone_kernel needs 1 <= --n-layers <= {MAX_LAYERS} and "
-                                  f"2 * n_layers + 1 < qubits (got {config.n_layers} layers, {n} qubits); "
-                                  "use --circuit-method lightcone")
         if method.startswith("heisenberg"):
             from qdrl_jax.quantum.heisenberg import MAX_LAYERS, supports
 

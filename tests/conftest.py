@@ -8,20 +8,14 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_opt
 
 # Many tests compile the same programs again (a run and its resume, a seed twice, a sweep member
 # alone, an eval from the run's files): jax's persistent cache, shared by the xdist workers and the
-# subprocesses that tests start, makes those compiles cache hits (tests/test_train.py alone: 151 s
-# without it, 111 s starting from an empty cache, 2026-12-16). The cache key holds the program,
+# subprocesses that tests start, makes those compiles cache hits. The cache key holds the program,
 # the compile options and the jax and XLA versions, so on one machine an old entry is never a
-# wrong one; the folder is not pruned (26 MB after a suite). QDRL_TEST_JAX_CACHE moves it, and
-# QDRL_TEST_JAX_CACHE= (empty) turns it off.
+# wrong one. QDRL_TEST_JAX_CACHE moves it, and QDRL_TEST_JAX_CACHE= (empty) turns it off.
 os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("QDRL_TEST_JAX_CACHE", "/tmp/qdrl-test-jax-cache")
 
-# The suite's slowest files, slowest first (seconds summed over each file's tests, from
-# `.venv/bin/python -m pytest -q -n 2 --dist loadfile --durations=0` on this 2-core machine,
-# 2026-12-16: 241, 231, 172, 136, 129, 120, 104, 79 of 1,399 in all; the log is in
-# experiments/results/cpu-logs/2026-12-16-tests/). `make test` passes
-# --no-loadscope-reorder, so xdist hands files out in collection order: longest first, and the
-# short files fill in at the end, instead of xdist's order by test count, which handed out the
-# longest file, test_train_walker.py with its 2 tests, last of all.
+# The suite's slowest files, slowest first (`pytest -n 2 --dist loadfile --durations=0` on the
+# 2-core CPU machine). `make test` passes --no-loadscope-reorder, so xdist hands files out in
+# collection order: the longest first, and the short files fill in at the end.
 _SLOWEST_FIRST = ("test_train_walker.py", "test_heisenberg.py", "test_train.py", "test_envs.py",
                   "test_reliability.py", "test_lightcone_kernel.py", "test_render.py", "test_sharding.py")
 

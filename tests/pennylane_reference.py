@@ -10,13 +10,12 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
+import pennylane as qml
+from pennylane import numpy as pnp
 
 from qdrl_jax import quantum as Q
 from qdrl_jax.quantum.gates import ring_edges
 
-qml = pytest.importorskip("pennylane")
-pnp = pytest.importorskip("pennylane.numpy")
 _enable_x64 = getattr(jax, "enable_x64", None)  # older jax: jax.experimental.enable_x64
 x64 = functools.partial(jax.experimental.enable_x64 if _enable_x64 is None else _enable_x64, True)
 

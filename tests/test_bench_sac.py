@@ -1,5 +1,6 @@
-"""experiments/bench_sac.py's brax mode: env options reach our trainer's envs only, --baseline
-runs the product's defaults first, and the CLI's checks run before any training."""
+"""benchmarks/bench_sac.py: it trains what the CLI trains, runs the CLI's checks first, lets
+--baseline run the product's defaults before the overrides, trains brax on our physics, and
+counts kernels from the compiled program."""
 
 from __future__ import annotations
 
@@ -7,40 +8,45 @@ import os
 import sys
 
 import jax
+import jax.numpy as jnp
 import pytest
 
 from qdrl_jax import envs, train
+from qdrl_jax.cli import build_parser
+from qdrl_jax.config import Config
+from qdrl_jax.flags import explicit_flags
+from qdrl_jax.validate import ConfigError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, "experiments"))
-import bench_sac  # noqa: E402  (experiments/)
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+import bench_sac  # noqa: E402  (benchmarks/)
 
 
-def test_env_options_apply_inside_the_block_only():
-    real_make = envs.make
-    default = envs.make("walker2d").solver_loop
-    other = {"while": "fixed", "fixed": "while"}[default]
-    with bench_sac.env_options_for_ours({"solver_loop": other}):
-        inside = envs.make("walker2d", episode_length=7)
-    assert (inside.solver_loop, inside.episode_length) == (other, 7)
-    assert envs.make is real_make and envs.make("walker2d").solver_loop == default
-    with pytest.raises(RuntimeError, match="boom"):
-        with bench_sac.env_options_for_ours({"solver_loop": other}):
-            raise RuntimeError("boom")
-    assert envs.make is real_make
+def cli_config(*flags: str) -> Config:
+    return train.with_env_defaults(Config(), explicit_flags(build_parser().parse_args(list(flags))))
 
 
-def test_baseline_runs_the_product_defaults_before_the_options(tmp_path, monkeypatch):
-    """--baseline trains ours at the defaults (no overrides, the trainer's walker2d step), then with the
-    options, then brax, and the JSON keeps every finished run with both ratios."""
+def test_every_mode_trains_what_the_cli_trains_for_walker2d():
+    """brax's notebook settings are the product's walker2d defaults, so the ratio brax mode
+    measures, and the step profile times, are those of `qdrl-train --env walker2d`."""
+    cli = cli_config("--env", "walker2d")
+    assert bench_sac.brax_mode_config(1_000_000, {}) == cli
+    assert bench_sac.profile_config(False, {}) == cli
+    assert bench_sac.profile_config(True, {}) == cli_config("--env", "walker2d", "--quantum")
+    assert bench_sac.brax_mode_config(1_000_000, {"mjx_step": True}) == cli_config("--env", "walker2d", "--mjx-step")
+
+
+def test_baseline_runs_the_product_defaults_before_the_overrides(tmp_path, monkeypatch):
+    """--baseline trains ours at the defaults (walker2d's default step), then with the overrides
+    (MJX's own step here), then brax, and the JSON keeps every finished run with both ratios."""
     runs, saved = [], []
 
     def fake_ours(config, eval_every, seconds=float("inf"), name="ours"):
-        sps = 300.0 if config.overlap_env_step else 200.0
-        runs.append((config.overlap_env_step, train.make_env(config).substeps))  # the env ours steps
+        sps = 300.0 if config.mjx_step else 200.0
+        runs.append((config.mjx_step, train.make_train(config).env.solver_loop))  # the env ours steps
         return {"sps": sps, "curve": [{"env_steps": config.total_steps, "eval_return": sps}]}
 
-    def fake_brax(steps, evals, env_options, on_eval):
+    def fake_brax(steps, evals, on_eval):
         theirs = {"sps": 100.0, "curve": [{"env_steps": steps, "eval_return": 1.0}]}
         on_eval(theirs)
         return theirs
@@ -48,38 +54,67 @@ def test_baseline_runs_the_product_defaults_before_the_options(tmp_path, monkeyp
     monkeypatch.setattr(bench_sac, "train_ours", fake_ours)
     monkeypatch.setattr(bench_sac, "train_brax", fake_brax)
     monkeypatch.setattr(bench_sac, "write_json", lambda args, result: saved.append(dict(result)))
-    monkeypatch.setattr(sys, "argv", ["bench_sac.py", "brax", "--steps", "64", "--baseline", "--out", str(tmp_path / "b.json"),
-                                      "--overrides", '{"overlap_env_step": true}', "--env-options", '{"substeps": "unrolled"}'])
-    bench_sac.main()
-    default_substeps = envs.STEP_CHOICES["substeps"][0]
-    assert runs == [(False, default_substeps), (True, "unrolled")]
+    assert bench_sac.main(["brax", "--steps", "64", "--baseline", "--out", str(tmp_path / "b.json"),
+                           "--overrides", '{"mjx_step": true}']) == 0
+    assert runs == [(False, "fixed"), (True, "while")]
     assert "ours_baseline" in saved[0] and "ours" not in saved[0]  # a cut during the second run keeps the first
     final = saved[-1]
     assert (final["baseline_speedup"], final["speedup"]) == (2.0, 3.0)
-    assert final["ours_env_options"] == {"substeps": "unrolled"} and final["ours_config"]["overlap_env_step"]
-    assert final["ours_config"]["substeps"] == "unrolled"
-    assert not final["ours_baseline_config"]["overlap_env_step"]
+    assert final["ours_config"]["mjx_step"] and not final["ours_baseline_config"]["mjx_step"]
+    assert final["brax"]["complete"]
 
 
 def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch):
-    """The CLI's checks run first, the env step options among them: on a GPU the inline Cholesky
-    under the graphs fails in XLA (BENCHMARKS.md), and validate decides that by the backend."""
-    from qdrl_jax.validate import ConfigError
-
     monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    monkeypatch.setattr(sys, "argv", ["bench_sac.py", "brax", "--env-options", '{"cholesky": "inline", "solver_loop": "while"}'])
-    with pytest.raises(ConfigError, match="--no-gpu-graphs"):
-        bench_sac.main()
+    monkeypatch.setattr(bench_sac, "train_brax", lambda *a, **k: pytest.fail("trained"))
+    with pytest.raises(ConfigError, match="--batch-size"):
+        bench_sac.main(["brax", "--overrides", '{"batch_size": 0}'])
 
 
-def test_brax_mode_trains_what_the_cli_trains_for_walker2d():
-    """The 2026-12-22 H100 run (--overrides '{}' --env-options with the fixed Newton loop and the
-    inline Cholesky, BENCHMARKS.md) trained the config `python -m qdrl_jax.train --env walker2d`
-    trains by default, so its ratio is the product's."""
-    from qdrl_jax.cli import build_parser, explicit_flags
-    from qdrl_jax.config import Config
+def test_baseline_is_refused_outside_brax_mode(capsys):
+    with pytest.raises(SystemExit):
+        bench_sac.main(["profile", "--baseline"])
+    assert "--baseline applies to brax mode only" in capsys.readouterr().err
 
-    cli = train.with_env_defaults(Config(), explicit_flags(build_parser().parse_args(["--env", "walker2d"])))
-    run = bench_sac.brax_mode_config(1_000_000, {"solver_loop": "fixed", "cholesky": "inline"})
-    assert run == cli == bench_sac.brax_mode_config(1_000_000, {})
+
+def test_brax_trains_on_our_walker2d_physics():
+    """brax's trainer steps its own walker2d (its observation, reward and MJX's own solver), with
+    the solver settings and reset noise of ours."""
+    ours, theirs = envs.make("walker2d"), bench_sac.brax_env()
+    for field in ("iterations", "ls_iterations", "disableflags"):
+        assert int(getattr(theirs.sys.opt, field)) == int(getattr(ours.sys.opt, field))
+    assert int(theirs.sys.opt.ls_iterations) == 4  # not the XML's 50
+    assert theirs._reset_noise_scale == ours.reset_noise_scale
+
+
+HLO = """HloModule m
+
+%fused_computation (p: f32[4]) -> f32[4] {
+  %p = f32[4]{0} parameter(0)
+  ROOT %sine = f32[4]{0} sine(%p)
+}
+
+ENTRY %main.1 (a.1: f32[4]) -> (f32[4], f32[4], f32[2,2]) {
+  %a.1 = f32[4]{0} parameter(0), metadata={op_name="a"}
+  %constant.2 = f32[] constant(0)
+  %sine_fusion = f32[4]{0} fusion(%a.1), kind=kLoop, calls=%fused_computation
+  %copy = f32[4]{0} copy(%a.1)
+  %bitcast = f32[2,2]{1,0} bitcast(%sine_fusion)
+  %custom-call = (f32[4]{0}, s8[16]{0}) custom-call(%a.1), custom_call_target="cusolver"
+  %get-tuple-element = f32[4]{0} get-tuple-element(%custom-call), index=0
+  ROOT %tuple = (f32[4]{0}, f32[4]{0}, f32[2,2]{1,0}) tuple(%copy, %get-tuple-element, %bitcast)
+}
+"""
+
+
+class _Compiled:
+    def as_text(self):
+        return HLO
+
+
+def test_kernel_count_counts_the_work_launching_ops_of_the_entry_computation():
+    # A fusion, a copy and a library call; parameters, constants, bitcasts, tuples and the
+    # fused computation's own instructions launch nothing.
+    assert bench_sac.kernel_count(_Compiled()) == 3
+    x = jnp.ones((64, 8))
+    assert bench_sac.kernel_count(jax.jit(lambda a: jnp.sin(a) * 2 + 1).lower(x).compile()) == 1  # one fused kernel

@@ -21,7 +21,6 @@ def random_params(n, L, seed=0):
 # (4, 2) runs the state vector, (6, 1) the light cone (2L+1 < n), (3, 2, cnot) the CNOT ring.
 @pytest.mark.parametrize("n,L,entangler", [(4, 2, "cz"), (6, 1, "cz"), (3, 2, "cnot"), (2, 1, "cz")])
 def test_qnode_matches_simulator(n, L, entangler):
-    pytest.importorskip("pennylane")
     from qdrl_jax import quantum
 
     theta, lam = random_params(n, L)

@@ -14,9 +14,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from qdrl_jax import envs
+import gymnasium as gym
 
-gym = pytest.importorskip("gymnasium")
+from qdrl_jax import envs, mjx_patches
 
 EPISODE_LENGTH = 5
 
@@ -70,7 +70,12 @@ def test_make_validates_and_defaults():
         envs.make("walker2d", solver_iters=3)
     with pytest.raises(ValueError, match="up to 16 rows; humanoid has 23"):
         envs.make("humanoid", cholesky="inline")
+    with pytest.raises(ValueError, match="solver_loop must be one of"):
+        envs.make("walker2d", solver_loop="unrolled")
     env = envs.make("walker2d")
+    assert (env.solver_loop, env.cholesky) == ("fixed", "inline")
+    mjx_own = envs.make("walker2d", mjx_step=True)
+    assert (mjx_own.solver_loop, mjx_own.cholesky) == ("while", "library")
     assert env.episode_length == 1000
     assert (env.observation_size, env.action_size) == (17, 6)
     assert env.dt == pytest.approx(0.008)
@@ -193,73 +198,49 @@ def test_walker_mjx_matches_cpu_mujoco_with_contacts(walker):
         np.testing.assert_allclose(ours.qvel, data.qvel, atol=1e-2)
 
 
-@pytest.mark.parametrize("option", [("solver_loop", "fixed"), ("solver_loop", "unrolled"), ("cholesky", "inline"),
-                                    ("substeps", "unrolled")], ids=lambda o: "-".join(o))
-def test_solver_options_step_as_the_defaults(walker, option):
-    """From contact states, solver_loop="fixed" (MJX's Newton while loop as 4 guarded trips) gives
-    the while loop's physics bit for bit; "unrolled" (those trips and their line searches
-    inlined), cholesky="inline" (factorisations as scalar arithmetic) and substeps="unrolled"
-    (brax's 4 substeps written out) are within 1e-5, 3e-5 and 1e-5 of each field's largest value.
-    "fixed" leaves no while loop in the step, "unrolled" no loop in the solver, "inline" no LAPACK
-    call (on the CPU, at XLA optimisation level 0 as compiled here; not checked on a GPU), unrolled
-    substeps no loop over the substeps. The batched case, where envs stop at different trips, is
-    the next test's."""
-    name, value = option
-    tolerances = {("solver_loop", "unrolled"): 1e-5, ("cholesky", "inline"): 3e-5, ("substeps", "unrolled"): 1e-5}
-    tolerance = tolerances.get(option)
-    with pytest.raises(ValueError, match=name):
-        envs.make("walker2d", **{name: "unroled"})
-    other_env = envs.make("walker2d", episode_length=EPISODE_LENGTH, **{name: value})
-    start = walker.reset_to(walker.env.sys.init_q, np.zeros(9))  # (resets do not run the step's solver)
-    other_step = _compile(other_env.step, start, jnp.zeros(6))
+@pytest.fixture(scope="module")
+def walker_mjx():
+    """Walker2d with MJX's own solver (--mjx-step): the Newton while loop, jax.scipy's Cholesky."""
+    return _harness(envs.make("walker2d", episode_length=EPISODE_LENGTH, mjx_step=True))
+
+
+@pytest.mark.parametrize("step", ["default", "fixed-loop"])
+def test_default_step_is_mjx_own_physics(walker, walker_mjx, step):
+    """From contact states: the Newton loop of fixed length alone (4 guarded trips) gives MJX's
+    while loop's physics bit for bit; walker2d's default step (that loop and the factorisations
+    written out) is within 3e-5 of each field's largest value (f32 rounding, through a contact
+    Hessian's conditioning). The default step has no while loop and no LAPACK call left (on the
+    CPU, at XLA optimisation level 0 as compiled here); the batched case, where envs stop at
+    different trips, is the next test's."""
+    if step == "default":
+        h, tolerance = walker, 3e-5
+    else:
+        env = envs.make("walker2d", episode_length=EPISODE_LENGTH, cholesky="library")
+        h, tolerance = SimpleNamespace(env=env, step=_compile(env.step, walker.reset_to(env.sys.init_q, np.zeros(9)),
+                                                              jnp.zeros(6))), None
     ref = copy.deepcopy(walker.env.sys.mj_model)
     for i, (qpos, qvel) in enumerate(_contact_states(ref, 4)):
-        states = {"default": walker.reset_to(qpos, qvel), value: walker.reset_to(qpos, qvel)}
+        states = {"mjx": walker_mjx.reset_to(qpos, qvel), step: walker.reset_to(qpos, qvel)}  # resets run no solver
         for action in jnp.asarray(_actions(3, 6, seed=i)):
-            states = {"default": walker.step(states["default"], action), value: other_step(states[value], action)}
+            states = {"mjx": walker_mjx.step(states["mjx"], action), step: h.step(states[step], action)}
             for field in ("qpos", "qvel", "qacc"):
-                got, want = (np.asarray(getattr(states[k].pipeline_state, field)) for k in (value, "default"))
+                got, want = (np.asarray(getattr(states[k].pipeline_state, field)) for k in (step, "mjx"))
                 if tolerance is None:
                     np.testing.assert_array_equal(got, want)
-                else:  # f32 rounding moves: unrolled qvel 2e-5 of 7.6 (presumably as XLA fuses the inlined
-                    # trips); inline, in its first form (with divisions), qacc 1.5e-2 of 1,356: 1.1e-5
-                    # of the largest, through a contact Hessian's conditioning
+                else:
                     np.testing.assert_allclose(got, want, rtol=0, atol=tolerance * float(np.max(np.abs(want))))
-    state = states["default"]
-    lowered = lambda env: jax.jit(env.step).lower(state, jnp.zeros(6)).as_text()  # noqa: E731
-    if name == "cholesky":
-        assert "lapack_spotrf" in lowered(walker.env) and "lapack_" not in lowered(other_env)
-        return
-    step_jaxpr = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(6)))  # noqa: E731
-    if name == "substeps":  # each substep's Newton while loop and line-search scan, written out 4 times
-        count = lambda env, loop: step_jaxpr(env).count(f"{loop}[")  # noqa: E731
-        frames = walker.env._brax._n_frames
-        assert count(other_env, "while") == frames * count(walker.env, "while")
-        assert count(other_env, "scan") == frames * (count(walker.env, "scan") - 1)
-        assert "pipeline_step" not in vars(other_env._brax)  # the shadowing attribute is gone after the trace
-        return
-    assert "while[" in step_jaxpr(walker.env) and "while[" not in step_jaxpr(other_env)
-    # Lowered, "fixed" keeps a loop (the scan) where the while loop was; "unrolled" has neither it
-    # nor the line search's scan.
-    loops = lambda env: lowered(env).count("stablehlo.while")  # noqa: E731
-    assert loops(other_env) == loops(walker.env) - (2 if value == "unrolled" else 0)
-
-
-def test_unrolled_substeps_reach_humanoid():
-    """Humanoid's substeps run inside brax's own `step`; the option reaches them there too (traced
-    only: its compile is slow)."""
-    default, unrolled = envs.make("humanoid"), envs.make("humanoid", substeps="unrolled")
-    state = jax.eval_shape(default.reset, jax.random.PRNGKey(0))
-    scans = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(env.action_size))).count("scan[")  # noqa: E731
-    assert scans(unrolled) == default._brax._n_frames * (scans(default) - 1) > 0
+    state = states["mjx"]
+    jaxpr = lambda env: str(jax.make_jaxpr(env.step)(state, jnp.zeros(6)))  # noqa: E731
+    assert "while[" in jaxpr(walker_mjx.env) and "while[" not in jaxpr(h.env)
+    if step == "default":
+        lowered = lambda env: jax.jit(env.step).lower(state, jnp.zeros(6)).as_text()  # noqa: E731
+        assert "lapack_spotrf" in lowered(walker_mjx.env) and "lapack_" not in lowered(walker.env)
 
 
 def test_fixed_loop_equals_while_loop_where_envs_stop_at_different_trips():
     """The walker test above has nearly every env use all 4 trips; here each element stops
     at its own count (0 to 5), batched and unbatched, and the swap is undone afterwards."""
     from mujoco.mjx._src import solver as mjx_solver
-
-    from qdrl_jax import solver_loop
 
     def loop(lax, limit):  # counts to `limit`, doubling a float on the way (in a scan, as MJX's line search)
         def body(c):
@@ -270,48 +251,24 @@ def test_fixed_loop_equals_while_loop_where_envs_stop_at_different_trips():
 
     limits = jnp.array([0, 1, 3, 5, 2], jnp.int32)
     want = [jax.vmap(lambda k: loop(jax.lax, k))(limits), loop(jax.lax, jnp.int32(3))]
-    for unroll in (False, True):
-        with solver_loop.fixed_newton_loop(5, unroll=unroll):
-            got = [jax.vmap(lambda k: loop(mjx_solver.jax.lax, k))(limits), loop(mjx_solver.jax.lax, jnp.int32(3))]
-        assert mjx_solver.jax is jax
-        for w, g in zip(want, got):
-            for a, b in zip(w, g):
-                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with mjx_patches.fixed_newton_loop(5):
+        got = [jax.vmap(lambda k: loop(mjx_solver.jax.lax, k))(limits), loop(mjx_solver.jax.lax, jnp.int32(3))]
+    assert mjx_solver.jax is jax
+    for w, g in zip(want, got):
+        for a, b in zip(w, g):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_fixed_solver_loop_refuses_to_replace_nothing():
     from mujoco.mjx._src import solver as mjx_solver
 
-    from qdrl_jax import solver_loop
-
     with pytest.raises(ValueError, match="at least 1"):
-        with solver_loop.fixed_newton_loop(0):
+        with mjx_patches.fixed_newton_loop(0):
             pass
     with pytest.raises(RuntimeError, match="no jax.lax.while_loop"):
-        with solver_loop.fixed_newton_loop(4):
-            jax.make_jaxpr(jnp.sin)(1.0)
-    with pytest.raises(RuntimeError, match="no jax.lax.scan"):
-        with solver_loop.fixed_newton_loop(1, unroll=True):
+        with mjx_patches.fixed_newton_loop(4):
             jax.make_jaxpr(jnp.sin)(1.0)
     assert mjx_solver.jax is jax
-
-
-def test_unrolled_at_one_iteration_inlines_the_line_search_alone():
-    """Humanoid runs 1 Newton iteration, so MJX calls no while loop; "unrolled" still inlines
-    the scan that MJX's line search calls (the toy scan here), and its results are the scan's."""
-    from mujoco.mjx._src import solver as mjx_solver
-
-    from qdrl_jax import solver_loop
-
-    def search(lax, x):
-        return lax.scan(lambda c, _: (c * 0.5 + 1.0, None), x, None, length=4)[0]
-
-    x = jnp.arange(3.0)
-    with solver_loop.fixed_newton_loop(1, unroll=True):
-        jaxpr = str(jax.make_jaxpr(lambda v: search(mjx_solver.jax.lax, v))(x))
-        got = search(mjx_solver.jax.lax, x)
-    assert "unroll=4" in jaxpr and mjx_solver.jax is jax
-    np.testing.assert_array_equal(np.asarray(got), np.asarray(search(jax.lax, x)))
 
 
 # -- Humanoid: brax's definition ------------------------------------------------

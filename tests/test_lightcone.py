@@ -77,7 +77,7 @@ def test_244_qubits_match_window_copy_on_small_ring(L):
     n, m, j0 = 244, 12, 5
     theta, lam, x, _ = random_inputs(n, L, batch=2)
     with x64():
-        big = np.asarray(jax.jit(Q.expvals)(x, theta, lam))  # auto -> light cone
+        big = np.asarray(jax.jit(functools.partial(Q.expvals, method="lightcone"))(x, theta, lam))
     cones = [0, 1, 2, 120, 242, 243]
     ts, ls, xs = [], [], []
     for i in cones:
@@ -95,7 +95,7 @@ def test_244_qubits_match_window_copy_on_small_ring(L):
 def test_244_qubits_gradient_support_is_the_window():
     n, L = 244, 2
     theta, lam, x, _ = (jnp.asarray(a, jnp.float32) for a in random_inputs(n, L, batch=1))
-    jx, jt = jax.jit(jax.jacrev(lambda xx, t: Q.expvals(xx, t, lam)[0], argnums=(0, 1)))(x, theta)
+    jx, jt = jax.jit(jax.jacrev(lambda xx, t: Q.expvals(xx, t, lam, method="lightcone")[0], argnums=(0, 1)))(x, theta)
     jx, jt = np.asarray(jx)[:, 0, :], np.abs(np.asarray(jt)).sum((1, 3))  # [i, qubit]
     dist = np.abs(np.arange(n)[:, None] - np.arange(n)[None, :])
     dist = np.minimum(dist, n - dist)

@@ -1,10 +1,13 @@
-"""Bad input, NaNs, kills and Ctrl-C lose nothing (issue 6)."""
+"""Bad input, NaNs, kills, Ctrl-C, damaged checkpoints, moved runs and full disks lose nothing."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import errno
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qdrl_jax import cli, quantum, train
+from qdrl_jax import cli, quantum, sweep_cli, train
 from qdrl_jax.checkpoint import Checkpointer
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
@@ -50,36 +53,39 @@ def assert_same_state(a, b):
     (["--env", "point", "--quantum", "--n-qubits", "100000"], "outside what the simulator supports"),
     (["--env", "point", "--quantum", "--n-qubits", "40", "--circuit-method", "statevector"], "statevector exceeds"),
     (["--env", "point", "--gamma", "1.5"], "--gamma"),
-    (["--env", "point", "--quantum", "--n-layers", "3", "--circuit-method", "lightcone_kernel"], "lightcone_kernel needs"),
     (["--env", "point", "--quantum", "--n-layers", "3", "--circuit-method", "heisenberg"], "heisenberg needs"),
-    (["--env", "point", "--quantum-critic", "--merged-twin-critics"], "--merged-twin-critics applies to classical"),
-    (["--env", "walker2d", "--substeps", "unroled"], "--substeps must be one of scan, unrolled"),
-    (["--env", "point", "--solver-loop", "fixed"], "the point env has no MJX"),
-    (["--env", "humanoid", "--cholesky", "inline"], "--cholesky inline writes out factorisations of up to 16 rows"),
+    (["--env", "point", "--quantum", "--circuit-method", "lightcone_kernel"], "--circuit-method must be one of"),
+    (["--env", "point", "--mjx-step"], "the point env has no MJX"),
+    (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be positive"),  # a negative value, not a flag
+    (["--env", "point", "--critic-lr", "nan"], "--critic-lr must be positive"),
 ])
 def test_bad_config_is_one_line_and_exit_2(flags, message, capsys):
-    assert cli.run_cli(flags + ["--out", "/nonexistent/never-written"]) == 2
+    assert cli.main(flags + ["--out", "/nonexistent/never-written"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and message in err[0], err
     assert not os.path.exists("/nonexistent/never-written")
 
 
-def test_inline_cholesky_under_gpu_graphs_needs_a_fixed_newton_loop_and_device_env_loops():
-    """On an H100 the inline factorisations under concurrent graphs stop the first program with an
-    XLA INTERNAL error (BENCHMARKS.md); without the graphs, or off the GPU, the config stands."""
-    inline = with_env_defaults(Config(), {"env": "walker2d", "cholesky": "inline", "solver_loop": "while"})
-    with pytest.raises(ConfigError, match=r"--solver-loop fixed \(or unrolled\) or --no-gpu-graphs"):
-        validate(inline, backend="gpu")
-    validate(inline, backend="cpu")
-    validate(dataclasses.replace(inline, gpu_graphs=False), backend="gpu")
-    validate(dataclasses.replace(inline, cholesky="library"), backend="gpu")
-    for loop in ("fixed", "unrolled"):  # no Newton loop of unknown length inside the unrolled loops
-        validate(dataclasses.replace(inline, solver_loop=loop), backend="gpu")
-        with pytest.raises(ConfigError, match="--env-loops device"):  # whole chunks unrolled into graphs
-            validate(dataclasses.replace(inline, solver_loop=loop, env_loops="scan"), backend="gpu")
-        validate(dataclasses.replace(inline, solver_loop=loop, env_loops="scan"), backend="cpu")
-    with pytest.raises(ConfigError, match="--env-loops must be one of auto, scan, device"):
-        validate(dataclasses.replace(inline, env_loops="host"), backend="cpu")
+@pytest.mark.parametrize("main", [cli.main, sweep_cli.main], ids=["train", "sweep"])
+def test_abbreviated_and_unknown_flags_stop_the_run(main, capsys):
+    """--total-step is a typo, not --total-steps: argparse's prefix matching is off."""
+    with pytest.raises(SystemExit) as stop:
+        main(["--env", "point", "--total-step", "100"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1 and "unrecognized arguments: --total-step 100" in err[0], err
+
+
+@pytest.mark.parametrize("main", [cli.main, sweep_cli.main], ids=["train", "sweep"])
+def test_unwritable_out_is_refused_before_compiling(main, tmp_path, capsys, monkeypatch):
+    """CI runs as root, which no permission bit stops: a directory under a regular file cannot be made."""
+    (tmp_path / "file").write_text("")
+    from qdrl_jax import sweep
+
+    for module in (cli, sweep):
+        monkeypatch.setattr(module, "make_train", lambda *a, **k: pytest.fail("built before checking --out"))
+    assert main(["--env", "point", "--out", str(tmp_path / "file" / "run")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot write there" in err[0] and "Not a directory" in err[0], err
 
 
 def test_statevector_memory_estimate_refuses_with_numbers():
@@ -128,26 +134,129 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, monkeypatch
 
 
 def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys):
-    assert cli.run_cli(["--resume", "--out", str(tmp_path / "nothing")]) == 2
+    assert cli.main(["--resume", "--out", str(tmp_path / "nothing")]) == 2
     assert "no run to resume" in capsys.readouterr().err
     run_dir = str(tmp_path / "run")
-    assert cli.run_cli(POINT + ["--total-steps", "1000", "--out", run_dir]) == 0
+    assert cli.main(POINT + ["--total-steps", "1000", "--out", run_dir]) == 0
     metrics_before = open(os.path.join(run_dir, "metrics.jsonl")).read()
-    assert cli.run_cli(["--resume", "--out", run_dir, "--env", "walker2d"]) == 2
+    assert cli.main(["--resume", "--out", run_dir, "--env", "walker2d"]) == 2
     assert "env='point'" in capsys.readouterr().err
-    assert cli.run_cli(["--resume", "--out", run_dir, "--batch-size", "7"]) == 2
-    # Corrupt every array file of the latest checkpoint.
-    latest = os.path.join(run_dir, "checkpoints", str(Checkpointer(os.path.join(run_dir, "checkpoints")).latest_step()))
-    for root, _, files in os.walk(latest):
+    assert cli.main(["--resume", "--out", run_dir, "--batch-size", "7"]) == 2
+    # Corrupt every array file of every checkpoint.
+    damage(os.path.join(run_dir, "checkpoints"))
+    capsys.readouterr()
+    assert cli.main(["--resume", "--out", run_dir, "--total-steps", "2100"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no checkpoint in" in err[0] and "restores" in err[0] and "new --out" in err[0], err
+    assert open(os.path.join(run_dir, "metrics.jsonl")).read() == metrics_before
+    assert any(name.endswith(".damaged") for name in os.listdir(os.path.join(run_dir, "checkpoints")))
+    # With no checkpoint at all (an empty checkpoints/), or a config.json that is no config, the
+    # resume is refused and the logs stay as they are: a run never starts over in place.
+    shutil.rmtree(os.path.join(run_dir, "checkpoints"))
+    os.makedirs(os.path.join(run_dir, "checkpoints"))
+    assert cli.main(["--resume", "--out", run_dir]) == 2
+    assert "no checkpoint in" in capsys.readouterr().err
+    assert open(os.path.join(run_dir, "metrics.jsonl")).read() == metrics_before
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        f.write("{}")
+    assert cli.main(["--resume", "--out", run_dir]) == 2
+    assert "is not a qdrl-jax config" in capsys.readouterr().err
+
+
+def damage(directory: str, step: int | None = None) -> None:
+    """Truncate every array file of checkpoint `step` (default: all) under `directory`."""
+    for root, _, files in os.walk(directory if step is None else os.path.join(directory, str(step))):
         for name in files:
             if "ocdbt" in root or name.endswith(".ocdbt") or "d" == os.path.basename(root):
-                with open(os.path.join(root, name), "wb") as f:
-                    f.write(b"garbage")
+                with open(os.path.join(root, name), "r+b") as f:
+                    f.truncate(3)
+
+
+def tensorboard_steps(run_dir: str, tag: str = "critic_loss") -> list[int]:
+    """The env steps of every `tag` scalar in the run's TensorBoard event files (TFRecord framing:
+    length, its CRC, the Event proto, its CRC)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    steps = []
+    for name in sorted(os.listdir(os.path.join(run_dir, "tb"))):
+        data = open(os.path.join(run_dir, "tb", name), "rb").read()
+        at = 0
+        while at < len(data):
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            event = event_pb2.Event.FromString(data[at + 12:at + 12 + length])
+            at += 16 + length
+            steps += [event.step for v in event.summary.value if v.tag == tag]
+    return sorted(steps)
+
+
+def test_resume_skips_a_damaged_checkpoint_and_equals_an_uninterrupted_run(tmp_path, capsys):
+    """The newest checkpoint damaged, --resume moves it aside and resumes from the one before;
+    logs past that one are cut, and the run ends bit for bit where an uninterrupted one does."""
+    reference, run_dir = str(tmp_path / "reference"), str(tmp_path / "run")
+    assert cli.main(POINT + ["--out", reference]) == 0
+    assert cli.main(POINT + ["--total-steps", "1500", "--out", run_dir]) == 0  # chunks 1..7, checkpoints 5..7
+    damage(os.path.join(run_dir, "checkpoints"), 7)
     capsys.readouterr()
-    assert cli.run_cli(["--resume", "--out", run_dir, "--total-steps", "2100"]) == 2
+    assert cli.main(["--resume", "--out", run_dir, "--total-steps", "2100"]) == 0
+    out = capsys.readouterr().out
+    assert "checkpoint 7 " in out and "moved aside as 7.damaged; trying checkpoint 6" in out, out
+    assert os.path.isdir(os.path.join(run_dir, "checkpoints", "7.damaged"))
+    config = cli.load_for_resume(reference, {})
+    assert_same_state(restore_latest(reference, config), restore_latest(run_dir, config))
+    drop = {"sps", "wall_s"}
+    rows = lambda d: [{k: v for k, v in r.items() if k not in drop} for r in read_jsonl(os.path.join(d, "metrics.jsonl"))]  # noqa: E731
+    assert rows(reference) == rows(run_dir)
+    assert open(os.path.join(reference, "episodes.csv")).read() == open(os.path.join(run_dir, "episodes.csv")).read()
+    assert tensorboard_steps(run_dir) == tensorboard_steps(reference) == [r["env_steps"] for r in rows(reference)]
+
+
+def test_resume_trains_the_directory_given_wherever_it_moved(tmp_path, monkeypatch):
+    """config.json holds no `out`: a copied run resumes in the copy, from any working directory,
+    and the original stays as it was."""
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(POINT + ["--total-steps", "1000", "--out", "runs/original"]) == 0
+    assert "out" not in json.loads((tmp_path / "runs" / "original" / "config.json").read_text())
+    shutil.copytree(tmp_path / "runs" / "original", tmp_path / "copy")
+    before = (tmp_path / "runs" / "original" / "metrics.jsonl").read_text()
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert cli.main(["--resume", "--out", str(tmp_path / "copy"), "--total-steps", "2100"]) == 0
+    assert (tmp_path / "runs" / "original" / "metrics.jsonl").read_text() == before
+    assert len(read_jsonl(str(tmp_path / "copy" / "metrics.jsonl"))) == 10
+    assert not (tmp_path / "elsewhere" / "runs").exists()
+
+
+def test_full_disk_at_a_checkpoint_stops_with_one_line_and_keeps_the_last(tmp_path, capsys, monkeypatch):
+    run_dir = str(tmp_path / "run")
+    real_save = Checkpointer.save
+
+    def save(self, step, state):
+        if step == 3:  # orbax's writer, as a full disk fails it
+            raise self._failed(step, OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)))
+        real_save(self, step, state)
+
+    monkeypatch.setattr(Checkpointer, "save", save)
+    assert cli.main(POINT + ["--out", run_dir]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "cannot be restored" in err[0]
-    assert open(os.path.join(run_dir, "metrics.jsonl")).read() == metrics_before
+    assert len(err) == 1 and "could not write checkpoint 3" in err[0] and "No space left on device" in err[0], err
+    assert "checkpoint 2 is the last complete one" in err[0]
+    monkeypatch.setattr(Checkpointer, "save", real_save)
+    state = restore_latest(run_dir, cli.load_for_resume(run_dir, {}))
+    assert int(state.chunk) == 2
+
+
+def test_refused_resume_in_a_real_process_prints_no_traceback(tmp_path):
+    """Every error path closes orbax's checkpointer: no thread of it dies loudly at exit."""
+    run_dir = str(tmp_path / "run")
+    assert _train(POINT + ["--total-steps", "1000", "--out", run_dir], tmp_path).wait() == 0
+    damage(os.path.join(run_dir, "checkpoints"))
+    proc = subprocess.run([sys.executable, "-m", "qdrl_jax.train", "--resume", "--out", run_dir],
+                          capture_output=True, text=True, cwd=tmp_path, env=_env(tmp_path))
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and "Event loop is closed" not in proc.stderr, proc.stderr
+    assert "no checkpoint in" in proc.stderr
 
 
 def _env(tmp_path) -> dict:

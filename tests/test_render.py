@@ -19,14 +19,14 @@ from qdrl_jax.train import make_env, with_env_defaults
 
 TINY = {"env": "walker2d", "num_envs": 2, "batch_size": 8, "updates_per_step": 1, "learning_starts": 8,
         "buffer_size": 64, "steps_per_chunk": 2, "total_steps": 8, "hidden": (8, 8), "eval_episodes": 1,
-        "episode_length": 10, "solver_loop": "while", "cholesky": "library"}  # MJX's own step: compiles faster
+        "episode_length": 10, "mjx_step": True}  # MJX's own step: compiles faster
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     reason = render.gl_unavailable_reason()
     if reason:
-        pytest.skip(f"no headless OpenGL: {reason}")
+        pytest.fail(f"no headless OpenGL: {reason}")  # .ci/run installs it
     out = tmp_path_factory.mktemp("run")
     config = with_env_defaults(Config(), {**TINY, "out": str(out)})
     (out / "config.json").write_text(config.to_json())
@@ -57,8 +57,8 @@ def test_render_writes_decodable_videos(run_dir):
     gif = iio.imread(next(p for p in paths if p.endswith(".gif")), index=None)
     assert gif.shape[:3] == (frames, 24, 32)
     command = shlex.split(summary["command"])  # what a report cites to redo this rendering
-    assert command[:4] == ["python", "-m", "qdrl_jax.render", run_dir]
-    assert dict(zip(command[4::2], command[5::2])) == {
+    assert command[:2] == ["qdrl-render", run_dir]
+    assert dict(zip(command[2::2], command[3::2])) == {
         "--episodes": "2", "--out": os.path.join(run_dir, "videos", "policy-1"), "--max-steps": "5",
         "--width": "64", "--height": "48", "--stride": "1", "--gif-downsample": "2", "--seed": "0"}
     try:

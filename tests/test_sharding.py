@@ -18,7 +18,7 @@ SWEEP = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
     from qdrl_jax.config import Config
-    from qdrl_jax.sweep import run_sweep
+    from qdrl_jax.sweep_cli import run_sweep
     from qdrl_jax.train import with_env_defaults
     assert jax.device_count() == 4
     out = {}
@@ -93,8 +93,8 @@ def test_sharded_sweeps_keep_pallas_kernels_out_of_auto(monkeypatch):
     assert "lightcone instead of heisenberg_fused" in lines[-1]
     assert shardable_circuits(config, 4, two[:1], lines.append) == config  # one device: the kernel stays
     assert shardable_circuits(config, 3, two, lines.append) == config  # 3 members use one of the two
-    explicit = Config(env="walker2d", quantum=True, circuit_method="heisenberg_kernel")
+    explicit = Config(env="walker2d", quantum=True, circuit_method="heisenberg_fused")
     assert shardable_circuits(explicit, 4, two, lines.append) == explicit
-    assert lines[-1].startswith("warning: --circuit-method heisenberg_kernel")
+    assert lines[-1].startswith("warning: --circuit-method heisenberg_fused")
     monkeypatch.setitem(quantum.AUTO_CLOSED_FORM, "cpu", "heisenberg")
     assert shardable_circuits(config, 4, two, lines.append) == config  # plain XLA partitions

@@ -14,6 +14,7 @@ import pytest
 from qdrl_jax import quantum as Q
 from qdrl_jax.quantum import statevector as sv
 
+from gate_by_gate import expvals_gate_by_gate
 from pennylane_reference import our_grads, ours, pl_grads, pl_values, x64
 from pennylane_reference import random_inputs as _random_inputs
 
@@ -87,7 +88,7 @@ def test_fused_variants_match_gate_by_gate(entangler):
     n, L = 4, 2
     theta, lam, x, _ = random_inputs(n, L)
     with x64():
-        ref = jax.jit(functools.partial(sv.expvals_gate_by_gate, entangler=entangler))(x, theta, lam)
+        ref = jax.jit(functools.partial(expvals_gate_by_gate, entangler=entangler))(x, theta, lam)
         for chunk in (1, 2, 3):
             got = jax.jit(functools.partial(sv.expvals, entangler=entangler, chunk=chunk))(x, theta, lam)
             np.testing.assert_allclose(got, ref, atol=1e-12)

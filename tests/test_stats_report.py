@@ -1,10 +1,12 @@
-"""Across-seed statistics against direct numpy calculations, and the report built from small logs."""
+"""Across-seed statistics against direct numpy calculations, the report built from small logs, and
+the committed study's report regenerated from its committed files."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -188,3 +190,19 @@ def test_report_of_a_quantum_tuning_sweep_beside_a_classical_baseline(tmp_path):
         row = next(line for line in section.splitlines() if line.startswith("| average return |"))
         diff = np.mean([r["avg_return"] for r in truth[label]]) - classical_avg
         assert f"| {classical_avg:.1f} | " in row and f"| {diff:.1f} [" in row
+
+
+def test_the_committed_study_report_regenerates_from_its_committed_files(tmp_path, monkeypatch):
+    """experiments/results/walker2d-1m keeps what `paper_walker2d.py --report-only` reads: its
+    REPORT.md and report.json come back the same from a copy without checkpoints or logs."""
+    study = os.path.join("experiments", "results", "walker2d-1m")
+    shutil.copytree(os.path.join(ROOT, study), tmp_path / study,
+                    ignore=shutil.ignore_patterns("checkpoints", "tb", "videos", "*.log"))
+    for name in ("REPORT.md", "report.json"):
+        (tmp_path / study / name).unlink()
+    monkeypatch.chdir(tmp_path)  # the report names its paths relative to the repository root
+    report = load_report()
+    assert report.main([study, "--title", "walker2d-1m: classical vs quantum SAC"]) == 0
+    for name in ("REPORT.md", "report.json"):
+        with open(os.path.join(ROOT, study, name)) as committed:
+            assert (tmp_path / study / name).read_text() == committed.read(), name

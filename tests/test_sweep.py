@@ -19,7 +19,7 @@ import jax
 import numpy as np
 import pytest
 
-from qdrl_jax import sweep
+from qdrl_jax import sweep, sweep_cli
 from qdrl_jax.checkpoint import Checkpointer, load_policy
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
@@ -60,7 +60,7 @@ _CACHE: dict = {}
 def _jitted(trainer):
     # One compile per function shared by all members: hparams enter as arguments, not constants.
     # The entry holds the trainer too: otherwise a collected trainer's id could be reused by a new
-    # one, which would then get the old one's functions (a fresh-clone suite once did, 2026-12-18).
+    # one, which would then get the old one's functions.
     if id(trainer) not in _CACHE:
         _CACHE[id(trainer)] = (trainer, {name: jax.jit(getattr(trainer, name), compiler_options=FAST_COMPILE)
                                          for name in ("init", "chunk", "evaluate")})
@@ -78,7 +78,7 @@ def test_members_equal_their_runs_alone(tmp_path):
     assert sw.num_segments == 2 and sw.trainer.num_chunks == CHUNKS
     batched_prefill = sw.init(sw.train_keys, sw.hparams)
     lines = []
-    summary = sweep.run_sweep(config, sweep=sw, log=lambda *_: None, progress=lines.append)
+    summary = sweep_cli.run_sweep(config, sweep=sw, log=lambda *_: None, progress=lines.append)
     assert len(lines) == sw.num_segments and "segment 2/2" in lines[-1]
 
     out = tmp_path / "sweep"
@@ -132,16 +132,18 @@ def test_members_equal_their_runs_alone(tmp_path):
 
 
 def test_cli_parses_grids_and_rejects_static_sweeps(capsys):
-    config, grid, seeds, _ = sweep.parse_args(
+    config, grid, seeds, _ = sweep_cli.parse_args(
         ["--env", "point", "--seeds", "3", "--seed", "4", "--actor-lr", "3e-4,1e-3", "--tau", "0.01,0.02",
          "--num-envs", "8", "--quantum"])
     assert grid == {"actor_lr": [3e-4, 1e-3], "tau": [0.01, 0.02]} and seeds == [4, 5, 6]
     assert config.quantum and config.num_envs == 8 and config.actor_lr == 3e-4 and config.gamma == 0.95
     members = sweep.plan(config, grid, seeds)
     assert len(members) == 12 and len({(m.config.actor_lr, m.config.tau, m.seed) for m in members}) == 12
-    assert sweep.parse_args(["--seeds", "2,7"])[2] == [2, 7]
-    assert sweep.main(["--env", "point", "--num-envs", "8,16"]) == 2
-    assert "num_envs is static" in capsys.readouterr().err
+    assert sweep_cli.parse_args(["--seeds", "2,7"])[2] == [2, 7]
+    with pytest.raises(SystemExit) as stop:
+        sweep_cli.main(["--env", "point", "--num-envs", "8,16"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1 and "num_envs is static" in err[0], err
     with pytest.raises(sweep.SweepError, match="cannot sweep batch_size"):
         sweep.plan(config, {"batch_size": [32, 64]}, [0])
     with pytest.raises(sweep.SweepError, match="distinct"):
@@ -153,22 +155,3 @@ def test_segments_must_line_up_with_evaluations():
     with pytest.raises(sweep.SweepError, match="must divide"):
         sweep.make_sweep(config, {}, [0], segment_chunks=4)
     assert sweep.make_sweep(config, {}, [0]).segment_chunks == 2
-
-
-def test_overlap_members_hold_their_transitions_back(tmp_path):
-    """With overlap_env_step every member carries its own held-back transitions through the vmapped
-    program (the masked tail included) and its checkpoint, as its run alone does."""
-    config = point(overlap_env_step=True, out=str(tmp_path / "sweep"))
-    sw = sweep.make_sweep(config, {}, SEEDS, compiler_options=FAST_COMPILE)
-    sweep.run_sweep(config, sweep=sw, log=lambda *_: None, progress=lambda *_: None)
-    for m in sw.members:
-        _, state, _ = alone(sw.trainer, m.config)
-        ckpt = Checkpointer(str(tmp_path / "sweep" / "members" / m.name / "checkpoints"))
-        restored = ckpt.restore(ckpt.latest_step(), jax.eval_shape(sw.trainer.init, jax.random.PRNGKey(0)))
-        ckpt.close()
-        assert int(restored.chunk) == CHUNKS and int(restored.env_steps) == int(state.env_steps)
-        # The envs (hence the held-back transitions' observations) are those of the run alone up to
-        # the roundoff that the updates' batched compile brings (this module's docstring),
-        # some 1e-4 after these 30 steps, where observations are of order 1.
-        np.testing.assert_allclose(restored.pending.obs, state.pending.obs, rtol=0, atol=1e-2)
-        assert int(restored.buffer.size) == int(state.buffer.size) == 512 + 16 * 10 * CHUNKS - 16

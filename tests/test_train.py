@@ -9,13 +9,13 @@ import jax
 import numpy as np
 import pytest
 
-from qdrl_jax import precision, replay, train
+from qdrl_jax import precision, train
 from qdrl_jax.checkpoint import Checkpointer
-from qdrl_jax.cli import build_parser, explicit_flags, run, run_cli
+from qdrl_jax.cli import build_parser, explicit_flags, run
+from qdrl_jax.cli import main as run_cli
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
 from qdrl_jax.train import make_train, with_env_defaults
-from qdrl_jax.validate import validate
 
 TIMING_KEYS = {"sps", "wall_s"}
 EVAL_KEYS = {"eval_return", "eval_forward_velocity"}  # a run evaluates at its own last chunk
@@ -47,10 +47,8 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     assert deterministic_rows(str(tmp_path / "a")) != deterministic_rows(str(tmp_path / "c"))
 
 
-@pytest.mark.parametrize("overlap", [False, True], ids=["serial", "overlap"])
-def test_resume_is_bit_identical(tmp_path, overlap):
-    # With overlap_env_step the state carries the held-back transitions, which must resume too.
-    full = point(total_steps=4000, checkpoint_every=3, overlap_env_step=overlap, out=str(tmp_path / "full"))
+def test_resume_is_bit_identical(tmp_path):
+    full = point(total_steps=4000, checkpoint_every=3, out=str(tmp_path / "full"))
     run(full, log=lambda *_: None)
     half = dataclasses.replace(full, total_steps=2000, out=str(tmp_path / "split"))
     run(half, log=lambda *_: None)
@@ -64,11 +62,10 @@ def test_resume_is_bit_identical(tmp_path, overlap):
     assert episodes("full") == episodes("split")
 
 
-@pytest.mark.parametrize("quantum, overlap", [(False, False), (True, False), (False, True)],
-                         ids=["classical", "quantum", "classical-overlap"])
-def test_sac_learns_point_task(tmp_path, quantum, overlap):
+@pytest.mark.parametrize("quantum", [False, True], ids=["classical", "quantum"])
+def test_sac_learns_point_task(tmp_path, quantum):
     # Random actions score about -55 on this task; a policy that heads for the target about -5.
-    config = point(quantum=quantum, overlap_env_step=overlap, total_steps=12000, out=str(tmp_path / "run"))
+    config = point(quantum=quantum, total_steps=12000, out=str(tmp_path / "run"))
     trainer = make_train(config)
     untrained = trainer.init(jax.random.PRNGKey(0))
     before = float(np.mean(jax.jit(trainer.evaluate)(untrained, jax.random.PRNGKey(1))["return"]))
@@ -77,72 +74,16 @@ def test_sac_learns_point_task(tmp_path, quantum, overlap):
     assert summary["eval_return"] > before + 20.0
 
 
-def test_step_option_flags_reach_the_training_envs():
-    """--solver-loop, --cholesky and --substeps build the trainer's envs with those options (their
-    physics against the defaults is tests/test_envs.py's); an explicit make_env option still wins."""
-    args = build_parser().parse_args(["--solver-loop", "fixed", "--cholesky", "inline", "--substeps", "unrolled"])
-    config = with_env_defaults(Config(), explicit_flags(args))
-    validate(config, backend="cpu")  # (on a GPU, the inline Cholesky needs --no-gpu-graphs)
-    env = train.make_env(config)
-    assert (env.solver_loop, env.cholesky, env.substeps) == ("fixed", "inline", "unrolled")
-    assert train.make_env(config, substeps="scan").substeps == "scan"
-    mjx_own = train.make_env(Config())  # the class defaults, as envs.make's
-    assert (mjx_own.solver_loop, mjx_own.cholesky, mjx_own.substeps) == ("while", "library", "scan")
-
-
-def test_walker2d_defaults_record_the_env_step_whole_and_humanoid_keeps_mjx_own():
-    """`--env walker2d` trains with the fixed Newton loop and the inline factorisations, which on a
-    GPU pass validate and make the loops over env steps hide their length (so the whole env step
-    records into the graphs); humanoid, too large to inline, keeps MJX's own step."""
-    from qdrl_jax import graphs
-
-    walker = with_env_defaults(Config(), explicit_flags(build_parser().parse_args(["--env", "walker2d"])))
-    assert (walker.solver_loop, walker.cholesky, walker.substeps) == ("fixed", "inline", "scan")
-    env = train.make_env(walker)
-    assert (env.solver_loop, env.cholesky) == ("fixed", "inline")
-    validate(walker, backend="gpu")
-    assert graphs.device_env_loops(walker, backend="gpu") and not graphs.device_env_loops(walker, backend="cpu")
-    humanoid = with_env_defaults(Config(), explicit_flags(build_parser().parse_args(["--env", "humanoid"])))
-    assert (humanoid.solver_loop, humanoid.cholesky) == ("while", "library")
-    validate(humanoid, backend="gpu")
-    assert not graphs.device_env_loops(humanoid, backend="gpu")
-    back = with_env_defaults(Config(), explicit_flags(build_parser().parse_args(
-        ["--env", "walker2d", "--solver-loop", "while", "--cholesky", "library"])))
-    assert (back.solver_loop, back.cholesky) == ("while", "library")  # flags still win
-
-
-def test_overlap_env_step_only_delays_the_insert():
-    """overlap_env_step holds each env step's transitions back until the next step. After the
-    prefill and after one train step (whose actions both modes draw from the same policy), the envs
-    are as without it, and the replay plus the held-back rows is the replay without it, bit for bit."""
-    config = point(learning_starts=96, num_envs=16, steps_per_chunk=1, updates_per_step=2, batch_size=8)
-    serial, overlap = (make_train(dataclasses.replace(config, overlap_env_step=o)) for o in (False, True))
-    assert overlap.prefill_steps == serial.prefill_steps == 6
-    states = {}
-    for name, trainer in (("serial", serial), ("overlap", overlap)):
-        state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
-        states[name, "init"] = state
-        states[name, "chunk"] = jax.jit(trainer.chunk)(state)[0]
-    assert not hasattr(states["serial", "init"], "pending")  # the serial state's tree is as before the option
-    assert int(states["overlap", "init"].buffer.size) == 5 * 16
-    equal = lambda a, b: all(np.array_equal(x, y) for x, y in  # noqa: E731
-                             zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True))
-    for when in ("init", "chunk"):
-        a, b = states["serial", when], states["overlap", when]
-        assert equal(a.buffer, replay.insert(b.buffer, b.pending)), when
-        assert equal(a.env_state, b.env_state) and equal(a.sac.obs_stats, b.sac.obs_stats), when
-        assert int(a.env_steps) == int(b.env_steps) and int(a.episodes) == int(b.episodes)
-    assert equal(states["serial", "init"].sac, states["overlap", "init"].sac)
-    # The updates learned from the replay before the step's env step, with the pre-step statistics.
-    init = states["overlap", "init"]
-    _, _, k_upd = jax.random.split(init.rng, 3)
-    k_sample, k_loss = jax.random.split(k_upd)
-    batches = replay.sample(replay.insert(init.buffer, init.pending), k_sample, (2, 8))
-    learned, _ = jax.jit(overlap.sac.update_many)(init.sac, batches, k_loss)
-    after = states["overlap", "chunk"].sac
-    assert equal((learned.actor_params, learned.critic_params, learned.log_alpha),
-                 (after.actor_params, after.critic_params, after.log_alpha))
-    assert not equal(states["serial", "chunk"].sac.actor_params, after.actor_params)
+def test_walker2d_defaults_record_the_env_step_whole_and_mjx_step_gives_mjx_own():
+    """The CLI's walker2d defaults build the env step that records whole into the GPU graphs
+    (no Newton while loop, no library factorisation); --mjx-step and humanoid, too large to
+    inline, get MJX's own step."""
+    defaults = lambda argv: with_env_defaults(Config(), explicit_flags(build_parser().parse_args(argv)))  # noqa: E731
+    walker = train.make_env(defaults(["--env", "walker2d"]))
+    assert (walker.solver_loop, walker.cholesky) == ("fixed", "inline") and walker.records_whole
+    for argv in (["--env", "walker2d", "--mjx-step"], ["--env", "humanoid"]):
+        env = train.make_env(defaults(argv))
+        assert (env.solver_loop, env.cholesky) == ("while", "library") and not env.records_whole, argv
 
 
 def test_existing_run_dir_is_not_overwritten(tmp_path, capsys):

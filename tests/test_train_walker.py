@@ -49,14 +49,14 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch, quantum):
     # The classical run steps walker2d's default physics program (the fixed Newton loop, the inline
     # factorisations); the quantum run MJX's own, which compiles faster on the CPU, as its actor
     # is what it tests.
-    mjx_step = {"solver_loop": "while", "cholesky": "library"} if quantum else {}
-    config = with_env_defaults(Config(), {**TINY_WALKER, **mjx_step, "quantum": quantum, "out": str(tmp_path / "run")})
+    config = with_env_defaults(Config(), {**TINY_WALKER, "mjx_step": quantum, "quantum": quantum,
+                                          "out": str(tmp_path / "run")})
     if not quantum:  # the classical run also proves a physics NaN never reaches the learner
         built = []
         real_make_env = train.make_env
 
-        def make_env(cfg, **options):
-            env = real_make_env(cfg, **options)
+        def make_env(cfg):
+            env = real_make_env(cfg)
             built.append(env)
             return PhysicsPoisonedOnce(env) if len(built) == 1 else env  # training env only
 

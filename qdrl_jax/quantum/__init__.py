@@ -8,16 +8,11 @@ final RX, RY, RZ(theta[L]) layer and readout <Z_i> for all i. theta: [L+1, n, 3]
 
 x may have any leading batch shape (or none). float32 in -> float32 out (complex64 inside);
 with jax x64 enabled, float64 inputs compute in complex128. jit/vmap/grad-able in all args.
-method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS), "lightcone" (exact
-per-qubit backward light cone, CZ only, n <= MAX_QUBITS), "heisenberg" (the same light cone in
-closed form: Z_i pulled back as Pauli strings, real elementwise arithmetic; CZ only, 1 <= L <= 2,
-2L+1 <= n; the fastest on a CPU), "heisenberg_kernel" (the same with each elementwise map and
-its VJP as one Pallas kernel), "heisenberg_fused" (the same as one Pallas kernel forward and
-one backward, XLA's glue folded in; the fastest forward+backward on an H100: BENCHMARKS.md),
-"lightcone_kernel" (the same light cone as one Pallas kernel per pass, float32, 1 <= L <= 2
-and 2L+1 < n; experimental: on an H100 its forward was no faster than "lightcone" and its L=2
-backward slow to compile, as on a CPU, where Pallas interprets it; BENCHMARKS.md) or "auto"
-(select_method: the backend's fastest measured closed form, AUTO_CLOSED_FORM, where it applies).
+method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS; the reference),
+"lightcone" (exact per-qubit backward light cone, CZ only, any L, n <= MAX_QUBITS), "heisenberg"
+(the same light cone in closed form: Z_i pulled back as Pauli strings, real elementwise arithmetic
+fused by XLA; CZ only, 1 <= L <= 2, 2L+1 <= n), "heisenberg_fused" (the same closed form as one
+Pallas kernel forward and one backward, for GPUs) or "auto" (select_method).
 entangler: "cz" or "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)).
 """
 
@@ -27,25 +22,25 @@ import math
 import jax
 import jax.numpy as jnp
 
-from . import heisenberg, lightcone, lightcone_kernel, statevector
-from .statevector import MAX_STATEVECTOR_QUBITS, expvals_gate_by_gate, statevector_bytes
+from . import heisenberg, heisenberg_fused, lightcone, statevector
+from .statevector import MAX_STATEVECTOR_QUBITS, statevector_bytes
 
 # The light cone's cost is n * 2^(2L+1) per sample, linear in n: 1024 qubits at L=2 is ~33k
 # amplitudes per sample; the bound only guards against absurd configs.
 MAX_QUBITS = 1024
-METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_kernel", "heisenberg_fused",
-           "lightcone_kernel")
+METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_fused")
 ENTANGLERS = ("cz", "cnot")
 # Methods that run as Pallas kernels: opaque custom calls on a GPU, which XLA cannot partition.
-PALLAS_METHODS = frozenset({"heisenberg_kernel", "heisenberg_fused", "lightcone_kernel"})
+PALLAS_METHODS = frozenset({"heisenberg_fused"})
+_IMPLS = {"statevector": statevector.expvals, "lightcone": lightcone.expvals, "heisenberg": heisenberg.expvals,
+          "heisenberg_fused": heisenberg_fused.expvals}
 
-__all__ = ["expvals", "expvals_gate_by_gate", "select_method", "AUTO_CLOSED_FORM", "PALLAS_METHODS", "param_shapes",
+__all__ = ["expvals", "select_method", "METHODS", "AUTO_CLOSED_FORM", "PALLAS_METHODS", "param_shapes",
            "init_params", "statevector_bytes", "MAX_STATEVECTOR_QUBITS", "MAX_QUBITS"]
 
 
-# What "auto" runs for a closed-form-sized circuit, per backend: measured fastest forward+backward
-# at n=17, L=2, B=256, once exact against a reference on that backend (BENCHMARKS.md; "gpu" is
-# jax's name for CUDA). Other backends get the light cone.
+# What "auto" runs for a closed-form-sized circuit, per backend: the fastest forward+backward
+# measured there (BENCHMARKS.md; "gpu" is jax's name for CUDA). Other backends get the light cone.
 AUTO_CLOSED_FORM = {"cpu": "heisenberg", "gpu": "heisenberg_fused"}
 
 
@@ -94,9 +89,5 @@ def expvals(x, theta, lam, *, method="auto", entangler="cz"):
         method = select_method(n, L, entangler)
     elif entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
-    impl = {"lightcone": lightcone.expvals, "heisenberg": heisenberg.expvals,
-            "heisenberg_kernel": functools.partial(heisenberg.expvals, impl="pallas"),
-            "heisenberg_fused": functools.partial(heisenberg.expvals, impl="pallas_fused"),
-            "lightcone_kernel": lightcone_kernel.expvals}.get(method, statevector.expvals)
-    out = impl(x.reshape(-1, n), theta, lam, entangler=entangler)
+    out = _IMPLS[method](x.reshape(-1, n), theta, lam, entangler=entangler)
     return out.reshape(x.shape[:-1] + (n,))

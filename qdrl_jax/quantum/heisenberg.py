@@ -3,9 +3,9 @@
 Why: the light cone (lightcone.py) still simulates a 2^(2L+1)-amplitude state per cone, and at
 the batches SAC uses its time is kernel launches, not arithmetic. Pulling Z_i back through the
 circuit as a sum of Pauli strings instead turns the whole computation into real elementwise
-arithmetic on [B, n] arrays: two elementwise maps (a per-cone table, a per-sample formula),
-which XLA fuses (impl="xla"), which run as one Pallas kernel each way (impl="pallas"), or which
-run composed, glue and all, as one kernel forward and one backward (impl="pallas_fused").
+arithmetic: a per-cone table of sample-independent numbers (cone_table) and a per-sample formula
+(cone_formula). expvals here leaves their fusion and autodiff to XLA; heisenberg_fused.py runs the
+same two maps, glue included, as one Pallas kernel forward and one backward.
 
 Derivation (notation of lightcone.py: U_0 = V_0, U_j = V_j RX(lam[j-1] x) for j >= 1, D the
 CZ ring; V = RZ(t2) RY(t1) RX(t0), so U_j = RZ RY RX(t0 + lam x) on each qubit)
@@ -35,8 +35,6 @@ import functools
 
 import jax.numpy as jnp
 import numpy as np
-
-from . import elementwise_kernel
 
 MAX_LAYERS = 2
 _EPS = np.zeros((3, 3, 3), np.int64)
@@ -100,21 +98,39 @@ def _expectation(S, string):
     return out
 
 
-def _xla(fn):
-    """fn lifted to stacked arrays for XLA to fuse and differentiate (plain autodiff)."""
-    return lambda *stacks: jnp.stack(fn(*(tuple(s) for s in stacks)))
-
-
 def _shifted(a, o):
     """a [..., n] at qubit i + o, for cone i."""
     return jnp.roll(a, -o, axis=-1)
 
 
-def _table(L, wrap):
-    """The sample-independent part of cone i as a map of per-cone angles to K per-cone numbers:
-    E of every Pauli string the data-dependent layers can leave, then the RZ RY stages of the rows
-    the data layers need. Inputs: theta[0] on the window (3 per bit), then (t2, t1) of layer j at
-    offsets |o| <= L - j, j = 1..L."""
+def _strings(L):
+    """Pauli strings (window bits, 0=I 1=X 2=Y 3=Z) whose E the closed form needs, in table order."""
+    if L == 1:
+        return [(0, b, 0) for b in (1, 2, 3)]
+    return [(0, 0, b, 0, 0) for b in (1, 2, 3)] + [(0, a, b, c, 0) for a in (1, 2, 3) for b in (1, 2, 3)
+                                                   for c in (1, 2, 3)]
+
+
+def _rows_needed(L, j, o):
+    """Which rows k of R_{U_j} at window offset o enter the closed form (module docstring)."""
+    return [0, 1, 2] if (L, j, o) == (2, 1, 0) else [2]
+
+
+def cone_inputs(L):
+    """cone_table's inputs, in its order, as theta[j, i + o, k] for cone i: (j, o, k) each."""
+    return ([(0, b - L, k) for b in range(2 * L + 1) for k in range(3)]
+            + [(j, o, k) for j in range(1, L + 1) for o in range(-(L - j), L - j + 1) for k in (2, 1)])
+
+
+def angle_inputs(L):
+    """cone_formula's RX angles, in its order, as alpha_j at qubit i + o for cone i: (j, o) each."""
+    return [(1, o) for o in range(-(L - 1), L)] + ([(2, 0)] if L == 2 else [])
+
+
+def cone_table(L):
+    """The sample-independent part of cone i, elementwise: the angles of cone_inputs(L) (arrays of
+    one shape) -> a tuple of K numbers each: E of every Pauli string the data-dependent layers can
+    leave, then the RZ RY stages of the rows the data layers need."""
     w = 2 * L + 1
 
     def fn(t):
@@ -135,24 +151,11 @@ def _table(L, wrap):
                     out.extend(_heisenberg(c, 1, jnp.cos(t1), jnp.sin(t1)))
         return tuple(out)
 
-    return wrap(fn)
+    return fn
 
 
-def _strings(L):
-    """Pauli strings (window bits, 0=I 1=X 2=Y 3=Z) whose E the closed form needs, in table order."""
-    if L == 1:
-        return [(0, b, 0) for b in (1, 2, 3)]
-    return [(0, 0, b, 0, 0) for b in (1, 2, 3)] + [(0, a, b, c, 0) for a in (1, 2, 3) for b in (1, 2, 3)
-                                                   for c in (1, 2, 3)]
-
-
-def _rows_needed(L, j, o):
-    """Which rows k of R_{U_j} at window offset o enter the closed form (module docstring)."""
-    return [0, 1, 2] if (L, j, o) == (2, 1, 0) else [2]
-
-
-def _batch(L, wrap):
-    """<Z_i> per (sample, cone) from the RX angles of the data layers and the cone's table."""
+def cone_formula(L):
+    """<Z_i>, elementwise, from the RX angles of angle_inputs(L) and cone i's cone_table."""
     n_strings = len(_strings(L))
 
     def fn(angles, table):
@@ -164,7 +167,7 @@ def _batch(L, wrap):
 
         if L == 1:
             (r,) = rows(angles[0], 1)
-            return (sum(r[b] * E[b] for b in range(3)),)
+            return sum(r[b] * E[b] for b in range(3))
         (u,), (vx, vy, vz), (w,) = rows(angles[0], 1), rows(angles[1], 3), rows(angles[2], 1)
         (nv,) = rows(angles[3], 1)
         g = [nv[0] * vx[b] + nv[1] * vy[b] for b in range(3)]
@@ -172,53 +175,32 @@ def _batch(L, wrap):
         for a in range(3):
             inner = sum(g[b] * sum(w[c] * E[3 + 9 * a + 3 * b + c] for c in range(3)) for b in range(3))
             out = out + u[a] * inner
-        return (out,)
+        return out
 
-    return wrap(fn)
-
-
-def _cone_inputs(L):
-    """The table's inputs, in its order, as theta[j, i + o, k] for cone i: (j, o, k) each."""
-    return ([(0, b - L, k) for b in range(2 * L + 1) for k in range(3)]
-            + [(j, o, k) for j in range(1, L + 1) for o in range(-(L - j), L - j + 1) for k in (2, 1)])
+    return fn
 
 
-def _angle_inputs(L):
-    """The batch map's RX angles, in its order, as alpha_j at qubit i + o for cone i: (j, o) each."""
-    return [(1, o) for o in range(-(L - 1), L)] + ([(2, 0)] if L == 2 else [])
-
-
-# How the two elementwise maps (table, batch) become kernels: "xla" leaves fusion and autodiff to
-# XLA (~50 kernels forward+backward at n=17, L=2, B=256 on an H100; fastest on a CPU); "pallas"
-# makes each map and each map's VJP one Pallas kernel (9 with XLA's glue; fastest on the H100);
-# "pallas_fused" (heisenberg_fused.py) composes both maps and the glue into one kernel each way.
-# A dropped variant, a custom VJP returning each cotangent as one stacked array for XLA to fuse,
-# was slower than "xla" and "pallas" on both backends and took 78 s to compile on the H100 (BENCHMARKS.md).
-IMPLS = ("xla", "pallas", "pallas_fused")
-_WRAPS = {"xla": _xla, "pallas": elementwise_kernel.stacked_map}
-
-
-def expvals(x, theta, lam, *, entangler="cz", impl="xla", lanes=None):
-    """<Z_i> [B, n] for x [B, n]; same contract as lightcone.expvals, for supports(n, L); impl:
-    one of IMPLS; lanes: samples per kernel program of impl="pallas_fused" (a tuning knob)."""
+def checked_inputs(x, theta, lam, entangler):
+    """x, theta, lam in their common float dtype (at least float32), after checking that the closed
+    form applies: CZ ring and supports(n, L)."""
     if entangler != "cz":
         raise ValueError(f"the Heisenberg closed form needs the diagonal CZ ring (got entangler={entangler!r})")
     n, L = x.shape[-1], lam.shape[0]
     if not supports(n, L):
         raise ValueError(f"the Heisenberg closed form needs 1 <= L <= {MAX_LAYERS} and 2L+1 <= n (got L={L}, n={n}); "
                          "use method='lightcone'")
-    if impl not in IMPLS:
-        raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
-    if lanes is not None and impl != "pallas_fused":
-        raise ValueError(f"lanes applies to impl='pallas_fused' only (got impl={impl!r})")
     dt = jnp.promote_types(jnp.result_type(x, theta, lam), jnp.float32)
-    x, theta, lam = x.astype(dt), theta.astype(dt), lam.astype(dt)
-    if impl == "pallas_fused":
-        from . import heisenberg_fused  # imported here: it builds on this module
+    return x.astype(dt), theta.astype(dt), lam.astype(dt)
 
-        return heisenberg_fused.expvals(x, theta, lam, lanes)
-    wrap = _WRAPS[impl]
-    table = _table(L, wrap)(jnp.stack([_shifted(theta[j, :, k], o) for j, o, k in _cone_inputs(L)]))
+
+def expvals(x, theta, lam, *, entangler="cz"):
+    """<Z_i> [B, n] for x [B, n]; same contract as lightcone.expvals, for supports(n, L). XLA fuses
+    the [B, n]-wide elementwise maps and differentiates them."""
+    x, theta, lam = checked_inputs(x, theta, lam, entangler)
+    L = lam.shape[0]
+    # the maps' inputs and the table as one stacked array each, sliced inside the maps: fewer,
+    # larger buffers for XLA than one array per row
+    table = jnp.stack(cone_table(L)(tuple(jnp.stack([_shifted(theta[j, :, k], o) for j, o, k in cone_inputs(L)]))))
     alpha = theta[1:, :, 0][:, None, :] + lam[:, None, :] * x[None]  # [L, B, n]: RX angle of each data layer
-    angles = jnp.stack([_shifted(alpha[j - 1], o) for j, o in _angle_inputs(L)])
-    return _batch(L, wrap)(angles, table)[0]
+    angles = jnp.stack([_shifted(alpha[j - 1], o) for j, o in angle_inputs(L)])
+    return cone_formula(L)(tuple(angles), tuple(table))

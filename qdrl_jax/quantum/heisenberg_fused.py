@@ -1,18 +1,15 @@
-"""heisenberg.py's closed form as one Pallas kernel forward and one backward, glue included.
+"""The closed form of heisenberg.py as one Pallas kernel forward and one backward, for GPUs.
 
-Why: impl="pallas" runs the table and the batch map as two kernels each way and leaves XLA the
-glue (rolled and stacked inputs, the broadcast table, the batch reduction of the table's
-cotangent, the roll back into theta and lam): ~9 launches per forward+backward at n=17, L=2,
-B=256 on an H100, and at that size launches are the time. Here program (i, s) -- cone i, a block
-of up to MAX_LANES samples, one per lane -- reads x, theta and lam as they are, the window's
-qubit offsets being index arithmetic on its loads. It recomputes cone i's table in every lane
-(a few hundred flops), so in the VJP the transpose of that broadcast sums the table's cotangent
-over the block inside the kernel. Cone i's cotangents for qubit i + o cross programs, so the
-backward writes them into row o + L of one array [2L+1, B*n + params per block] that XLA sums
-over rows: the only op beside the two kernels (two where B > MAX_LANES: then the blocks' parameter
-sums are summed too). The forward leaves XLA nothing but free reshapes.
+Program (i, s) of the grid -- cone i, a block of up to `lanes` samples, one per lane -- reads x,
+theta and lam as they are, the window's qubit offsets being index arithmetic on its loads, so the
+rolls, stacks and broadcasts of heisenberg.expvals never exist as arrays. It recomputes cone i's
+table in every lane (a few hundred flops), so in the VJP the transpose of that broadcast sums the
+table's cotangent over the block inside the kernel. Cone i's cotangents for qubit i + o cross
+programs, so the backward writes them into row o + L of one array [2L+1, B*n + params per block]
+that XLA sums over rows: the only op beside the two kernels (two where B > lanes: then the
+blocks' parameter sums are summed too). The forward leaves XLA nothing but free reshapes.
 
-On a CPU the kernels run in Pallas' interpreter."""
+On a CPU the kernels run in Pallas' interpreter (tests)."""
 
 import functools
 
@@ -22,21 +19,25 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
 from . import heisenberg as H
-from . import elementwise_kernel
 
 MAX_LANES = 256  # default samples per program, one a lane (8 warps)
+
+
+def _interpret():
+    """Pallas' interpreter on a CPU; Triton elsewhere (tests patch this to lower for CUDA)."""
+    return jax.default_backend() == "cpu"
 
 
 def _closed_form(L):
     """<Z_i> per lane from x at each distinct window offset (lanes) and cone i's parameters
     (scalars, broadcast here so that the VJP returns them summed over lanes)."""
-    table, batch = H._table(L, lambda f: f), H._batch(L, lambda f: f)
-    x_offsets = sorted({o for _, o in H._angle_inputs(L)})
+    table, formula = H.cone_table(L), H.cone_formula(L)
+    x_offsets = sorted({o for _, o in H.angle_inputs(L)})
 
     def fn(xs, cone, t0, lam):
         tab = table(tuple(jnp.broadcast_to(c, xs[0].shape) for c in cone))
-        angles = [t + m * xs[x_offsets.index(o)] for t, m, (_, o) in zip(t0, lam, H._angle_inputs(L))]
-        return batch(angles, tab)[0]
+        angles = [t + m * xs[x_offsets.index(o)] for t, m, (_, o) in zip(t0, lam, H.angle_inputs(L))]
+        return formula(angles, tab)
 
     return fn, x_offsets
 
@@ -64,9 +65,9 @@ class _Layout:
         return self.n_theta + (j - 1) * self.n + self.q(i, o)
 
     def params(self, th_ref, lam_ref, i):
-        cone = [th_ref[self.theta(i, j, o, k)] for j, o, k in H._cone_inputs(self.L)]
-        t0 = [th_ref[self.theta(i, j, o, 0)] for j, o in H._angle_inputs(self.L)]
-        lam = [lam_ref[self.lam(i, j, o) - self.n_theta] for j, o in H._angle_inputs(self.L)]
+        cone = [th_ref[self.theta(i, j, o, k)] for j, o, k in H.cone_inputs(self.L)]
+        t0 = [th_ref[self.theta(i, j, o, 0)] for j, o in H.angle_inputs(self.L)]
+        lam = [lam_ref[self.lam(i, j, o) - self.n_theta] for j, o in H.angle_inputs(self.L)]
         return cone, t0, lam
 
     def samples(self, s):
@@ -77,7 +78,7 @@ class _Layout:
 def _call(kernel, lay, args, out_size, dtype):
     return pl.pallas_call(kernel, grid=(lay.n, lay.splits), out_shape=jax.ShapeDtypeStruct((out_size,), dtype),
                           compiler_params=plt.CompilerParams(num_warps=max(1, min(8, lay.lanes // 32))),
-                          interpret=elementwise_kernel._interpret())(*(a.reshape(-1) for a in args))
+                          interpret=_interpret())(*(a.reshape(-1) for a in args))
 
 
 def _forward(lanes, x, theta, lam):
@@ -96,7 +97,7 @@ def _forward(lanes, x, theta, lam):
 def _backward(lanes, x, theta, lam, ct):
     (B, n), L = x.shape, lam.shape[0]
     lay, (fn, x_offsets) = _Layout(B, n, L, lanes), _closed_form(L)
-    cone_in, angle_in = H._cone_inputs(L), H._angle_inputs(L)
+    cone_in, angle_in = H.cone_inputs(L), H.angle_inputs(L)
     keys = [(o, j, k) for j, o, k in cone_in] + [(o, j, 0) for j, o in angle_in] + [(o, j, "lam") for j, o in angle_in]
 
     def kernel(x_ref, th_ref, lam_ref, ct_ref, out_ref):
@@ -123,7 +124,7 @@ def _backward(lanes, x, theta, lam, ct):
     rows = _call(kernel, lay, (x, theta, lam, ct), (2 * L + 1) * lay.row, x.dtype)
     total = rows.reshape(2 * L + 1, lay.row).sum(0)  # cone i's share for qubit i + o, over o
     params = total[B * n:].reshape(lay.splits, lay.n_params)
-    params = params[0] if lay.splits == 1 else params.sum(0)  # at B > MAX_LANES, one more (small) reduction
+    params = params[0] if lay.splits == 1 else params.sum(0)  # at B > lanes, one more (small) reduction
     return total[:B * n].reshape(B, n), params[:lay.n_theta].reshape(theta.shape), params[lay.n_theta:].reshape(lam.shape)
 
 
@@ -136,7 +137,8 @@ _expvals.defvjp(lambda x, theta, lam, lanes: (_forward(lanes, x, theta, lam), (x
                 lambda lanes, res, ct: _backward(lanes, *res, ct))
 
 
-def expvals(x, theta, lam, lanes=None):
-    """<Z_i> [B, n]; x, theta, lam of one float dtype, checked by heisenberg.expvals; lanes: samples
-    per program, a power of two (default MAX_LANES, read at trace time)."""
+def expvals(x, theta, lam, *, entangler="cz", lanes=None):
+    """<Z_i> [B, n] for x [B, n]; the contract of heisenberg.expvals. lanes: samples per program,
+    a power of two (default MAX_LANES, read at trace time)."""
+    x, theta, lam = H.checked_inputs(x, theta, lam, entangler)
     return _expvals(x, theta, lam, MAX_LANES if lanes is None else lanes)

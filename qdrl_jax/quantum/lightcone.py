@@ -41,13 +41,12 @@ dot_general: batched 8x8 gemms over B*n cones are a poor fit for BLAS, while XLA
 build into the reduction so the matrices are never stored). L=2 needs one such contraction for
 U_1 (3 bits) and one for U_2 (the centre bit) before the Z readout. CZ rings are +-1 constants.
 Cost per sample: n cones * sum_j (2(L-j)+1) 2x2 gates on 2^(2L+1) amplitudes, free of 2^n.
-(A fully unrolled variant -- one [B, n] array per amplitude -- fuses into fewer kernels but its
-gradient took >20 s to compile at L=2 on CPU, so it is not offered.)
 """
 
 import jax.numpy as jnp
 import numpy as np
 
+from . import statevector
 from .gates import fused_layers, real_and_complex_dtypes
 
 MAX_WINDOW = 20
@@ -97,8 +96,6 @@ def expvals(x, theta, lam, *, entangler="cz", group=DEFAULT_GROUP):
     n, L = x.shape[-1], lam.shape[0]
     w = 2 * L + 1
     if w > n:  # the cone is the whole ring
-        from . import statevector
-
         return statevector.expvals(x, theta, lam, entangler="cz")
     if w > MAX_WINDOW:
         raise ValueError(f"light-cone window 2L+1={w} exceeds {MAX_WINDOW} qubits")

@@ -7,8 +7,8 @@ state shared by the whole batch) and U_l = V_l . RX(lam[l-1] x) for l >= 1 (see 
 Throughput comes from touching the 2^n-amplitude state as few times as possible:
 
 * The slots (layer l >= 1, qubit q) are laid out as one stream l-major and cut into chunks of
-  k consecutive slots (k=5 balances cgemm flops against bandwidth on H100-class GPUs at HIGHEST
-  precision; the benchmark sweeps it). A chunk is applied as ONE batched gemm with a per-sample
+  k consecutive slots (k trades the 2^k-wide gemm's flops against passes over the state; the
+  benchmark sweeps it). A chunk is applied as ONE batched gemm with a per-sample
   2^k x 2^k matrix (Kronecker product of its 2x2s) contracting the k leading bits of the
   state; dot_general puts the result bits last, so the next chunk's qubits are again leading
   and no transposes are ever needed. After the stream the layout is back in qubit order.
@@ -22,7 +22,7 @@ Throughput comes from touching the 2^n-amplitude state as few times as possible:
   product states is ever materialised or read.
 * <Z_i> for all i come from a factored +-1 table: probabilities [B, 2^a, 2^b] @ [2^b, b+1]
   gives the low qubits and the row sums at once; the row sums @ [2^a, a] give the rest.
-* Every dot uses Precision.HIGHEST: the GPU default (TF32-like) gave ~4e-3 errors.
+* Every dot uses Precision.HIGHEST: a GPU's default (TF32-like) matmuls are not float32-exact.
 
 Memory: one complex64 state is 2^n * 8 bytes per sample (17 qubits: 1 MiB). Autodiff keeps
 every chunk input for the backward pass; when that exceeds REMAT_BYTES the chunks are grouped
@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .gates import bits, fused_layers, real_and_complex_dtypes, ring_edges, rx, ry, rz, z_table
+from .gates import bits, fused_layers, real_and_complex_dtypes, ring_edges, z_table
 
 HIGHEST = jax.lax.Precision.HIGHEST
 # 20 qubits = 8 MiB per complex64 sample state; a SAC batch of 256 with ~8 saved chunk states
@@ -282,39 +282,3 @@ def statevector_bytes(batch, n, with_backward=True, layers=2, chunk=DEFAULT_CHUN
         per = max(1, round(n / max(chunk, 1)))
         saved = -(-nchunks // per) + per
     return int((saved + 2.5) * state)
-
-
-# ----------------------------------------------------------------------------- reference
-def expvals_gate_by_gate(x, theta, lam, *, entangler="cz"):
-    """Plain one-gate-at-a-time simulation: the benchmark baseline and a second reference."""
-    n, L = x.shape[-1], lam.shape[0]
-    rdt, cdt = real_and_complex_dtypes(x, theta, lam)
-    x, theta, lam = x.astype(rdt), theta.astype(rdt), lam.astype(rdt)
-    B = x.shape[0]
-    psi = jnp.zeros((B, 2**n), cdt).at[:, 0].set(1)
-
-    def gate(psi, m, q):  # m: [2, 2] or [B, 2, 2]
-        s = psi.reshape(B, 2**q, 2, -1)
-        spec = "bij,bajc->baic" if m.ndim == 3 else "ij,bajc->baic"
-        return jnp.einsum(spec, m, s, precision=HIGHEST).reshape(B, -1)
-
-    def variational(psi, th):
-        for q in range(n):
-            for fn, a in ((rx, th[q, 0]), (ry, th[q, 1]), (rz, th[q, 2])):
-                psi = gate(psi, fn(a, cdt), q)
-        return psi
-
-    for layer in range(L):
-        psi = variational(psi, theta[layer])
-        for a, b in ring_edges(n):
-            if entangler == "cz":
-                psi = psi * _sign(n, [(a, b)]).astype(rdt)
-            else:
-                bb = bits(n).copy()
-                bb[:, b] ^= bb[:, a]
-                psi = psi[:, (bb << (n - 1 - np.arange(n))).sum(1)]
-        for q in range(n):
-            psi = gate(psi, rx(lam[layer, q] * x[:, q], cdt), q)
-    psi = variational(psi, theta[L])
-    p = jnp.real(psi) ** 2 + jnp.imag(psi) ** 2
-    return jnp.einsum("bs,sj->bj", p, z_table(n, p.dtype), precision=HIGHEST)

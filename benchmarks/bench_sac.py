@@ -1,0 +1,317 @@
+"""SAC throughput and learning: ours against brax's own SAC, quantum SAC, and where a step's time goes.
+
+  python benchmarks/bench_sac.py brax      # classical walker2d, ours vs brax.training's sac, same config
+  python benchmarks/bench_sac.py quantum   # quantum walker2d for --steps (or --seconds), eval return curve
+  python benchmarks/bench_sac.py profile   # per-part time of the training step, classical and quantum
+  python benchmarks/bench_sac.py profile --overrides '{"buffer_size": 20000, "learning_starts": 1024}'  # CPU
+
+Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
+also the product's walker2d defaults, and compiles as `qdrl-train` does (concurrent CUDA
+graphs on a GPU, at its float32 matmul precision). SPS counts env transitions, summed over envs, per second of training;
+compilation, the random prefill and evaluation are excluded. --overrides (a JSON dict of Config
+fields, e.g. '{"mjx_step": true}') apply to our trainer only. brax mode saves its JSON after our
+run and again at each of brax's evaluations, so a time limit that cuts brax's run still leaves
+the ratio at the steps it reached ("complete": false); --baseline first trains ours at the
+product's defaults too ("ours_baseline", "baseline_speedup"). profile times, per vectorised env
+step: the whole training step (a chunk divided by its steps), the env step alone, the step's
+updates_per_step SAC updates, and one actor and one critic forward+backward pass per update,
+with the kernels each launches (work-launching ops of the compiled program).
+
+Each mode prints a table and writes JSON to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from optax.tree_utils import tree_sum
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from hlo import kernel_count  # noqa: E402  (benchmarks/, the script's own folder)
+from qdrl_jax import cuda_graphs, envs, replay  # noqa: E402
+from qdrl_jax.config import Config  # noqa: E402
+from qdrl_jax.precision import use_training_precision  # noqa: E402
+from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
+from qdrl_jax.validate import validate  # noqa: E402
+
+# brax's training-notebook SAC settings (issue 4), shared by both trainers.
+BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
+                   alpha_lr=6e-4, gamma=0.997, reward_scale=5.0, learning_starts=8192, buffer_size=1_000_000)
+
+
+def device_name() -> str:
+    return jax.devices()[0].device_kind
+
+
+def jit(fn, **kw):
+    """jax.jit with the compiler options the CLI compiles the training programs with."""
+    return jax.jit(fn, compiler_options=cuda_graphs.compiler_options(), **kw)
+
+
+def train_ours(config: Config, eval_every_steps: int, seconds: float = float("inf"), name: str = "ours") -> dict:
+    trainer = make_train(config)
+    key = jax.random.PRNGKey(config.seed)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(jit(trainer.init)(key))
+    prefill_s = time.perf_counter() - t0
+    print(f"  {name} {config.kind}: init and prefill {prefill_s:.1f} s", flush=True)  # where a cut came
+    chunk = jit(trainer.chunk, donate_argnums=0).lower(state).compile()
+    evaluate = jit(trainer.evaluate)
+    compile_s = time.perf_counter() - t0 - prefill_s
+    print(f"  {name} {config.kind}: chunk compiled in {compile_s:.1f} s", flush=True)
+    curve, train_s, next_eval = [], 0.0, eval_every_steps
+    start_steps = int(state.env_steps)
+    for c in range(trainer.num_chunks):
+        t = time.perf_counter()
+        state, out = chunk(state)
+        jax.block_until_ready(out)
+        train_s += time.perf_counter() - t
+        steps = int(out["env_steps"])
+        if steps >= next_eval or c + 1 == trainer.num_chunks or train_s > seconds:
+            ret = float(np.mean(evaluate(state, jax.random.PRNGKey(c))["return"]))
+            curve.append({"env_steps": steps, "eval_return": ret, "train_s": train_s})
+            print(f"  {name} {config.kind}: {steps:>9,d} steps  eval return {ret:8.1f}  "
+                  f"{(steps - start_steps) / train_s:9,.0f} sps", flush=True)
+            next_eval += eval_every_steps
+        if train_s > seconds:
+            break
+    return {"sps": (int(state.env_steps) - start_steps) / train_s, "compile_s": compile_s,
+            "prefill_s": prefill_s, "train_s": train_s, "curve": curve, "env_steps": int(state.env_steps)}
+
+
+def brax_env():
+    """brax's own walker2d (its observation, reward and pipeline step) with our walker2d's
+    physics settings (solver and line-search iterations, damping, reset noise)."""
+    return envs.make("walker2d")._brax
+
+
+def train_brax(total_steps: int, num_evals: int, on_eval=lambda result: None) -> dict:
+    if not hasattr(jax, "device_put_replicated"):  # removed in jax 0.11; brax 0.14.2 still calls it
+        def device_put_replicated(x, devices):
+            return jax.tree_util.tree_map(lambda a: jax.device_put(jnp.stack([a] * len(devices)), devices[0]), x)
+        jax.device_put_replicated = device_put_replicated
+    from brax.training.agents.sac import train as brax_sac
+
+    curve, t0 = [], time.perf_counter()
+
+    def progress(step, metrics):
+        if "eval/episode_reward" in metrics:
+            curve.append({"env_steps": int(step), "eval_return": float(metrics["eval/episode_reward"]),
+                          "wall_s": time.perf_counter() - t0,
+                          "train_sps": float(metrics.get("training/sps", float("nan")))})
+            print(f"  brax: {int(step):>9,d} steps  eval return {curve[-1]['eval_return']:8.1f}  "
+                  f"{curve[-1]['train_sps']:9,.0f} sps", flush=True)
+            on_eval(brax_result(curve, t0))
+
+    c = BRAX_CONFIG
+    brax_sac.train(
+        environment=brax_env(), num_timesteps=total_steps, episode_length=1000, num_envs=c["num_envs"],
+        num_eval_envs=16, learning_rate=c["actor_lr"], discounting=c["gamma"], seed=0,
+        batch_size=c["batch_size"], num_evals=num_evals, normalize_observations=True,
+        reward_scaling=c["reward_scale"], min_replay_size=c["learning_starts"],
+        max_replay_size=c["buffer_size"], grad_updates_per_step=c["updates_per_step"],
+        deterministic_eval=True, max_devices_per_host=1, progress_fn=progress,
+    )
+    return brax_result(curve, t0)
+
+
+def brax_result(curve: list, t0: float) -> dict:
+    # Its first two evals are the initial policy (no sps) and the epoch that includes compile.
+    sps = [p["train_sps"] for p in curve[2:]] or [p["train_sps"] for p in curve]
+    return {"sps": float(np.median(sps)), "wall_s": time.perf_counter() - t0, "curve": list(curve),
+            "complete": False}
+
+
+def brax_mode_config(steps: int, overrides: dict) -> Config:
+    return with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "total_steps": steps,
+                                        "eval_episodes": 16, **overrides})
+
+
+def speedups(result: dict, theirs: dict) -> dict:
+    """The ratios against brax's run: "speedup" for ours as configured, "baseline_speedup" for the
+    product's defaults where --baseline ran them too."""
+    ratios = {"speedup": result["ours"]["sps"] / theirs["sps"]}
+    if result.get("ours_baseline"):
+        ratios["baseline_speedup"] = result["ours_baseline"]["sps"] / theirs["sps"]
+    return ratios
+
+
+def mode_brax(args) -> dict:
+    config = brax_mode_config(args.steps, json.loads(args.overrides))
+    validate(config)  # the CLI's checks, before any training
+    result = {"brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config)}
+    if args.baseline:  # the product's defaults first, so the overrides' gain is measured on this card too
+        baseline = brax_mode_config(args.steps, {})
+        result["ours_baseline_config"] = dataclasses.asdict(baseline)
+        result["ours_baseline"] = train_ours(baseline, args.steps // args.evals, name="ours, defaults,")
+        write_json(args, result)
+    result["ours"] = train_ours(config, args.steps // args.evals)
+    write_json(args, result)
+
+    def partial(theirs):  # saved at every brax eval: a time limit then leaves a same-command ratio
+        write_json(args, {**result, "brax": theirs, **speedups(result, theirs)})
+
+    theirs = {**train_brax(args.steps, args.evals + 1, partial), "complete": True}
+    ratios = speedups(result, theirs)
+    runs = [("qdrl-jax", result["ours"], ratios["speedup"])]
+    if "baseline_speedup" in ratios:
+        runs.insert(0, ("qdrl-jax, defaults", result["ours_baseline"], ratios["baseline_speedup"]))
+    print(f"\n{'trainer':<20}{'env steps/s':>14}{'final eval return':>20}{'speed-up':>10}  ({device_name()})")
+    for name, r, ratio in runs + [("brax sac", theirs, 1.0)]:
+        print(f"{name:<20}{r['sps']:>14,.0f}{r['curve'][-1]['eval_return']:>20.1f}{ratio:>9.2f}x")
+    return {**result, "brax": theirs, **ratios}
+
+
+def mode_quantum(args) -> dict:
+    overrides = {"env": "walker2d", "quantum": True, "total_steps": args.steps, "eval_episodes": 16,
+                 **json.loads(args.overrides)}
+    config = with_env_defaults(Config(), overrides)
+    validate(config)
+    result = train_ours(config, args.steps // args.evals, seconds=args.seconds)
+    print(f"\nquantum SAC walker2d ({device_name()}): {result['sps']:,.0f} env steps/s, "
+          f"final eval return {result['curve'][-1]['eval_return']:.1f} at {result['env_steps']:,} steps")
+    return {"quantum": result, "config": dataclasses.asdict(config)}
+
+
+# ------------------------------------------------------------------ profile
+
+
+
+
+
+def time_fn(fn, *args, repeats: int = 5) -> float:
+    """Median seconds of a call, after one call that compiles and warms up."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def profile_config(quantum: bool, overrides: dict) -> Config:
+    """The walker2d config profile times (brax's notebook settings), with the given overrides."""
+    return with_env_defaults(Config(), {"env": "walker2d", **BRAX_CONFIG, "quantum": quantum,
+                                        "total_steps": 10**6, **overrides})
+
+
+def profile_kind(quantum: bool, overrides: dict) -> dict:
+    """Seconds per vectorised env step spent in each part of the training step, and kernels."""
+    config = profile_config(quantum, overrides)
+    validate(config)
+    # Every part compiles as the CLI compiles the step, so that the parts add up to what users run.
+    trainer = make_train(config)
+    state = jit(trainer.init)(jax.random.PRNGKey(0))
+    sac, g, steps = trainer.sac, config.updates_per_step, config.steps_per_chunk
+    batches = replay.sample(state.buffer, jax.random.PRNGKey(1), (g, config.batch_size))
+    one_batch = jax.tree_util.tree_map(lambda x: x[:1], batches)
+    key = jax.random.PRNGKey(2)
+
+    def actor_grad(s, batch):
+        def loss(p):
+            mean, log_std = sac.actor.apply(p, batch.obs)
+            return jnp.sum(mean) + jnp.sum(log_std)
+        return tree_sum(jax.grad(loss)(s.actor_params))  # every leaf: XLA may drop unused ones
+
+    def critic_grad(s, batch):
+        loss = lambda p: jnp.sum(sac.critic.apply(p, batch.obs, batch.action))  # noqa: E731
+        return tree_sum(jax.grad(loss)(s.critic_params))
+
+    def per_update(pass_of):
+        """Seconds of one pass, from g of them in one program (as the step runs them)."""
+        @jit
+        def run(sac_state):
+            return jax.lax.scan(lambda acc, b: (acc + pass_of(sac_state, b), None), 0.0, batches)[0]
+        return time_fn(run, state.sac) / g
+
+    def kernels(fn, *args):
+        # XLA's default compile, whatever concurrent graphs would do to the optimised HLO.
+        return kernel_count(jax.jit(fn).lower(*args).compile())
+
+    first = jax.tree_util.tree_map(lambda x: x[0], batches)
+    v_step = jax.vmap(trainer.env.step)
+    actions = jnp.zeros((config.num_envs, trainer.env.action_size))
+    env_steps = jit(lambda es, a: trainer.env_loop(lambda e, _: (v_step(e, a), None), es, steps)[0])
+    updates = jit(lambda s: sac.update_many(s, batches, key)[0])
+    return {
+        "kind": config.kind,
+        "full_step_s": time_fn(jit(trainer.chunk), state, repeats=3) / steps,
+        "env_step_s": time_fn(env_steps, state.env_state, actions) / steps,
+        "sac_updates_per_env_step_s": time_fn(updates, state.sac),
+        "kernels_per_update": kernels(sac.update_many, state.sac, one_batch, key),
+        "actor_fwd_bwd_per_update_s": per_update(actor_grad),
+        "critic_fwd_bwd_per_update_s": per_update(critic_grad),
+        "actor_fwd_bwd_kernels": kernels(actor_grad, state.sac, first),
+        "critic_fwd_bwd_kernels": kernels(critic_grad, state.sac, first),
+    }
+
+
+def mode_profile(args) -> dict:
+    overrides = json.loads(args.overrides)
+    kinds = [k for k in args.kinds.split(",") if k]
+    if not kinds or set(kinds) - {"classical", "quantum"}:
+        raise SystemExit("--kinds takes classical and/or quantum")
+    rows = []
+    for kind in kinds:  # printed and saved per kind, so a time limit keeps the first
+        rows.append(profile_kind(kind == "quantum", overrides))
+        print_profile(rows, overrides)
+        write_json(args, {"profile": rows, "overrides": overrides})
+    return {"profile": rows, "overrides": overrides}
+
+
+def print_profile(rows: list, overrides: dict) -> None:
+    keys = list(dict.fromkeys(k for r in rows for k in r if k != "kind"))
+    graphs = "concurrent CUDA graphs" if cuda_graphs.compiler_options() else "XLA's defaults"
+    print(f"\nper-part time per env step, walker2d, brax config {json.dumps(overrides) if overrides else ''} "
+          f"({device_name()}, {graphs}), ms; kernels: work-launching ops of XLA's default compile")
+    print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
+    for k in keys:
+        scale, fmt = (1, ">12d") if "kernels" in k else (1e3, ">12.3f")
+        print(f"{k:<30}" + "".join(format(scale * r[k], fmt) if k in r else f"{'-':>12}" for r in rows), flush=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("mode", choices=["brax", "quantum", "profile"])
+    parser.add_argument("--steps", type=int, default=1_000_000, help="env steps to train (brax, quantum)")
+    parser.add_argument("--evals", type=int, default=10, help="evaluations over the run (brax, quantum)")
+    parser.add_argument("--seconds", type=float, default=float("inf"), help="training-time budget (quantum)")
+    parser.add_argument("--overrides", default="{}", help="JSON dict of Config overrides for our trainer")
+    parser.add_argument("--baseline", action="store_true",
+                        help="brax mode: also train ours at the product's defaults first (no --overrides), "
+                             "for both ratios from one command")
+    parser.add_argument("--kinds", default="classical,quantum", help="profile: actor kinds, in this order")
+    parser.add_argument("--out", default="bench_out/sac.json", help="JSON path")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.mode != "brax" and args.baseline:
+        parser.error("--baseline applies to brax mode only")
+    use_training_precision()  # the float32 matmul precision qdrl-train runs at
+    write_json(args, {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile}[args.mode](args))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def write_json(args, result: dict) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump({"mode": args.mode, "device": device_name(), "jax": jax.__version__,
+                   "matmul_precision": jax.config.jax_default_matmul_precision, **result}, f, indent=2)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
