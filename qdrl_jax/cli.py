@@ -17,9 +17,9 @@ import numpy as np
 from qdrl_jax import cuda_graphs, networks
 from qdrl_jax.checkpoint import CheckpointError, Checkpointer, save_policy
 from qdrl_jax.config import Config
-from qdrl_jax.flags import Parser, add_config_flags, explicit_flags
+from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.precision import use_training_precision
-from qdrl_jax.runlog import Progress, RunLog, completed_episodes, read_jsonl
+from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, read_jsonl
 from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.train import make_train, with_env_defaults
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_config_flags(parser)
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its newest checkpoint that restores (default: False)")
+    add_runtime_flags(parser)
     return parser
 
 
@@ -124,18 +125,38 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         raise UsageError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
     writable_dir(run_dir)
 
-    trainer = make_train(config)
+    phases = Phases(sys.stdout if log is print else None)
+    with phases("building envs and networks"):
+        trainer = make_train(config)
     k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
     t_start = time.perf_counter()
     options = cuda_graphs.compiler_options()
     checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
     runlog = progress = stop = None
     try:  # every exit, refused or not, closes the checkpointer: no orbax thread outlives the run
+        like = jax.eval_shape(trainer.init, k_train)
+        # Every program compiles before the first env step, so that what follows is training alone
+        # and the progress bar's ETA holds from its first line.
+        def compile_program(name: str, detail: str, fn, *args, **jit_args):
+            """Trace and compile `fn` (or load it from the persistent cache): one printed line,
+            and its tracing_<name>_s and compiling_<name>_s (tracing included) in timings.json."""
+            with phases(f"compiling {name} ({detail})"):
+                with phases.time(f"tracing {name}"):
+                    lowered = jax.jit(fn, compiler_options=options, **jit_args).lower(*args)
+                return lowered.compile()
+
+        if not resume:
+            init_fn = compile_program("init", f"{trainer.prefill_steps} random-action steps x {config.num_envs} envs",
+                                      trainer.init, k_train)
+        chunk_fn = compile_program("chunk", f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
+                                   f"{config.updates_per_step} updates per step", trainer.chunk, like, donate_argnums=0)
+        eval_fn = compile_program("evaluation", f"{config.eval_episodes} episodes", trainer.evaluate, like, k_eval)
         if resume:
-            state = restore_newest(checkpoints, jax.eval_shape(trainer.init, k_train), log)
+            state = restore_newest(checkpoints, like, log)
             log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
         else:
-            state = jax.jit(trainer.init, compiler_options=options)(k_train)
+            with phases("prefill"):
+                state = jax.block_until_ready(init_fn(k_train))
         start_chunk, episodes_so_far = int(state.chunk), int(state.episodes)
         runlog = RunLog(run_dir, keep_chunks=start_chunk if resume else None,
                         keep_episodes=episodes_so_far if resume else None)
@@ -156,12 +177,6 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         log("parameters: " + "; ".join(f"{m} " + ", ".join(f"{k}={v:,}" for k, v in c.items())
                                        for m, c in counts.items()))
 
-        t0 = time.perf_counter()
-        chunk_fn = jax.jit(trainer.chunk, donate_argnums=0, compiler_options=options).lower(state).compile()
-        eval_fn = jax.jit(trainer.evaluate, compiler_options=options)
-        log(f"compiled chunk of {config.steps_per_chunk} steps x {config.num_envs} envs in "
-            f"{time.perf_counter() - t0:.1f} s")
-
         # Signal handlers can only be installed from the main thread (tests may call run() elsewhere).
         stop = _StopFlag() if threading.current_thread() is threading.main_thread() else None
         per_chunk = config.steps_per_chunk * config.num_envs
@@ -170,23 +185,32 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         summary = logged[-1] if logged else {}
         if start_chunk >= trainer.num_chunks:
             log(f"{run_dir} already holds all {trainer.num_chunks} chunks; pass a larger --total-steps to train on")
+        else:
+            progress.update(int(state.env_steps), 0.0, summary.get("avg_return"))
         if stop is not None:
             stop.install()
+        evals_left = sum(1 for c in range(start_chunk + 1, trainer.num_chunks + 1) if _evaluates(config, c, trainer))
+        eval_s = train_s = 0.0
         for c in range(start_chunk, trainer.num_chunks):
             t0 = time.perf_counter()
             state, out = chunk_fn(state)
             out = jax.device_get(out)
+            train_s += time.perf_counter() - t0
             row, rows = chunk_row(out, c + 1, episodes_so_far, config)
             row.update(sps=per_chunk / (time.perf_counter() - t0), wall_s=time.perf_counter() - t_start)
             episodes_so_far = row["episodes"]
             last = c + 1 == trainer.num_chunks
-            if last or (config.eval_every and (c + 1) % config.eval_every == 0):
+            if _evaluates(config, c + 1, trainer):
+                t0 = time.perf_counter()
                 ev = jax.device_get(eval_fn(state, jax.random.fold_in(k_eval, c + 1)))
+                eval_s, evals_left = eval_s + time.perf_counter() - t0, evals_left - 1
                 row["eval_return"] = float(np.mean(ev["return"]))
                 row["eval_forward_velocity"] = float(np.mean(ev["forward_velocity"]))
             _check_finite(row, out, checkpoints)
             runlog.write(row, rows)
-            progress.update(row["env_steps"], row["sps"], row["avg_return"])
+            done_evals = _count_evals(config, start_chunk, c + 1, trainer)
+            progress.update(row["env_steps"], row["sps"], row["avg_return"],
+                            pending_s=evals_left * eval_s / done_evals if done_evals else 0.0)
             interrupted = stop is not None and stop.requested
             if last or interrupted or (c + 1) % config.checkpoint_every == 0:
                 checkpoints.save(c + 1, state)
@@ -196,6 +220,8 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
                 raise Interrupted(f"stopped after chunk {c + 1} ({row['env_steps']:,} env steps); "
                                   f"continue with --resume --out {run_dir}")
         checkpoints.wait()  # a failed background write surfaces here, before the run counts as done
+        phases.write_json(os.path.join(run_dir, "timings.json"), train_s=train_s, eval_s=eval_s,
+                          wall_s=time.perf_counter() - t_start)
     finally:
         if stop is not None:
             stop.uninstall()
@@ -205,6 +231,15 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             runlog.close()
         checkpoints.close(raise_errors=False)
     return summary
+
+
+def _evaluates(config: Config, chunk: int, trainer) -> bool:
+    """Whether an evaluation follows `chunk` (every eval_every chunks, and the last)."""
+    return chunk == trainer.num_chunks or bool(config.eval_every and chunk % config.eval_every == 0)
+
+
+def _count_evals(config: Config, after: int, upto: int, trainer) -> int:
+    return sum(1 for c in range(after + 1, upto + 1) if _evaluates(config, c, trainer))
 
 
 class _StopFlag:
@@ -272,6 +307,7 @@ def main(argv=None) -> int:
         else:
             config = with_env_defaults(Config(), overrides)
         validate(config)
+        prepare_runtime(args)
         print(f"float32 matmul precision: {use_training_precision()}")
         summary = run(config, resume=args.resume)
     except (UsageError, ConfigError) as err:

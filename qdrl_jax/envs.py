@@ -58,7 +58,11 @@ step (a select), so its cost is what matters.
 
 import contextlib
 import functools
+import warnings
 from typing import Any
+
+# First: it imports MJX without the noise of MJX's optional backends.
+from qdrl_jax.mjx_patches import MAX_INLINE_SIZE, fixed_newton_loop, inline_cholesky  # isort: skip
 
 import flax.struct
 import jax
@@ -69,7 +73,6 @@ from brax.envs.base import State as BraxState
 from mujoco import mjx
 
 from qdrl_jax.config import ENVS, MJX_SOLVER
-from qdrl_jax.mjx_patches import MAX_INLINE_SIZE, fixed_newton_loop, inline_cholesky
 
 NAMES = ("walker2d", "humanoid")
 SOLVER_CHOICES = {"solver_loop": ("while", "fixed"), "cholesky": ("library", "inline")}
@@ -147,7 +150,9 @@ class Env:
         self.episode_length = int(episode_length)
         self.reset_noise_scale = float(reset_noise_scale)
         self.solver = dict(solver_iterations=solver_iterations, ls_iterations=ls_iterations, euler_damping=euler_damping)
-        brax_env = brax_envs.get_environment(name, backend="mjx", reset_noise_scale=self.reset_noise_scale)
+        with warnings.catch_warnings():  # brax's notice that it is unmaintained; we use its models alone
+            warnings.filterwarnings("ignore", message="Brax System, piplines and environments are not actively")
+            brax_env = brax_envs.get_environment(name, backend="mjx", reset_noise_scale=self.reset_noise_scale)
         brax_env.sys = _tune(brax_env.sys, **self.solver)
         if cholesky == "inline" and brax_env.sys.nv > MAX_INLINE_SIZE:
             raise ValueError(f"cholesky='inline' inlines up to {MAX_INLINE_SIZE} rows; "

@@ -84,3 +84,25 @@ def _single(kind, name: str, sweep: bool):
 
 def explicit_flags(args) -> dict:
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name) is not None}
+
+
+def add_runtime_flags(parser: argparse.ArgumentParser) -> None:
+    """Flags of how a CLI runs, not of what it trains."""
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not keep compiled programs in jax's persistent cache (default: kept in "
+                             "$QDRL_JAX_CACHE or ~/.cache/qdrl_jax/jax, so an identical run starts faster)")
+
+
+def prepare_runtime(args) -> None:
+    """Before anything compiles: the compilation cache, and one line where jax sees no GPU that
+    the machine has."""
+    import shutil
+
+    from qdrl_jax import compile_cache
+
+    compile_cache.enable(off=getattr(args, "no_compile_cache", False))
+    import jax
+
+    if shutil.which("nvidia-smi") and jax.default_backend() == "cpu":
+        print("warning: this machine has an NVIDIA GPU but jax runs on the CPU; install jax's CUDA build with "
+              "pip install -e '.[cuda12]' (or make train GPU=1)", file=sys.stderr)

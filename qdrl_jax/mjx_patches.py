@@ -30,14 +30,32 @@ that is not positive gives NaN, as jax's does.
 from __future__ import annotations
 
 import contextlib
+import io
+import re
+import sys
 from types import ModuleType
 
 import jax
 import jax.numpy as jnp
 from jax import lax
-from mujoco.mjx._src import forward as mjx_forward
-from mujoco.mjx._src import smooth as mjx_smooth
-from mujoco.mjx._src import solver as mjx_solver
+
+
+def _import_mjx_quietly() -> None:
+    """mujoco.mjx prints "Failed to import warp" (and mujoco_warp) on import where its optional
+    Warp backend is not installed, a backend nothing here uses; anything else it prints passes."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        import mujoco.mjx  # noqa: F401
+    for line in printed.getvalue().splitlines():
+        if not re.fullmatch(r"Failed to import (mujoco_)?warp: No module named '(mujoco_)?warp'", line):
+            print(line, file=sys.stdout)
+
+
+_import_mjx_quietly()
+
+from mujoco.mjx._src import forward as mjx_forward  # noqa: E402
+from mujoco.mjx._src import smooth as mjx_smooth  # noqa: E402
+from mujoco.mjx._src import solver as mjx_solver  # noqa: E402
 
 MJX_MODULES = (mjx_solver, mjx_smooth, mjx_forward)  # those that factorise
 MAX_INLINE_SIZE = 16  # walker2d's 9 rows; humanoid's 23 would be ~2,000 multiply-adds a factorisation

@@ -272,7 +272,7 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser
+    from qdrl_jax.flags import Parser, add_runtime_flags, prepare_runtime
 
     parser = Parser(prog="qdrl-render", description=__doc__.split("\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -286,10 +286,12 @@ def main(argv=None) -> int:
     parser.add_argument("--stride", type=int, default=None, help="render every N-th step [~30 fps]")
     parser.add_argument("--gif-downsample", type=int, default=2, help="GIF size divisor (file size)")
     parser.add_argument("--seed", type=int, default=0, help="initial-state noise of the episodes")
+    add_runtime_flags(parser)
     args = parser.parse_args(argv)
     if not os.path.exists(os.path.join(args.run_dir, "config.json")):
         print(f"error: {args.run_dir} holds no run (no config.json)", file=sys.stderr)
         return 2
+    prepare_runtime(args)
     try:
         paths = render_run(args.run_dir, args.episodes, args.out, args.max_steps, args.width, args.height,
                            args.stride, args.gif_downsample, args.seed)

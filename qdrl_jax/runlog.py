@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -116,6 +117,45 @@ def completed_episodes(episodes: dict, env_steps_before: int, first_index: int) 
     return rows
 
 
+class Phases:
+    """`with phases("compiling chunk"):` prints the phase's line when it starts and its seconds
+    when it ends (to `stream`; None: silent), and keeps them for timings.json."""
+
+    def __init__(self, stream=None):
+        self.stream = stream
+        self.seconds: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def time(self, name: str):
+        """A phase timed for timings.json alone (a part of a printed one, say)."""
+        t0 = time.perf_counter()
+        yield
+        self.seconds[name] = time.perf_counter() - t0
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        if self.stream is not None:
+            self.stream.write(f"{name} ...")
+            self.stream.flush()
+        t0 = time.perf_counter()
+        try:
+            yield
+        except BaseException:
+            if self.stream is not None:
+                self.stream.write(" stopped\n")
+            raise
+        self.seconds[name] = time.perf_counter() - t0
+        if self.stream is not None:
+            self.stream.write(f" {self.seconds[name]:.1f} s\n")
+            self.stream.flush()
+
+    def write_json(self, path: str, **extra) -> None:
+        """The phases' seconds (their names' first word and a detail dropped: compiling_chunk_s)."""
+        times = {"_".join(name.split(" (")[0].split()) + "_s": s for name, s in self.seconds.items()}
+        with open(path, "w") as f:
+            json.dump({**times, **extra}, f, indent=2)
+
+
 class Progress:
     """One progress line on stderr: steps, SPS, average return, ETA (a new line per update if not a tty)."""
 
@@ -125,11 +165,12 @@ class Progress:
         self.tty = stream.isatty()
         self.last_line = -float("inf")
 
-    def update(self, env_steps: int, sps: float, avg_return, extra: str = "") -> None:
+    def update(self, env_steps: int, sps: float, avg_return, extra: str = "", pending_s: float = 0.0) -> None:
+        """`pending_s`: the time still to come beside the steps (the evaluations left)."""
         frac = min(env_steps / max(self.total, 1), 1.0)
         width = 24
         bar = "#" * int(frac * width) + "." * (width - int(frac * width))
-        eta = (self.total - env_steps) / sps if sps > 0 else float("inf")
+        eta = (self.total - env_steps) / sps + pending_s if sps > 0 else float("inf")
         ret = "   n/a" if avg_return is None or not math.isfinite(avg_return) else f"{avg_return:8.1f}"
         line = (f"[{bar}] {100 * frac:5.1f}% {env_steps:>10,d}/{self.total:,d} steps | "
                 f"{sps:9,.0f} sps | avg return {ret} | ETA {_duration(eta)}{extra}")

@@ -22,7 +22,7 @@ import numpy as np
 
 from qdrl_jax import networks, sharding, stats
 from qdrl_jax.cli import UsageError, chunk_row, writable_dir
-from qdrl_jax.flags import Parser, add_config_flags, explicit_flags
+from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.precision import use_training_precision
 from qdrl_jax.runlog import RunLog
@@ -296,6 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--checkpoints", action=argparse.BooleanOptionalAction, default=True,
                         help="save each member's final training state (default: True; policy.msgpack, "
                              "the policy alone, is written either way)")
+    add_runtime_flags(parser)
     return parser
 
 
@@ -321,6 +322,7 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         config, grid, seeds, args = parse_args(argv)
+        prepare_runtime(args)
         devices = jax.devices()[:args.devices] if args.devices else None
         print(f"float32 matmul precision: {use_training_precision()}")
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,

@@ -12,12 +12,13 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_opt
 # the compile options and the jax and XLA versions, so on one machine an old entry is never a
 # wrong one. QDRL_TEST_JAX_CACHE moves it, and QDRL_TEST_JAX_CACHE= (empty) turns it off.
 os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ.get("QDRL_TEST_JAX_CACHE", "/tmp/qdrl-test-jax-cache")
+os.environ["QDRL_JAX_CACHE"] = os.environ["JAX_COMPILATION_CACHE_DIR"]  # what the CLIs under test use
 
 # The suite's slowest files, slowest first (`pytest -n 2 --dist loadfile --durations=0` on the
 # 2-core CPU machine). `make test` passes --no-loadscope-reorder, so xdist hands files out in
 # collection order: the longest first, and the short files fill in at the end.
-_SLOWEST_FIRST = ("test_train_walker.py", "test_heisenberg.py", "test_train.py", "test_envs.py",
-                  "test_reliability.py", "test_lightcone_kernel.py", "test_render.py", "test_sharding.py")
+_SLOWEST_FIRST = ("test_train_walker.py", "test_envs.py", "test_reliability.py", "test_train.py", "test_render.py",
+                  "test_sharding.py", "test_sweep.py", "test_heisenberg.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 
 import jax
@@ -108,3 +109,36 @@ def test_training_clis_default_to_highest_matmul_precision():
         assert precision.use_training_precision() == "tensorfloat32"
     finally:
         jax.config.update("jax_default_matmul_precision", before)
+
+
+def _cli(args, cwd, cache) -> str:
+    import subprocess
+    import sys
+
+    env = {**os.environ, "QDRL_JAX_CACHE": str(cache), "PYTHONUNBUFFERED": "1",
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",  # the point task's programs compile in < 1 s
+           "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
+    proc = subprocess.run([sys.executable, "-m", "qdrl_jax.train", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
+    """A new cache folder: the first run compiles, the second loads its programs (timings.json,
+    the run's record of its phases); --no-compile-cache writes nothing there."""
+    args = ["--env", "point", "--total-steps", "1000", "--eval-episodes", "2"]
+    cache = tmp_path / "cache"
+    first = _cli(args + ["--out", "first"], tmp_path, cache)
+    assert "compiling chunk (50 steps x 16 envs, 4 updates per step) ..." in first
+    assert "Failed to import" not in first
+    entries = len(os.listdir(cache))
+    _cli(args + ["--out", "second"], tmp_path, cache)
+    timings = {d: json.loads((tmp_path / d / "timings.json").read_text()) for d in ("first", "second")}
+    # XLA's compile (or the cache's load): each program's phase less its tracing, which runs either way.
+    compile_s = {d: sum(t[f"compiling_{p}_s"] - t[f"tracing_{p}_s"] for p in ("init", "chunk", "evaluation"))
+                 for d, t in timings.items()}
+    assert compile_s["first"] >= 3 * compile_s["second"], timings
+    assert deterministic_rows(str(tmp_path / "first")) == deterministic_rows(str(tmp_path / "second"))
+    _cli(args + ["--out", "third", "--no-compile-cache", "--seed", "5"], tmp_path, cache)
+    assert len(os.listdir(cache)) == entries

@@ -1,4 +1,4 @@
-"""Short walker2d runs of each actor kind write every file a run directory promises."""
+"""A short walker2d run writes every file a run directory promises, through a physics NaN."""
 
 from __future__ import annotations
 
@@ -44,27 +44,24 @@ TINY_WALKER = dict(
 )
 
 
-@pytest.mark.parametrize("quantum", [False, True], ids=["classical-physics-nan", "quantum"])
-def test_walker_run_writes_its_files(tmp_path, monkeypatch, quantum):
-    # The classical run steps walker2d's default physics program (the fixed Newton loop, the inline
-    # factorisations); the quantum run MJX's own, which compiles faster on the CPU, as its actor
-    # is what it tests.
-    config = with_env_defaults(Config(), {**TINY_WALKER, "mjx_step": quantum, "quantum": quantum,
-                                          "out": str(tmp_path / "run")})
-    if not quantum:  # the classical run also proves a physics NaN never reaches the learner
-        built = []
-        real_make_env = train.make_env
+def test_walker_run_writes_its_files(tmp_path, monkeypatch):
+    """The quantum actor on walker2d's default step (the fixed Newton loop, the inline
+    factorisations; the MLP actor's runs are the point task's), each env's physics poisoned once:
+    the NaN never reaches the learner, and the run evaluates in Gymnasium's Walker2d-v4."""
+    config = with_env_defaults(Config(), {**TINY_WALKER, "quantum": True, "out": str(tmp_path / "run")})
+    built = []
+    real_make_env = train.make_env
 
-        def make_env(cfg):
-            env = real_make_env(cfg)
-            built.append(env)
-            return PhysicsPoisonedOnce(env) if len(built) == 1 else env  # training env only
+    def make_env(cfg):
+        env = real_make_env(cfg)
+        built.append(env)
+        return PhysicsPoisonedOnce(env) if len(built) == 1 else env  # training env only
 
-        monkeypatch.setattr(train, "make_env", make_env)
+    monkeypatch.setattr(train, "make_env", make_env)
     summary = run(config, log=lambda *_: None)
     run_dir = tmp_path / "run"
     saved = json.loads((run_dir / "config.json").read_text())
-    assert saved["quantum"] is quantum and saved["env"] == "walker2d"
+    assert saved["quantum"] is True and saved["env"] == "walker2d" and saved["mjx_step"] is False
     rows = read_jsonl(str(run_dir / "metrics.jsonl"))
     trainer = make_train(config)
     assert [r["chunk"] for r in rows] == list(range(1, trainer.num_chunks + 1))
@@ -76,48 +73,46 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch, quantum):
     assert (run_dir / "episodes.csv").read_text().startswith("episode,env_steps,return")
     assert any(name.startswith("events.out.tfevents") for name in os.listdir(run_dir / "tb"))
     counts = json.loads((run_dir / "params.json").read_text())
-    if quantum:
-        # The run's checkpoint, evaluated in Gymnasium's Walker2d-v4 (CPU MuJoCo) beside MJX.
-        spec = importlib.util.spec_from_file_location(
-            "eval_gymnasium", os.path.join(os.path.dirname(__file__), "..", "experiments", "eval_gymnasium.py"))
-        eval_gymnasium = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(eval_gymnasium)
-        result = eval_gymnasium.evaluate_run(str(run_dir), episodes=2, mjx_episodes=2, seed=0)
-        assert json.loads((run_dir / "gymnasium_eval.json").read_text()) == result
-        assert result["checkpoint_chunk"] == trainer.num_chunks
-        assert result["logged_eval_return"] == pytest.approx(summary["eval_return"], rel=1e-6)
-        for episode in result["gymnasium_episodes"]:
-            assert 1 <= episode["length"] <= config.episode_length and np.isfinite(episode["return"])
-            assert episode["terminated"] or episode["length"] == config.episode_length
-        assert len(result["mjx_returns"]) == 2 and all(1 <= n <= config.episode_length for n in result["mjx_lengths"])
-        # The same run copied without its checkpoints evaluates the same, from policy.msgpack alone.
-        bare = tmp_path / "bare"
-        bare.mkdir()
-        for name in ("config.json", "metrics.jsonl", "policy.msgpack"):
-            shutil.copy(run_dir / name, bare / name)
-        again = eval_gymnasium.evaluate_run(str(bare), episodes=2, mjx_episodes=0, seed=0)  # 0: no second MJX compile
-        for key in ("gymnasium_episodes", "checkpoint_chunk", "env_steps", "logged_eval_return"):
-            assert again[key] == result[key]
-        # theta [L+1, n, 3] and lam [L, n] at n=17 (one qubit per walker2d observation), L=2.
-        assert counts["actor"]["circuit"] == 3 * 17 * 3 + 2 * 17
-        assert counts["actor"]["head"] == 17 * 12 + 12
+    # The run's checkpoint, evaluated in Gymnasium's Walker2d-v4 (CPU MuJoCo) beside MJX.
+    spec = importlib.util.spec_from_file_location(
+        "eval_gymnasium", os.path.join(os.path.dirname(__file__), "..", "experiments", "eval_gymnasium.py"))
+    eval_gymnasium = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(eval_gymnasium)
+    result = eval_gymnasium.evaluate_run(str(run_dir), episodes=2, mjx_episodes=2, seed=0)
+    assert json.loads((run_dir / "gymnasium_eval.json").read_text()) == result
+    assert result["checkpoint_chunk"] == trainer.num_chunks
+    assert result["logged_eval_return"] == pytest.approx(summary["eval_return"], rel=1e-6)
+    for episode in result["gymnasium_episodes"]:
+        assert 1 <= episode["length"] <= config.episode_length and np.isfinite(episode["return"])
+        assert episode["terminated"] or episode["length"] == config.episode_length
+    assert len(result["mjx_returns"]) == 2 and all(1 <= n <= config.episode_length for n in result["mjx_lengths"])
+    # The same run copied without its checkpoints evaluates the same, from policy.msgpack alone.
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for name in ("config.json", "metrics.jsonl", "policy.msgpack"):
+        shutil.copy(run_dir / name, bare / name)
+    again = eval_gymnasium.evaluate_run(str(bare), episodes=2, mjx_episodes=0, seed=0)  # 0: no second MJX compile
+    for key in ("gymnasium_episodes", "checkpoint_chunk", "env_steps", "logged_eval_return"):
+        assert again[key] == result[key]
+    # theta [L+1, n, 3] and lam [L, n] at n=17 (one qubit per walker2d observation), L=2.
+    assert counts["actor"]["circuit"] == 3 * 17 * 3 + 2 * 17
+    assert counts["actor"]["head"] == 17 * 12 + 12
     ckpt = Checkpointer(str(run_dir / "checkpoints"))
     assert max(ckpt.all_steps()) == trainer.num_chunks
     for key in ("critic_loss", "actor_loss", "alpha"):
         assert all(np.isfinite(r[key]) for r in rows)
-    if not quantum:
-        assert rows[-1]["nonfinite_resets"] == config.num_envs  # each env poisoned once, each reset
-        state = ckpt.restore(ckpt.latest_step(), jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
-        # policy.msgpack, the kB-sized export beside the logs, holds exactly the checkpoint's policy.
-        policy, env_steps, chunk = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, state.sac))
-        assert (env_steps, chunk) == (int(state.env_steps), trainer.num_chunks)
-        for got, want in zip(jax.tree_util.tree_leaves((policy.actor_params, policy.obs_stats)),
-                             jax.tree_util.tree_leaves((state.sac.actor_params, state.sac.obs_stats))):
-            np.testing.assert_array_equal(got, want)
-        data = jax.tree_util.tree_map(np.asarray, state.buffer.data)
-        for leaf in jax.tree_util.tree_leaves(data):
-            assert np.all(np.isfinite(leaf))
-        written = data.valid[: int(state.buffer.size)]
-        assert int(np.sum(written == 0)) == config.num_envs  # the quarantined transitions, weight 0
-        for leaf in jax.tree_util.tree_leaves((state.sac.actor_params, state.sac.critic_params)):
-            assert np.all(np.isfinite(np.asarray(leaf)))
+    assert rows[-1]["nonfinite_resets"] == config.num_envs  # each env poisoned once, each reset
+    state = ckpt.restore(ckpt.latest_step(), jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
+    # policy.msgpack, the kB-sized export beside the logs, holds exactly the checkpoint's policy.
+    policy, env_steps, chunk = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, state.sac))
+    assert (env_steps, chunk) == (int(state.env_steps), trainer.num_chunks)
+    for got, want in zip(jax.tree_util.tree_leaves((policy.actor_params, policy.obs_stats)),
+                         jax.tree_util.tree_leaves((state.sac.actor_params, state.sac.obs_stats))):
+        np.testing.assert_array_equal(got, want)
+    data = jax.tree_util.tree_map(np.asarray, state.buffer.data)
+    for leaf in jax.tree_util.tree_leaves(data):
+        assert np.all(np.isfinite(leaf))
+    written = data.valid[: int(state.buffer.size)]
+    assert int(np.sum(written == 0)) == config.num_envs  # the quarantined transitions, weight 0
+    for leaf in jax.tree_util.tree_leaves((state.sac.actor_params, state.sac.critic_params)):
+        assert np.all(np.isfinite(np.asarray(leaf)))
