@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -47,6 +48,7 @@ class Checkpointer:
     def save(self, step: int, state) -> None:
         # Orbax copies device arrays to host before returning, then writes in the background;
         # a failed write surfaces at the next save or wait.
+        self.wait()  # the write before this one failed: report that one
         try:
             self._manager.save(step, args=ocp.args.StandardSave(_placeholders(state)))
         except Exception as err:  # noqa: BLE001 - orbax wraps the OSError in its own types
@@ -92,7 +94,8 @@ class Checkpointer:
         try:
             self._manager.wait_until_finished()
         except Exception as err:  # noqa: BLE001
-            raise self._failed(self._pending, err) from None
+            pending, self._pending = self._pending, None
+            raise self._failed(pending, err) from None
 
     def close(self, raise_errors: bool = True) -> None:
         """Finish the writes in flight and stop orbax's threads; with raise_errors=False (on a
@@ -106,25 +109,30 @@ class Checkpointer:
             self._manager.close()
 
 
+_DAMAGED: set[str] = set()  # checkpoints whose restore failed, in this process
+
+
 def _quiet_abandoned_reads(path: str) -> None:
     """A failed restore leaves orbax's other reads of that checkpoint running on tensorstore's
     threads. When they end, their callbacks find orbax's event loop closed (an unraisable
     RuntimeError each) and their tasks' errors go unretrieved (logged by asyncio when collected).
-    Both only repeat, on stderr, that the checkpoint is damaged, which the caller reports; this
-    drops exactly those two and passes everything else on."""
-    previous = sys.unraisablehook
+    Both only repeat, on stderr, that the checkpoint is damaged, which the caller reports; the
+    hook and the filter, installed once, drop exactly those and pass everything else on."""
+    if not _DAMAGED:
+        previous = sys.unraisablehook
 
-    def hook(unraisable):
-        if not (isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed"):
-            previous(unraisable)
+        def hook(unraisable):
+            closed = isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed"
+            if not closed:
+                previous(unraisable)
 
-    sys.unraisablehook = hook
+        def keep(record: logging.LogRecord) -> bool:
+            message = record.getMessage()
+            return not (message.startswith("Task exception was never retrieved") and any(p in message for p in _DAMAGED))
 
-    def keep(record: logging.LogRecord) -> bool:
-        message = record.getMessage()
-        return not (message.startswith("Task exception was never retrieved") and path in message)
-
-    logging.getLogger("asyncio").addFilter(keep)
+        sys.unraisablehook = hook
+        logging.getLogger("asyncio").addFilter(keep)
+    _DAMAGED.add(path)
 
 
 POLICY_FILE = "policy.msgpack"
@@ -141,10 +149,20 @@ def save_policy(run_dir: str, sac_state, env_steps: int, chunk: int) -> str:
     blob = flax.serialization.to_bytes({"policy": jax.device_get(policy), "env_steps": np.int32(env_steps),
                                         "chunk": np.int32(chunk)})
     path = os.path.join(run_dir, POLICY_FILE)
-    with open(path + ".tmp", "wb") as f:
-        f.write(blob)
-    os.replace(path + ".tmp", path)
+    try:
+        _write_bytes(path + ".tmp", blob)
+        os.replace(path + ".tmp", path)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            os.remove(path + ".tmp")
+        raise CheckpointError(f"could not write {path} ({err.strerror or err}); training stopped; the previous "
+                              f"{POLICY_FILE} is unchanged") from None
     return path
+
+
+def _write_bytes(path: str, blob: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(blob)
 
 
 def load_policy(run_dir: str, sac_like) -> tuple:

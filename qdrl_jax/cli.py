@@ -95,24 +95,31 @@ def chunk_row(out: dict, chunk: int, episodes_before: int, config: Config) -> tu
 
 
 def restore_newest(checkpoints: Checkpointer, like, log=print):
-    """The newest checkpoint that restores. One that does not is moved aside as <step>.damaged,
-    never deleted, and named in one line; with none left the resume is refused."""
+    """The newest checkpoint that restores. Those newer than it, which do not, are moved aside
+    as <step>.damaged (never deleted; a resumed run writes those steps anew), each named in one
+    line. Where none restores, nothing is moved and the resume is refused."""
     steps = sorted(checkpoints.all_steps(), reverse=True)
     where = checkpoints.directory
     if not steps:
         raise UsageError(f"--resume: no checkpoint in {where} to resume from; to start over, train into a new --out")
-    for i, step in enumerate(steps):
+    failed = []
+    for step in steps:
         try:
             state = checkpoints.restore(step, like)
         except Exception as err:  # noqa: BLE001 - orbax raises many types for unreadable or mismatched data
-            moved = checkpoints.move_aside(step)
-            reason = str(err).strip().splitlines()[0][:160] if str(err).strip() else type(err).__name__
-            later = f"trying checkpoint {steps[i + 1]}" if i + 1 < len(steps) else "none is left"
-            log(f"warning: checkpoint {step} in {where} cannot be restored ({type(err).__name__}: {reason}); "
-                f"moved aside as {os.path.basename(moved)}; {later}")
+            reason = str(err).strip().splitlines()[0][:120] if str(err).strip() else ""
+            failed.append((step, f"{type(err).__name__}: {reason}" if reason else type(err).__name__))
             continue
+        for bad, reason in failed:
+            try:
+                moved = os.path.basename(checkpoints.move_aside(bad))
+            except OSError as err:
+                raise UsageError(f"--resume: checkpoint {bad} in {where} cannot be restored ({reason}) nor moved "
+                                 f"aside ({err.strerror or err})") from None
+            log(f"warning: checkpoint {bad} in {where} cannot be restored ({reason}); moved aside as {moved}; "
+                f"resuming from checkpoint {step}")
         return state
-    raise UsageError(f"--resume: no checkpoint in {where} restores (each was moved aside as <step>.damaged); "
+    raise UsageError(f"--resume: no checkpoint in {where} restores (checkpoint {failed[0][0]}: {failed[0][1]}); "
                      "to start over, train into a new --out")
 
 
@@ -131,7 +138,14 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
     k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
     t_start = time.perf_counter()
     options = cuda_graphs.compiler_options()
-    checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    try:
+        checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    except Exception as err:  # noqa: BLE001 - orbax's types, for a path it cannot use
+        raise UsageError(f"{run_dir}/checkpoints cannot hold checkpoints ({type(err).__name__}: {err})") from None
+    if resume and not checkpoints.all_steps():  # refused before minutes of compiling
+        checkpoints.close()
+        raise UsageError(f"--resume: no checkpoint in {checkpoints.directory} to resume from; to start over, "
+                         "train into a new --out")
     runlog = progress = stop = None
     try:  # every exit, refused or not, closes the checkpointer: no orbax thread outlives the run
         like = jax.eval_shape(trainer.init, k_train)
@@ -150,7 +164,9 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
                                       trainer.init, k_train)
         chunk_fn = compile_program("chunk", f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
                                    f"{config.updates_per_step} updates per step", trainer.chunk, like, donate_argnums=0)
-        eval_fn = compile_program("evaluation", f"{config.eval_episodes} episodes", trainer.evaluate, like, k_eval)
+        # The policy's evaluation, as eval_gymnasium.py and render compile it (one cache entry).
+        eval_fn = compile_program("evaluation", f"{config.eval_episodes} episodes", trainer.evaluate_policy,
+                                  like.sac, k_eval)
         if resume:
             state = restore_newest(checkpoints, like, log)
             log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
@@ -202,7 +218,7 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             last = c + 1 == trainer.num_chunks
             if _evaluates(config, c + 1, trainer):
                 t0 = time.perf_counter()
-                ev = jax.device_get(eval_fn(state, jax.random.fold_in(k_eval, c + 1)))
+                ev = jax.device_get(eval_fn(state.sac, jax.random.fold_in(k_eval, c + 1)))
                 eval_s, evals_left = eval_s + time.perf_counter() - t0, evals_left - 1
                 row["eval_return"] = float(np.mean(ev["return"]))
                 row["eval_forward_velocity"] = float(np.mean(ev["forward_velocity"]))
@@ -217,11 +233,13 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
                 save_policy(run_dir, state.sac, row["env_steps"], c + 1)
             summary = row
             if interrupted and not last:
+                checkpoints.wait()  # the checkpoint the message promises is complete
                 raise Interrupted(f"stopped after chunk {c + 1} ({row['env_steps']:,} env steps); "
                                   f"continue with --resume --out {run_dir}")
         checkpoints.wait()  # a failed background write surfaces here, before the run counts as done
-        phases.write_json(os.path.join(run_dir, "timings.json"), train_s=train_s, eval_s=eval_s,
-                          wall_s=time.perf_counter() - t_start)
+        if start_chunk < trainer.num_chunks:  # the phases of this invocation (a resume's, after one)
+            phases.write_json(os.path.join(run_dir, "timings.json"), train_s=train_s, eval_s=eval_s,
+                              wall_s=time.perf_counter() - t_start)
     finally:
         if stop is not None:
             stop.uninstall()

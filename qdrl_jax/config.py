@@ -88,8 +88,10 @@ class Config:
         return cls(**data)
 
 
-# Fields of earlier versions: those that did not change the trained function go whatever their
-# value; the others are accepted at the value this version always runs.
+# Fields of earlier versions: those that changed how a program was compiled or stepped, not what
+# it computes beyond float32 rounding, go whatever their value (a resumed run of such a value is
+# then equal to float32 rounding, not bit for bit); the others are accepted only at the value this
+# version always runs.
 _RETIRED_FREE = ("update_unroll", "gpu_graphs", "env_loops", "substeps", "max_checkpoints")
 _RETIRED_FIXED = {"normalize_observations": True, "log_std_min": -5.0, "log_std_max": 2.0,
                   "overlap_env_step": False, "merged_twin_critics": False, "actor_uses_updated_critics": True}

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 # XLA's default command types plus loops and conditionals: the value replaces the default list
-# (tests/test_graphs.py checks it against this jaxlib's defaults).
+# (tests/test_cuda_graphs.py checks it against this jaxlib's defaults).
 COMMAND_TYPES = "FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,DYNAMIC_SLICE_FUSION,WHILE,CONDITIONAL"
 
 CONCURRENT_GRAPHS = {

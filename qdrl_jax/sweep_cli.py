@@ -82,12 +82,13 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
     out_dir = config.out or os.path.join("runs", f"sweep-{config.env}-{config.kind}-{time.strftime('%Y%m%d-%H%M%S')}")
     if any(os.path.exists(os.path.join(out_dir, p)) for p in ("sweep.json", "members")):
         raise SweepError(f"{out_dir} already holds a sweep; choose another --out")
+    if sweep is None:  # plan validates every grid point, before anything is written
+        config = shardable_circuits(config, len(plan(config, dict(grid or {}), list(seeds))), devices, log)
     try:
         writable_dir(out_dir)
     except UsageError as err:
         raise SweepError(str(err)) from None
     if sweep is None:
-        config = shardable_circuits(config, len(plan(config, dict(grid or {}), list(seeds))), devices, log)
         sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
     config = dataclasses.replace(sweep.config, out=out_dir)
     grid = {k: list(dict.fromkeys(m.swept[k] for m in sweep.members)) for k in sweep.members[0].swept}
@@ -206,8 +207,11 @@ def save_members(state, logs, step: int, checkpoints: bool, log) -> None:
             continue
         try:
             ckpt = Checkpointer(os.path.join(ml.dir, "checkpoints"))
-            ckpt.save(step, member)
-            ckpt.close()
+            try:
+                ckpt.save(step, member)
+                ckpt.wait()
+            finally:
+                ckpt.close(raise_errors=False)
         except Exception as err:  # noqa: BLE001
             log(f"warning: no checkpoint for member {ml.member.name}: {type(err).__name__}: {err}")
 

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from qdrl_jax import cuda_graphs as graphs
+from qdrl_jax import cuda_graphs
 
 # The XLA_FLAGS that BENCHMARKS.md measured, before they became qdrl_jax.cuda_graphs' options.
 MEASURED_FLAGS = ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT "
@@ -18,21 +18,21 @@ MEASURED_FLAGS = ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT "
 
 COMPILE = """
 import jax, jax.numpy as jnp, sys
-from qdrl_jax import cuda_graphs as graphs
-options = graphs.CONCURRENT_GRAPHS if sys.argv[1] == "options" else None
+from qdrl_jax import cuda_graphs
+options = cuda_graphs.CONCURRENT_GRAPHS if sys.argv[1] == "options" else None
 jax.jit(lambda x: jnp.sin(x) * 2, compiler_options=options).lower(jnp.ones(3)).compile()
 """
 
 
 def test_options_only_on_a_gpu():
-    assert graphs.compiler_options(backend="gpu") == graphs.CONCURRENT_GRAPHS
-    assert graphs.compiler_options(backend="cpu") == {}
-    assert graphs.compiler_options() == ({} if jax.default_backend() != "gpu" else graphs.CONCURRENT_GRAPHS)
+    assert cuda_graphs.compiler_options(backend="gpu") == cuda_graphs.CONCURRENT_GRAPHS
+    assert cuda_graphs.compiler_options(backend="cpu") == {}
+    assert cuda_graphs.compiler_options() == ({} if jax.default_backend() != "gpu" else cuda_graphs.CONCURRENT_GRAPHS)
 
 
 def test_xla_validates_the_option_values():
     f = lambda x: jnp.sin(x) * 2  # noqa: E731
-    compiled = jax.jit(f, compiler_options=graphs.CONCURRENT_GRAPHS).lower(jnp.ones(3)).compile()
+    compiled = jax.jit(f, compiler_options=cuda_graphs.CONCURRENT_GRAPHS).lower(jnp.ones(3)).compile()
     assert jnp.array_equal(compiled(jnp.ones(3)), f(jnp.ones(3)))
     with pytest.raises(Exception, match="not a valid enum value"):  # so a typo in the options would fail above
         jax.jit(f, compiler_options={"xla_gpu_command_buffer_scheduling_mode": "CONCURENT"}).lower(jnp.ones(3)).compile()
@@ -71,8 +71,8 @@ def test_hidden_length_scan_is_scan_without_a_trip_count(with_xs):
     """The same trips, bit for bit, and XLA no longer knows the loop's length: the property the GPU
     graphs need in order not to unroll it (qdrl_jax/cuda_graphs.py)."""
     init, xs = jnp.linspace(0.0, 1.0, 8), (jnp.arange(5.0) / 7 if with_xs else None)
-    plain = jax.jit(lambda c: graphs.scan(_body, c, 5, False, xs))
-    hidden = jax.jit(lambda c: graphs.scan(_body, c, 5, True, xs))
+    plain = jax.jit(lambda c: cuda_graphs.scan(_body, c, 5, False, xs))
+    hidden = jax.jit(lambda c: cuda_graphs.scan(_body, c, 5, True, xs))
     for a, b in zip(jax.tree_util.tree_leaves(plain(init)), jax.tree_util.tree_leaves(hidden(init))):
         assert a.shape == b.shape and jnp.array_equal(a, b)
     hidden_text = hidden.lower(init).compile().as_text()
@@ -94,13 +94,13 @@ def test_hidden_length_scan_reads_and_writes_rows_exactly():
 
     for length, rows in ((4, xs), (0, jax.tree_util.tree_map(lambda a: a[:0], xs))):
         want = jax.lax.scan(body, jnp.int32(0), rows, length=length)
-        got = jax.jit(lambda r: graphs.scan(body, jnp.int32(0), length, True, r))(rows)
+        got = jax.jit(lambda r: cuda_graphs.scan(body, jnp.int32(0), length, True, r))(rows)
         for a, b in zip(jax.tree_util.tree_leaves(want), jax.tree_util.tree_leaves(got)):
             assert a.dtype == b.dtype and a.shape == b.shape
             assert jnp.array_equal(jax.lax.bitcast_convert_type(a, jnp.uint32) if a.dtype == jnp.float32 else a,
                                    jax.lax.bitcast_convert_type(b, jnp.uint32) if b.dtype == jnp.float32 else b)
     with pytest.raises(ValueError, match="do not match length"):
-        graphs.scan(body, jnp.int32(0), 3, True, xs)
+        cuda_graphs.scan(body, jnp.int32(0), 3, True, xs)
 
 
 def test_env_loops_hide_their_length_on_a_gpu_where_the_env_step_records_whole(monkeypatch):
@@ -111,9 +111,9 @@ def test_env_loops_hide_their_length_on_a_gpu_where_the_env_step_records_whole(m
     assert walker.records_whole and not envs.make("walker2d", mjx_step=True).records_whole
     assert not envs.make("humanoid").records_whole  # its factorisations stay jax's
     hidden = []
-    monkeypatch.setattr(graphs, "scan", lambda body, init, length, hide, xs=None: hidden.append(hide) or (init, None))
+    monkeypatch.setattr(cuda_graphs, "scan", lambda body, init, length, hide, xs=None: hidden.append(hide) or (init, None))
     for backend, mjx_step, want in (("cpu", False, False), ("gpu", False, True), ("gpu", True, False)):
-        monkeypatch.setattr(graphs, "compiler_options", lambda backend=None, b=backend: {"gpu": {"x": 1}}.get(b, {}))
+        monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None, b=backend: {"gpu": {"x": 1}}.get(b, {}))
         train.make_train(Config(env="walker2d", mjx_step=mjx_step)).env_loop(None, 0, 1)
         assert hidden.pop() is want, (backend, mjx_step)
 

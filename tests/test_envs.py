@@ -205,7 +205,7 @@ def walker_mjx():
 
 
 @pytest.mark.parametrize("step", ["default", "fixed-loop"])
-def test_default_step_is_mjx_own_physics(walker, walker_mjx, step):
+def test_default_step_and_its_fixed_loop_are_mjx_own_physics(walker, walker_mjx, step):
     """From contact states: the Newton loop of fixed length alone (4 guarded trips) gives MJX's
     while loop's physics bit for bit; walker2d's default step (that loop and the factorisations
     written out) is within 3e-5 of each field's largest value (f32 rounding, through a contact

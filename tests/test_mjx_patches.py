@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from mujoco.mjx._src import smooth as mjx_smooth
 
-from qdrl_jax import mjx_patches as cholesky
+from qdrl_jax import mjx_patches
 
 
 def _spd(rng, batch, n):
@@ -19,12 +19,12 @@ def _spd(rng, batch, n):
 def test_factor_and_solve_match_jax_scipy(n, lower):
     rng = np.random.default_rng(n)
     a = _spd(rng, 6, n)
-    ours = jax.jit(jax.vmap(lambda m: cholesky.cho_factor(m, lower)[0]))(a)
+    ours = jax.jit(jax.vmap(lambda m: mjx_patches.cho_factor(m, lower)[0]))(a)
     theirs = jax.vmap(lambda m: jax.scipy.linalg.cho_factor(m, lower)[0])(a)
     np.testing.assert_allclose(ours, theirs, rtol=2e-6, atol=2e-6)  # the zero triangle included
     for b in (rng.normal(size=(6, n)), rng.normal(size=(6, n, 3))):
         b = b.astype(np.float32)
-        x = jax.jit(jax.vmap(lambda c, r: cholesky.cho_solve((c, lower), r)))(ours, b)
+        x = jax.jit(jax.vmap(lambda c, r: mjx_patches.cho_solve((c, lower), r)))(ours, b)
         np.testing.assert_allclose(np.einsum("bij,bj...->bi...", a, x), b, rtol=0, atol=1e-4 * np.abs(b).max())
         want = jax.vmap(lambda c, r: jax.scipy.linalg.cho_solve((c, lower), r))(theirs, b)
         np.testing.assert_allclose(x, want, rtol=1e-5, atol=1e-5)
@@ -33,17 +33,17 @@ def test_factor_and_solve_match_jax_scipy(n, lower):
 def test_factor_reads_one_triangle_as_lapack_does():
     a = _spd(np.random.default_rng(0), 1, 4)[0]
     junk = np.triu(np.full((4, 4), 7.0, np.float32), 1)
-    np.testing.assert_array_equal(cholesky.cho_factor(jnp.asarray(a * np.tri(4) + junk), True)[0],
-                                  cholesky.cho_factor(jnp.asarray(a), True)[0])
-    np.testing.assert_array_equal(cholesky.cho_factor(jnp.asarray(a * np.tri(4).T + junk.T), False)[0],
-                                  cholesky.cho_factor(jnp.asarray(a), False)[0])
+    np.testing.assert_array_equal(mjx_patches.cho_factor(jnp.asarray(a * np.tri(4) + junk), True)[0],
+                                  mjx_patches.cho_factor(jnp.asarray(a), True)[0])
+    np.testing.assert_array_equal(mjx_patches.cho_factor(jnp.asarray(a * np.tri(4).T + junk.T), False)[0],
+                                  mjx_patches.cho_factor(jnp.asarray(a), False)[0])
 
 
 def test_bad_shapes_are_refused():
     with pytest.raises(ValueError, match="square"):
-        cholesky.cho_factor(jnp.ones((2, 3)))
+        mjx_patches.cho_factor(jnp.ones((2, 3)))
     with pytest.raises(ValueError, match="factor"):
-        cholesky.cho_solve((jnp.eye(3), False), jnp.ones(4))
+        mjx_patches.cho_solve((jnp.eye(3), False), jnp.ones(4))
 
 
 def test_swap_inlines_small_matrices_only_and_is_undone():
@@ -52,13 +52,13 @@ def test_swap_inlines_small_matrices_only_and_is_undone():
     rng = np.random.default_rng(1)
     small, big = jnp.asarray(_spd(rng, 1, 3)[0]), jnp.asarray(_spd(rng, 1, 5)[0])
     trace = lambda m: str(jax.make_jaxpr(lambda x: mjx_smooth.jax.scipy.linalg.cho_factor(x)[0])(m))  # noqa: E731
-    with cholesky.inline_cholesky(max_size=4):
+    with mjx_patches.inline_cholesky(max_size=4):
         assert "cholesky" not in trace(small) and "cholesky" in trace(big)
         np.testing.assert_allclose(mjx_smooth.jax.scipy.linalg.cho_solve(
             mjx_smooth.jax.scipy.linalg.cho_factor(big), jnp.ones(5)), np.linalg.solve(big, np.ones(5)), rtol=1e-5)
     assert mjx_smooth.jax is jax
     with pytest.raises(RuntimeError, match="nothing to replace"):
-        with cholesky.inline_cholesky(max_size=4):
+        with mjx_patches.inline_cholesky(max_size=4):
             trace(big)
     assert mjx_smooth.jax is jax
 
@@ -68,8 +68,8 @@ def test_swaps_nest_in_the_solver_module():
     inside both, each replacement is seen and every other name is jax's; leaving restores jax."""
     from mujoco.mjx._src import solver as mjx_solver
 
-    with pytest.raises(RuntimeError, match="no jax.lax.while_loop"), cholesky.fixed_newton_loop(2):
-        with cholesky.inline_cholesky():
+    with pytest.raises(RuntimeError, match="no jax.lax.while_loop"), mjx_patches.fixed_newton_loop(2):
+        with mjx_patches.inline_cholesky():
             seen = mjx_solver.jax
             assert seen.scipy.linalg.cho_factor is not jax.scipy.linalg.cho_factor
             assert seen.lax.while_loop is not jax.lax.while_loop
@@ -82,14 +82,14 @@ def test_swaps_nest_in_the_solver_module():
 def test_not_positive_definite_gives_nan_as_jax_does():
     a = jnp.asarray([[1.0, 2.0], [2.0, 1.0]])  # eigenvalues 3 and -1
     assert np.isnan(np.asarray(jax.scipy.linalg.cho_factor(a)[0])).any()
-    assert np.isnan(np.asarray(cholesky.cho_factor(a)[0])).any()
-    assert np.isnan(np.asarray(cholesky.cho_solve(cholesky.cho_factor(a), jnp.ones(2)))).all()
+    assert np.isnan(np.asarray(mjx_patches.cho_factor(a)[0])).any()
+    assert np.isnan(np.asarray(mjx_patches.cho_solve(mjx_patches.cho_factor(a), jnp.ones(2)))).all()
 
 
 def test_rsqrt_from_bits_is_f32_exact_enough():
     x = jnp.asarray(np.geomspace(1e-30, 1e30, 10_001, dtype=np.float32))
-    np.testing.assert_allclose(cholesky._rsqrt(x), 1 / np.sqrt(np.asarray(x, np.float64)), rtol=4e-7)
-    assert np.isnan(np.asarray(cholesky._rsqrt(jnp.asarray([0.0, -1.0, np.nan], jnp.float32)))).all()
+    np.testing.assert_allclose(mjx_patches._rsqrt(x), 1 / np.sqrt(np.asarray(x, np.float64)), rtol=4e-7)
+    assert np.isnan(np.asarray(mjx_patches._rsqrt(jnp.asarray([0.0, -1.0, np.nan], jnp.float32)))).all()
 
 
 def test_inline_factorisation_calls_no_library():
@@ -97,4 +97,4 @@ def test_inline_factorisation_calls_no_library():
     custom call in the compiled program), the inline one is plain arithmetic."""
     a = jnp.ones((4, 3, 3))
     text = lambda lib: jax.jit(jax.vmap(lambda m: lib.cho_factor(m)[0])).lower(a).compile().as_text()  # noqa: E731
-    assert "custom-call" in text(jax.scipy.linalg) and "custom-call" not in text(cholesky)
+    assert "custom-call" in text(jax.scipy.linalg) and "custom-call" not in text(mjx_patches)

@@ -149,7 +149,7 @@ def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no checkpoint in" in err[0] and "restores" in err[0] and "new --out" in err[0], err
     assert open(os.path.join(run_dir, "metrics.jsonl")).read() == metrics_before
-    assert any(name.endswith(".damaged") for name in os.listdir(os.path.join(run_dir, "checkpoints")))
+    assert not any(name.endswith(".damaged") for name in os.listdir(os.path.join(run_dir, "checkpoints")))  # none moved
     # With no checkpoint at all (an empty checkpoints/), or a config.json that is no config, the
     # resume is refused and the logs stay as they are: a run never starts over in place.
     shutil.rmtree(os.path.join(run_dir, "checkpoints"))
@@ -201,7 +201,7 @@ def test_resume_skips_a_damaged_checkpoint_and_equals_an_uninterrupted_run(tmp_p
     capsys.readouterr()
     assert cli.main(["--resume", "--out", run_dir, "--total-steps", "2100"]) == 0
     out = capsys.readouterr().out
-    assert "checkpoint 7 " in out and "moved aside as 7.damaged; trying checkpoint 6" in out, out
+    assert "checkpoint 7 " in out and "moved aside as 7.damaged; resuming from checkpoint 6" in out, out
     assert os.path.isdir(os.path.join(run_dir, "checkpoints", "7.damaged"))
     config = cli.load_for_resume(reference, {})
     assert_same_state(restore_latest(reference, config), restore_latest(run_dir, config))
@@ -245,6 +245,20 @@ def test_full_disk_at_a_checkpoint_stops_with_one_line_and_keeps_the_last(tmp_pa
     monkeypatch.setattr(Checkpointer, "save", real_save)
     state = restore_latest(run_dir, cli.load_for_resume(run_dir, {}))
     assert int(state.chunk) == 2
+    # The policy file's writer, as a full disk fails it: one line, and no half-written file left.
+    from qdrl_jax import checkpoint
+
+    def write_bytes(path, blob):
+        with open(path, "wb") as f:
+            f.write(blob[:10])
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(checkpoint, "_write_bytes", write_bytes)
+    capsys.readouterr()
+    assert cli.main(POINT + ["--out", str(tmp_path / "policy")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "could not write" in err[0] and "policy.msgpack" in err[0], err
+    assert not os.path.exists(tmp_path / "policy" / "policy.msgpack.tmp")
 
 
 def test_refused_resume_in_a_real_process_prints_no_traceback(tmp_path):

@@ -10,10 +10,9 @@ import jax
 import numpy as np
 import pytest
 
-from qdrl_jax import precision, train
+from qdrl_jax import cli, precision, train
 from qdrl_jax.checkpoint import Checkpointer
 from qdrl_jax.cli import build_parser, explicit_flags, run
-from qdrl_jax.cli import main as run_cli
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
 from qdrl_jax.train import make_train, with_env_defaults
@@ -53,7 +52,7 @@ def test_resume_is_bit_identical(tmp_path):
     run(full, log=lambda *_: None)
     half = dataclasses.replace(full, total_steps=2000, out=str(tmp_path / "split"))
     run(half, log=lambda *_: None)
-    assert run_cli(["--resume", "--out", str(tmp_path / "split"), "--total-steps", "4000"]) == 0
+    assert cli.main(["--resume", "--out", str(tmp_path / "split"), "--total-steps", "4000"]) == 0
     a, b = final_state(str(tmp_path / "full"), full), final_state(str(tmp_path / "split"), full)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -89,9 +88,9 @@ def test_walker2d_defaults_record_the_env_step_whole_and_mjx_step_gives_mjx_own(
 
 def test_existing_run_dir_is_not_overwritten(tmp_path, capsys):
     out = str(tmp_path / "run")
-    assert run_cli(["--env", "point", "--total-steps", "1000", "--out", out]) == 0
+    assert cli.main(["--env", "point", "--total-steps", "1000", "--out", out]) == 0
     before = (tmp_path / "run" / "metrics.jsonl").read_text()
-    assert run_cli(["--env", "point", "--total-steps", "1000", "--out", out]) == 2
+    assert cli.main(["--env", "point", "--total-steps", "1000", "--out", out]) == 2
     assert "already holds a run" in capsys.readouterr().err
     assert (tmp_path / "run" / "metrics.jsonl").read_text() == before
 
