@@ -125,7 +125,7 @@ def _cli(args, cwd, cache) -> str:
 
 def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
     """A new cache folder: the first run compiles, the second loads its programs (timings.json,
-    the run's record of its phases); --no-compile-cache writes nothing there."""
+    the run's record of its phases)."""
     args = ["--env", "point", "--total-steps", "1000", "--eval-episodes", "2"]
     cache = tmp_path / "cache"
     first = _cli(args + ["--out", "first"], tmp_path, cache)
@@ -139,5 +139,25 @@ def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
                  for d, t in timings.items()}
     assert compile_s["first"] >= 3 * compile_s["second"], timings
     assert deterministic_rows(str(tmp_path / "first")) == deterministic_rows(str(tmp_path / "second"))
-    _cli(args + ["--out", "third", "--no-compile-cache", "--seed", "5"], tmp_path, cache)
-    assert len(os.listdir(cache)) == entries
+    assert len(os.listdir(cache)) == entries  # nothing new: every program came from the cache
+
+
+def test_compile_cache_folder_and_switch(monkeypatch, tmp_path):
+    """$QDRL_JAX_CACHE names the folder, empty or --no-compile-cache turns the cache off."""
+    from qdrl_jax import compile_cache
+
+    before = (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir)
+    try:
+        monkeypatch.setenv("QDRL_JAX_CACHE", str(tmp_path / "c"))
+        assert compile_cache.enable() == str(tmp_path / "c") == jax.config.jax_compilation_cache_dir
+        assert jax.config.jax_enable_compilation_cache
+        assert compile_cache.enable(off=True) is None and not jax.config.jax_enable_compilation_cache
+        monkeypatch.setenv("QDRL_JAX_CACHE", "")
+        assert compile_cache.enable() is None
+        monkeypatch.delenv("QDRL_JAX_CACHE")
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert compile_cache.enable() == str(tmp_path / "xdg" / "qdrl_jax" / "jax")
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before[0])
+        jax.config.update("jax_compilation_cache_dir", before[1])
