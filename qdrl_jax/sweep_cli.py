@@ -89,7 +89,12 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
     except UsageError as err:
         raise SweepError(str(err)) from None
     if sweep is None:
-        sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
+        try:
+            sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
+        except SweepError:
+            if not os.listdir(out_dir):  # refused: leave no empty --out behind
+                os.rmdir(out_dir)
+            raise
     config = dataclasses.replace(sweep.config, out=out_dir)
     grid = {k: list(dict.fromkeys(m.swept[k] for m in sweep.members)) for k in sweep.members[0].swept}
     seeds = list(dict.fromkeys(m.seed for m in sweep.members))
