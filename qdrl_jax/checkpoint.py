@@ -24,8 +24,9 @@ class CheckpointError(OSError):
     """A checkpoint could not be written (a full disk, say); the one before it stays valid."""
 
 
-def _reason(err: BaseException) -> str:
-    text = str(err).strip().splitlines()[0][:200] if str(err).strip() else ""
+def error_reason(err: BaseException, width: int = 200) -> str:
+    """An exception as one short line: its type and the start of its message's first line."""
+    text = str(err).strip().splitlines()[0][:width] if str(err).strip() else ""
     return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
@@ -59,13 +60,10 @@ class Checkpointer:
             os.kill(os.getpid(), signal.SIGKILL)
 
     def _failed(self, step, err) -> CheckpointError:
-        try:  # the write before this one may still be in flight
-            self._manager.wait_until_finished()
-        except Exception:  # noqa: BLE001 - reported as this error
-            pass
+        """Called with no write in flight: save() and wait() both wait for orbax first."""
         done = [s for s in self.all_steps() if s != step]
         kept = f"checkpoint {max(done)} is the last complete one" if done else "no checkpoint is complete"
-        return CheckpointError(f"could not write checkpoint {step} in {self.directory} ({_reason(err)}); "
+        return CheckpointError(f"could not write checkpoint {step} in {self.directory} ({error_reason(err)}); "
                                f"training stopped; {kept}")
 
     def move_aside(self, step: int) -> str:

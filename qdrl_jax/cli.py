@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from qdrl_jax import cuda_graphs, networks
-from qdrl_jax.checkpoint import CheckpointError, Checkpointer, save_policy
+from qdrl_jax.checkpoint import CheckpointError, Checkpointer, error_reason, save_policy
 from qdrl_jax.config import Config
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.precision import use_training_precision
@@ -107,8 +107,7 @@ def restore_newest(checkpoints: Checkpointer, like, log=print):
         try:
             state = checkpoints.restore(step, like)
         except Exception as err:  # noqa: BLE001 - orbax raises many types for unreadable or mismatched data
-            reason = str(err).strip().splitlines()[0][:120] if str(err).strip() else ""
-            failed.append((step, f"{type(err).__name__}: {reason}" if reason else type(err).__name__))
+            failed.append((step, error_reason(err, width=120)))
             continue
         for bad, reason in failed:
             try:
@@ -142,13 +141,12 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
     except Exception as err:  # noqa: BLE001 - orbax's types, for a path it cannot use
         raise UsageError(f"{run_dir}/checkpoints cannot hold checkpoints ({type(err).__name__}: {err})") from None
-    if resume and not checkpoints.all_steps():  # refused before minutes of compiling
-        checkpoints.close()
-        raise UsageError(f"--resume: no checkpoint in {checkpoints.directory} to resume from; to start over, "
-                         "train into a new --out")
     runlog = progress = stop = None
     try:  # every exit, refused or not, closes the checkpointer: no orbax thread outlives the run
         like = jax.eval_shape(trainer.init, k_train)
+        if resume:  # before minutes of compiling, which a refused resume would waste
+            state = restore_newest(checkpoints, like, log)
+            log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
         # Every program compiles before the first env step, so that what follows is training alone
         # and the progress bar's ETA holds from its first line.
         def compile_program(name: str, detail: str, fn, *args, **jit_args):
@@ -167,10 +165,7 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         # The policy's evaluation, as eval_gymnasium.py and render compile it (one cache entry).
         eval_fn = compile_program("evaluation", f"{config.eval_episodes} episodes", trainer.evaluate_policy,
                                   like.sac, k_eval)
-        if resume:
-            state = restore_newest(checkpoints, like, log)
-            log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
-        else:
+        if not resume:
             with phases("prefill"):
                 state = jax.block_until_ready(init_fn(k_train))
         start_chunk, episodes_so_far = int(state.chunk), int(state.episodes)
@@ -206,27 +201,28 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         if stop is not None:
             stop.install()
         evals_left = sum(1 for c in range(start_chunk + 1, trainer.num_chunks + 1) if _evaluates(config, c, trainer))
-        eval_s = train_s = 0.0
+        evals_done, eval_s, train_s = 0, 0.0, 0.0
         for c in range(start_chunk, trainer.num_chunks):
             t0 = time.perf_counter()
             state, out = chunk_fn(state)
             out = jax.device_get(out)
-            train_s += time.perf_counter() - t0
+            dt = time.perf_counter() - t0
+            train_s += dt
             row, rows = chunk_row(out, c + 1, episodes_so_far, config)
-            row.update(sps=per_chunk / (time.perf_counter() - t0), wall_s=time.perf_counter() - t_start)
+            row.update(sps=per_chunk / dt, wall_s=time.perf_counter() - t_start)
             episodes_so_far = row["episodes"]
             last = c + 1 == trainer.num_chunks
             if _evaluates(config, c + 1, trainer):
                 t0 = time.perf_counter()
                 ev = jax.device_get(eval_fn(state.sac, jax.random.fold_in(k_eval, c + 1)))
-                eval_s, evals_left = eval_s + time.perf_counter() - t0, evals_left - 1
+                eval_s += time.perf_counter() - t0
+                evals_done, evals_left = evals_done + 1, evals_left - 1
                 row["eval_return"] = float(np.mean(ev["return"]))
                 row["eval_forward_velocity"] = float(np.mean(ev["forward_velocity"]))
             _check_finite(row, out, checkpoints)
             runlog.write(row, rows)
-            done_evals = _count_evals(config, start_chunk, c + 1, trainer)
             progress.update(row["env_steps"], row["sps"], row["avg_return"],
-                            pending_s=evals_left * eval_s / done_evals if done_evals else 0.0)
+                            pending_s=evals_left * eval_s / evals_done if evals_done else 0.0)
             interrupted = stop is not None and stop.requested
             if last or interrupted or (c + 1) % config.checkpoint_every == 0:
                 checkpoints.save(c + 1, state)
@@ -254,10 +250,6 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
 def _evaluates(config: Config, chunk: int, trainer) -> bool:
     """Whether an evaluation follows `chunk` (every eval_every chunks, and the last)."""
     return chunk == trainer.num_chunks or bool(config.eval_every and chunk % config.eval_every == 0)
-
-
-def _count_evals(config: Config, after: int, upto: int, trainer) -> int:
-    return sum(1 for c in range(after + 1, upto + 1) if _evaluates(config, c, trainer))
 
 
 class _StopFlag:

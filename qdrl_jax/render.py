@@ -144,19 +144,21 @@ def rollout(env, sac, sac_state, episodes: int, max_steps: int, seed: int = 0) -
     """Host arrays [episodes, max_steps + 1, ...] of qpos, qvel, reward, x, and end flags. The
     env steps without its auto-reset, so the frame at termination shows the fall."""
 
+    def record(ps, reward, fell):
+        finite = jnp.isfinite(ps.qpos).all() & jnp.isfinite(ps.qvel).all() & jnp.isfinite(reward)
+        f32 = lambda b: jnp.asarray(b, jnp.float32)  # noqa: E731
+        return ps.qpos, ps.qvel, f32(reward), _forward_x(env, ps), f32(fell), f32(finite)
+
     def episode(state, key):
         s0 = env.reset(key)
-        ps0 = s0.pipeline_state
-        first = (ps0.qpos, ps0.qvel, jnp.float32(0), _forward_x(env, ps0), jnp.float32(0), jnp.float32(1))
 
         def step(carry, _):
             ps, obs = carry
             ps, obs, reward, fell, _ = env.physics(ps, sac.deterministic_policy(state, obs))
-            finite = jnp.isfinite(ps.qpos).all() & jnp.isfinite(ps.qvel).all() & jnp.isfinite(reward)
-            f32 = lambda b: b.astype(jnp.float32)  # noqa: E731
-            return (ps, obs), (ps.qpos, ps.qvel, f32(reward), _forward_x(env, ps), f32(fell), f32(finite))
+            return (ps, obs), record(ps, reward, fell)
 
-        _, traj = jax.lax.scan(step, (ps0, s0.obs), None, length=max_steps)
+        _, traj = jax.lax.scan(step, (s0.pipeline_state, s0.obs), None, length=max_steps)
+        first = record(s0.pipeline_state, 0.0, False)
         return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), first, traj)
 
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
