@@ -80,11 +80,8 @@ class Checkpointer:
     def restore(self, step: int, like):
         """Restore into the structure of `like` (arrays or ShapeDtypeStructs)."""
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _placeholders(like))
-        try:
-            stored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
-        except Exception:
-            _quiet_abandoned_reads(os.path.join(self.directory, str(step)))
-            raise
+        _quiet_abandoned_reads(self.directory)
+        stored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
         return jax.tree_util.tree_map(
             lambda x, target: jnp.zeros(target.shape, target.dtype) if np.prod(target.shape) == 0 else x, stored, like)
 
@@ -107,16 +104,18 @@ class Checkpointer:
             self._manager.close()
 
 
-_DAMAGED: set[str] = set()  # checkpoints whose restore failed, in this process
+_RESTORED: set[str] = set()  # checkpoint directories read from, in this process
 
 
-def _quiet_abandoned_reads(path: str) -> None:
+def _quiet_abandoned_reads(directory: str) -> None:
     """A failed restore leaves orbax's other reads of that checkpoint running on tensorstore's
     threads. When they end, their callbacks find orbax's event loop closed (an unraisable
     RuntimeError each) and their tasks' errors go unretrieved (logged by asyncio when collected).
-    Both only repeat, on stderr, that the checkpoint is damaged, which the caller reports; the
-    hook and the filter, installed once, drop exactly those and pass everything else on."""
-    if not _DAMAGED:
+    Both only repeat, on stderr, that the checkpoint is damaged, which the caller reports. They
+    can fire before the failure reaches restore()'s caller, so the hook and the filter go in before
+    the first read: they drop exactly those two messages (the second only when it names a directory
+    read from) and pass everything else on."""
+    if not _RESTORED:
         previous = sys.unraisablehook
 
         def hook(unraisable):
@@ -126,11 +125,11 @@ def _quiet_abandoned_reads(path: str) -> None:
 
         def keep(record: logging.LogRecord) -> bool:
             message = record.getMessage()
-            return not (message.startswith("Task exception was never retrieved") and any(p in message for p in _DAMAGED))
+            return not (message.startswith("Task exception was never retrieved") and any(p in message for p in _RESTORED))
 
         sys.unraisablehook = hook
         logging.getLogger("asyncio").addFilter(keep)
-    _DAMAGED.add(path)
+    _RESTORED.add(directory)
 
 
 POLICY_FILE = "policy.msgpack"

@@ -14,7 +14,7 @@ import time
 import jax
 import numpy as np
 
-from qdrl_jax import cuda_graphs, networks
+from qdrl_jax import compile_cache, cuda_graphs, networks
 from qdrl_jax.checkpoint import CheckpointError, Checkpointer, error_reason, save_policy
 from qdrl_jax.config import Config
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
@@ -148,23 +148,24 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             state = restore_newest(checkpoints, like, log)
             log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
         # Every program compiles before the first env step, so that what follows is training alone
-        # and the progress bar's ETA holds from its first line.
-        def compile_program(name: str, detail: str, fn, *args, **jit_args):
-            """Trace and compile `fn` (or load it from the persistent cache): one printed line,
-            and its tracing_<name>_s and compiling_<name>_s (tracing included) in timings.json."""
-            with phases(f"compiling {name} ({detail})"):
+        # and the progress bar's ETA holds from its first line. Tracing holds the GIL; XLA's
+        # compiles do not, and run side by side (or load from the persistent cache).
+        programs = {"init": (f"{trainer.prefill_steps} random-action steps x {config.num_envs} envs",
+                             trainer.init, (k_train,), {}),
+                    "chunk": (f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
+                              f"{config.updates_per_step} updates per step", trainer.chunk, (like,), {"donate_argnums": 0}),
+                    # The policy's evaluation, as eval_gymnasium.py and render compile it (one cache entry).
+                    "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, (like.sac, k_eval), {})}
+        if resume:
+            del programs["init"]
+        lowered = {}
+        with phases(f"tracing ({', '.join(programs)})"):
+            for name, (_, fn, args, jit_args) in programs.items():
                 with phases.time(f"tracing {name}"):
-                    lowered = jax.jit(fn, compiler_options=options, **jit_args).lower(*args)
-                return lowered.compile()
-
-        if not resume:
-            init_fn = compile_program("init", f"{trainer.prefill_steps} random-action steps x {config.num_envs} envs",
-                                      trainer.init, k_train)
-        chunk_fn = compile_program("chunk", f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
-                                   f"{config.updates_per_step} updates per step", trainer.chunk, like, donate_argnums=0)
-        # The policy's evaluation, as eval_gymnasium.py and render compile it (one cache entry).
-        eval_fn = compile_program("evaluation", f"{config.eval_episodes} episodes", trainer.evaluate_policy,
-                                  like.sac, k_eval)
+                    lowered[name] = jax.jit(fn, compiler_options=options, **jit_args).lower(*args)
+        with phases("compiling (" + "; ".join(f"{name}: {p[0]}" for name, p in programs.items()) + ")"):
+            compiled = compile_cache.compile_all(lowered, phases)
+        init_fn, chunk_fn, eval_fn = compiled.get("init"), compiled["chunk"], compiled["evaluation"]
         if not resume:
             with phases("prefill"):
                 state = jax.block_until_ready(init_fn(k_train))

@@ -1,4 +1,5 @@
-"""jax's persistent compilation cache for the CLIs, so that a second identical run loads its programs.
+"""How the CLIs compile: several programs side by side, and jax's persistent compilation cache,
+so that a second identical run loads its programs.
 
 jax keys each entry by the program's HLO, its compile options, the backend and device kind, and
 the jax and XLA versions: an entry is reused only for the same program (hence the same config's
@@ -8,6 +9,8 @@ shapes and constants) on the same kind of device and software, never for another
 from __future__ import annotations
 
 import os
+import threading
+import time
 
 import jax
 
@@ -32,3 +35,31 @@ def enable(off: bool = False) -> str | None:
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", folder)
     return folder
+
+
+def compile_all(lowered: dict, phases=None) -> dict:
+    """Compile each of `lowered`'s programs (name -> jax Lowered) on its own thread: XLA releases
+    the GIL while it compiles, so the run waits for the slowest program, not for their sum. Each
+    program's seconds go to `phases` (runlog.Phases) as compiling_<name>. A failed compile raises
+    its error here. The threads are daemons: a Ctrl-C need not wait for XLA to finish."""
+    compiled, errors = {}, {}
+
+    def one(name, program):
+        t0 = time.perf_counter()
+        try:
+            compiled[name] = program.compile()
+        except BaseException as err:  # noqa: BLE001 - re-raised on the calling thread
+            errors[name] = err
+        if phases is not None:
+            phases.seconds[f"compiling {name}"] = time.perf_counter() - t0
+
+    threads = [threading.Thread(target=one, args=item, daemon=True, name=f"compile {item[0]}")
+               for item in lowered.items()]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for name in lowered:
+        if name in errors:
+            raise errors[name]
+    return {name: compiled[name] for name in lowered}

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qdrl_jax import networks, sharding, stats
+from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.cli import UsageError, chunk_row, writable_dir
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.config import VMAPPABLE, Config
@@ -134,8 +134,9 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         f"init+prefill {init_s:.1f} s")
 
     t0 = time.perf_counter()
-    segment = sweep.segment.lower(state, jnp.int32(sweep.segment_chunks)).compile()
-    evaluate = sweep.evaluate.lower(state, eval_keys, jnp.int32(0)).compile()
+    compiled = compile_cache.compile_all({"segment": sweep.segment.lower(state, jnp.int32(sweep.segment_chunks)),
+                                          "evaluation": sweep.evaluate.lower(state, eval_keys, jnp.int32(0))})
+    segment, evaluate = compiled["segment"], compiled["evaluation"]
     compile_s = time.perf_counter() - t0
     log(f"compiled segment ({sweep.segment_chunks} chunks x {config.steps_per_chunk} steps x "
         f"{config.num_envs} envs x {m_count} members) and evaluation in {compile_s:.1f} s")

@@ -129,14 +129,15 @@ def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
     args = ["--env", "point", "--total-steps", "1000", "--eval-episodes", "2"]
     cache = tmp_path / "cache"
     first = _cli(args + ["--out", "first"], tmp_path, cache)
-    assert "compiling chunk (50 steps x 16 envs, 4 updates per step) ..." in first
+    assert "tracing (init, chunk, evaluation) ..." in first
+    assert "compiling (init: 32 random-action steps x 16 envs; chunk: 50 steps x 16 envs, 4 updates per step; " \
+           "evaluation: 2 episodes) ..." in first
     assert "Failed to import" not in first
     entries = len(os.listdir(cache))
     _cli(args + ["--out", "second"], tmp_path, cache)
     timings = {d: json.loads((tmp_path / d / "timings.json").read_text()) for d in ("first", "second")}
-    # XLA's compile (or the cache's load): each program's phase less its tracing, which runs either way.
-    compile_s = {d: sum(t[f"compiling_{p}_s"] - t[f"tracing_{p}_s"] for p in ("init", "chunk", "evaluation"))
-                 for d, t in timings.items()}
+    # XLA's compile (or the cache's load) of each program, tracing apart (it runs either way).
+    compile_s = {d: sum(t[f"compiling_{p}_s"] for p in ("init", "chunk", "evaluation")) for d, t in timings.items()}
     assert compile_s["first"] >= 3 * compile_s["second"], timings
     assert deterministic_rows(str(tmp_path / "first")) == deterministic_rows(str(tmp_path / "second"))
     assert len(os.listdir(cache)) == entries  # nothing new: every program came from the cache
