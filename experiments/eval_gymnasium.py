@@ -3,7 +3,8 @@
   python experiments/eval_gymnasium.py RUN_DIR [--episodes 10]       # a train run or a sweep member
   python experiments/eval_gymnasium.py SWEEP_DIR                     # every member of a sweep
 
-Loads the run's latest checkpoint (or, without one, its policy.msgpack) and runs its
+Loads the run's best-evaluated policy (policy_best.msgpack), or with --policy latest its latest
+checkpoint (or, without one, its policy.msgpack), and runs its
 deterministic policy (tanh of the actor's mean, with the run's observation normalisation) for
 K episodes in Walker2d-v4, whose observation is ours (qpos[1:], clip(qvel, -10, 10)), and in
 our MJX env on separate eval envs. The physics
@@ -30,9 +31,8 @@ from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 
 
-def restore(run_dir: str):
-    """(config, trainer, SACState, checkpoint chunk, env steps) of the run's latest checkpoint, or
-    of its policy.msgpack where it has none (a run trained elsewhere, copied without checkpoints)."""
+def restore(run_dir: str, which: str = "best"):
+    """(config, trainer, SACState, info) of the run's `which` policy: checkpoint.restore_sac's."""
     with open(os.path.join(run_dir, "config.json")) as f:
         config = Config.from_dict(json.load(f))
     if config.env != "walker2d":
@@ -40,10 +40,10 @@ def restore(run_dir: str):
     trainer = make_train(config)
     try:
         like = jax.eval_shape(trainer.sac.init, jax.random.PRNGKey(config.seed))
-        sac_state, step, env_steps = restore_sac(run_dir, like)
+        sac_state, info = restore_sac(run_dir, like, which, log=print)
     except FileNotFoundError as err:
         raise SystemExit(f"{err}: nothing to evaluate") from None
-    return config, trainer, sac_state, step, env_steps
+    return config, trainer, sac_state, info
 
 
 def gymnasium_returns(config, trainer, sac_state, episodes: int, seed: int) -> list[dict]:
@@ -74,18 +74,19 @@ def mjx_returns(config, trainer, sac_state, episodes: int, seed: int) -> dict:
     return jax.device_get(jax.jit(evaluator.evaluate_policy)(sac_state, jax.random.PRNGKey(seed)))
 
 
-def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int) -> dict:
-    config, trainer, sac_state, step, env_steps = restore(run_dir)
+def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int, which: str = "best") -> dict:
+    config, trainer, sac_state, info = restore(run_dir, which)
+    step, env_steps = info["chunk"], info["env_steps"]
     gym_eps = gymnasium_returns(config, trainer, sac_state, episodes, seed)
     rets = np.array([e["return"] for e in gym_eps])
     logged = None
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         for line in f:
             row = json.loads(line)
-            if row.get("eval_return") is not None and row["chunk"] <= step:
+            if row.get("eval_return") is not None and row["chunk"] == step:  # the policy's own evaluation
                 logged = row["eval_return"]
     result = {
-        "run_dir": run_dir, "checkpoint_chunk": step, "env_steps": env_steps, "episodes": episodes,
+        "run_dir": run_dir, "policy": info["policy"], "chunk": step, "env_steps": env_steps, "episodes": episodes,
         "gymnasium_return_mean": float(rets.mean()), "gymnasium_return_std": float(rets.std()),
         "gymnasium_episodes": gym_eps, "logged_eval_return": logged,
     }
@@ -106,13 +107,15 @@ def main(argv=None) -> int:
     parser.add_argument("--mjx-episodes", type=int, default=None,
                         help="fresh MJX evaluation episodes (default: --episodes; 0 to skip and use the logged one)")
     parser.add_argument("--seed", type=int, default=0, help="Gymnasium reset seeds are seed, seed+1, ...")
+    parser.add_argument("--policy", choices=("best", "latest"), default="best",
+                        help="best: the best-evaluated policy (default); latest: the latest checkpoint")
     args = parser.parse_args(argv)
     members = os.path.join(args.path, "members")
     run_dirs = [os.path.join(members, d) for d in sorted(os.listdir(members))] if os.path.isdir(members) else [args.path]
     mjx_episodes = args.episodes if args.mjx_episodes is None else args.mjx_episodes
     print(f"{'run':<48} {'Gymnasium return':>18} {'MJX return':>12} {'logged MJX eval':>16}")
     for run_dir in run_dirs:
-        r = evaluate_run(run_dir, args.episodes, mjx_episodes, args.seed)
+        r = evaluate_run(run_dir, args.episodes, mjx_episodes, args.seed, args.policy)
         mjx = f"{r['mjx_return_mean']:.1f}" if "mjx_return_mean" in r else "n/a"
         logged = "n/a" if r["logged_eval_return"] is None else f"{r['logged_eval_return']:.1f}"
         print(f"{run_dir[-48:]:<48} {r['gymnasium_return_mean']:>9.1f} ± {r['gymnasium_return_std']:<6.1f} "

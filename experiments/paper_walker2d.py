@@ -11,7 +11,7 @@ env-step budget with the same SAC settings; only the actor differs (the paper's 
 2-layer re-uploading circuit vs the (256, 256) MLP). Deterministic evaluation runs on separate
 envs every --eval-every chunks. Each sweep writes experiments/results/<name>/raw/<method>/
 (sweep.json, summary.json, and per member config.json, params.json, metrics.jsonl,
-episodes.csv and policy.msgpack, which a study commits for --report-only and
+episodes.csv, policy.msgpack and policy_best.msgpack, which a study commits for --report-only and
 eval_gymnasium.py; its checkpoints/ and tb/ are git-ignored), the exact commands go to
 commands.txt, and experiments/report.py then writes REPORT.md, report.json and the figures into
 experiments/results/<name>/ (GIFs named classical.gif / quantum.gif placed there are embedded).

@@ -43,6 +43,8 @@ COLUMNS = (  # (key in run summary, header, format)
     ("avg_return", "average return", "{:.1f}"),
     ("max_return", "max return", "{:.1f}"),
     ("final_eval_return", "final eval return", "{:.1f}"),
+    ("best_eval_return", "best eval return", "{:.1f}"),
+    ("last3_eval_return", "mean of the last 3 evals", "{:.1f}"),
     ("sps", "steps/s", "{:,.0f}"),
     ("forward_velocity", "running speed (m/s)", "{:.2f}"),
 )
@@ -74,7 +76,7 @@ def load_run(run_dir: str) -> dict:
                 for key in episodes:
                     episodes[key].append(float(rec[key]))
     episodes = {k: np.asarray(v, dtype=np.float64) for k, v in episodes.items()}
-    params = _read_json(os.path.join(run_dir, "params.json"))
+    params = counted_params(config) if config else None
     gym_eval = _read_json(os.path.join(run_dir, "gymnasium_eval.json"))
     return {"dir": run_dir, "config": config, "rows": rows, "episodes": episodes, "params": params,
             "gymnasium": gym_eval, "summary": summarize_run(rows, episodes)}
@@ -99,7 +101,7 @@ def summarize_run(rows: list[dict], episodes: dict) -> dict:
         "episodes": float(returns.size),
         "avg_return": float(returns.mean()) if returns.size else math.nan,
         "max_return": float(returns.max()) if returns.size else math.nan,
-        "final_eval_return": float(evals[-1]["eval_return"]) if evals else math.nan,
+        **stats.eval_figures([r["eval_return"] for r in evals]),
         "sps": float(np.nanmean(sps)) if sps and np.isfinite(sps).any() else math.nan,
         "forward_velocity": float(episodes["forward_velocity"].mean()) if returns.size else math.nan,
         "env_steps": int(rows[-1]["env_steps"]) if rows else 0,
@@ -225,6 +227,21 @@ def _cell(s: dict, fmt: str, which: str = "mean") -> str:
     return fmt.format(value) if s["n"] == 1 else f"{fmt.format(value)} [{fmt.format(lo)}, {fmt.format(hi)}]"
 
 
+def counted_params(config: dict) -> dict:
+    """The exact parameter counts of a run's networks, from its config as this code builds them.
+    Not its params.json: runs from before the final layer's RZ angles (which cannot change the
+    output) left the circuit counted them there, 17 in a 17-qubit actor."""
+    import jax
+
+    from qdrl_jax.cli import param_counts
+    from qdrl_jax.config import ENVS, Config
+    from qdrl_jax.sac import make_sac
+
+    cfg = Config.from_dict(config)
+    sac = make_sac(cfg, ENVS[cfg.env].obs_dim, ENVS[cfg.env].act_dim)
+    return param_counts(jax.eval_shape(sac.init, jax.random.PRNGKey(0)))
+
+
 def _params(runs: list[dict]) -> tuple[str, str]:
     p = next((r["params"] for r in runs if r["params"]), None)
     if not p:
@@ -305,7 +322,7 @@ def comparison(groups: dict) -> list[str]:
         lines += ["", "| metric | classical | quantum | quantum - classical | reading |", "| --- | --- | --- | --- | --- |"]
         c, q = groups[c_label], groups[q_label]
         for key, header, fmt in COLUMNS:
-            if key not in ("final_eval_return", "avg_return", "max_return"):
+            if key not in ("final_eval_return", "best_eval_return", "last3_eval_return", "avg_return", "max_return"):
                 continue
             a = np.array([_num(r["summary"][key]) for r in c])
             b = np.array([_num(r["summary"][key]) for r in q])
@@ -373,7 +390,8 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
              "stochastic policy while training) are per seed, then mean and IQM across seeds with 95% "
              "percentile-bootstrap intervals (10,000 resamples; with 5 seeds read them as rough). "
              "`final eval return` is the deterministic (mean-action) policy on separate evaluation envs "
-             "at the end of training; `steps/s` counts env transitions summed over envs per second of "
+             "at the end of training, `best eval return` the best of a run's evaluations (the policy in its "
+             "policy_best.msgpack) and `mean of the last 3 evals` less at the mercy of one evaluation; `steps/s` counts env transitions summed over envs per second of "
              "training (compile and evaluation excluded); `running speed` is the mean forward velocity "
              "of the training episodes (in a sweep, per member: all members advance together, so the "
              "program's total is that times the number of members, listed below the tables). Bands in "

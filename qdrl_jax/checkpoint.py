@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from qdrl_jax.networks import upgrade_circuit_params
+
 
 def _placeholders(tree):
     """Zero-size leaves (e.g. MJX's `act` for models without activation states), which orbax
@@ -132,20 +134,29 @@ def _quiet_abandoned_reads(directory: str) -> None:
     _RESTORED.add(directory)
 
 
-POLICY_FILE = "policy.msgpack"
+POLICY_FILE = "policy.msgpack"  # the latest policy, written with each checkpoint
+BEST_POLICY_FILE = "policy_best.msgpack"  # the best-evaluated one so far, with its eval return
+POLICY_FILES = {"latest": POLICY_FILE, "best": BEST_POLICY_FILE}
 
 
-def save_policy(run_dir: str, sac_state, env_steps: int, chunk: int) -> str:
-    """The policy alone -- actor params and observation statistics, kB where a checkpoint with its
-    replay buffer is GB -- beside the run's logs, so that a run trained on one machine can be
-    rendered or evaluated on another. Written to a temporary name and renamed, so a reader never
-    sees half a file."""
+def policy_of(sac_state) -> dict:
+    """The policy alone, on the host: actor params and observation statistics."""
+    return jax.device_get({"actor_params": sac_state.actor_params, "obs_stats": sac_state.obs_stats})
+
+
+def save_policy(run_dir: str, policy, env_steps: int, chunk: int, which: str = "latest",
+                eval_return: float = float("nan")) -> str:
+    """`policy` (a SACState, or policy_of's dict) alone -- kB where a checkpoint with its replay
+    buffer is GB -- beside the run's logs, so that a run trained on one machine can be rendered
+    or evaluated on another; `which` names the file (POLICY_FILES). Written to a temporary name
+    and renamed, so a reader never sees half a file."""
     import flax.serialization
 
-    policy = {"actor_params": sac_state.actor_params, "obs_stats": sac_state.obs_stats}
-    blob = flax.serialization.to_bytes({"policy": jax.device_get(policy), "env_steps": np.int32(env_steps),
-                                        "chunk": np.int32(chunk)})
-    path = os.path.join(run_dir, POLICY_FILE)
+    policy = policy if isinstance(policy, dict) else policy_of(policy)
+    blob = flax.serialization.to_bytes({"policy": policy, "env_steps": np.int32(env_steps), "chunk": np.int32(chunk),
+                                        "eval_return": np.float32(eval_return)})
+    name = POLICY_FILES[which]
+    path = os.path.join(run_dir, name)
     try:
         _write_bytes(path + ".tmp", blob)
         os.replace(path + ".tmp", path)
@@ -153,7 +164,7 @@ def save_policy(run_dir: str, sac_state, env_steps: int, chunk: int) -> str:
         with contextlib.suppress(OSError):
             os.remove(path + ".tmp")
         raise CheckpointError(f"could not write {path} ({err.strerror or err}); training stopped; the previous "
-                              f"{POLICY_FILE} is unchanged") from None
+                              f"{name} is unchanged") from None
     return path
 
 
@@ -162,25 +173,51 @@ def _write_bytes(path: str, blob: bytes) -> None:
         f.write(blob)
 
 
-def load_policy(run_dir: str, sac_like) -> tuple:
-    """(SACState, env steps, chunk): `sac_like` (e.g. a fresh init) with save_policy's actor params
-    and observation statistics put in; its critics, optimisers and alpha are not in the file."""
+def policy_info(run_dir: str, which: str = "latest") -> dict | None:
+    """{"env_steps", "chunk", "eval_return"} of a policy file, None where there is none. Files
+    written before eval_return was stored give NaN."""
     import flax.serialization
 
-    with open(os.path.join(run_dir, POLICY_FILE), "rb") as f:
-        blob = f.read()
-    like = {"policy": {"actor_params": sac_like.actor_params, "obs_stats": sac_like.obs_stats},
-            "env_steps": np.int32(0), "chunk": np.int32(0)}
-    restored = flax.serialization.from_bytes(like, blob)
-    sac_state = sac_like.replace(**restored["policy"])
-    return sac_state, int(restored["env_steps"]), int(restored["chunk"])
+    path = os.path.join(run_dir, POLICY_FILES[which])
+    if not os.path.exists(path):
+        return None
+    with open(path, "rb") as f:
+        stored = flax.serialization.msgpack_restore(f.read())
+    return {"env_steps": int(stored["env_steps"]), "chunk": int(stored["chunk"]),
+            "eval_return": float(stored.get("eval_return", np.nan))}
 
 
-def restore_sac(run_dir: str, sac_like) -> tuple:
-    """(SACState, chunk, env steps) for evaluating or rendering a run: from its latest checkpoint
-    (a partial restore of the TrainState's `sac` and `env_steps` fields, skipping the replay
-    buffer and the env states), else from its policy.msgpack (e.g. a run copied without its
-    checkpoints from the machine that trained it). `sac_like` may be abstract (jax.eval_shape)."""
+def load_policy(run_dir: str, sac_like, which: str = "latest") -> tuple:
+    """(SACState, policy_info's dict): `sac_like` (e.g. a fresh init) with save_policy's actor
+    params and observation statistics put in; its critics, optimisers and alpha are not in the file."""
+    import flax.serialization
+
+    with open(os.path.join(run_dir, POLICY_FILES[which]), "rb") as f:
+        stored = flax.serialization.msgpack_restore(f.read())
+    like = {"actor_params": sac_like.actor_params, "obs_stats": sac_like.obs_stats}
+    stored["policy"]["actor_params"] = upgrade_circuit_params(stored["policy"]["actor_params"])
+    policy = flax.serialization.from_state_dict(like, stored["policy"])
+    info = {"env_steps": int(stored["env_steps"]), "chunk": int(stored["chunk"]),
+            "eval_return": float(stored.get("eval_return", np.nan))}
+    return sac_like.replace(**policy), info
+
+
+def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
+    """(SACState, {"policy", "chunk", "env_steps", "eval_return"}) for evaluating or rendering a
+    run. "best": its policy_best.msgpack, the best-evaluated policy. "latest": its latest
+    checkpoint (a partial restore of the TrainState's `sac` and `env_steps` fields, skipping the
+    replay buffer and the env states), else its policy.msgpack (e.g. a run copied without its
+    checkpoints from the machine that trained it). A run with no best file yet (no evaluation
+    written) gives its latest, saying so through `log`. `sac_like` may be abstract (jax.eval_shape)."""
+    zeros = lambda: jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), sac_like)  # noqa: E731
+    if which not in POLICY_FILES:
+        raise ValueError(f"policy {which!r}: choose best or latest")
+    if which == "best":
+        if os.path.exists(os.path.join(run_dir, BEST_POLICY_FILE)):
+            sac_state, info = load_policy(run_dir, zeros(), "best")
+            return sac_state, {"policy": "best", **info}
+        if log is not None:
+            log(f"{run_dir} has no {BEST_POLICY_FILE}: using its latest policy")
     directory = os.path.abspath(os.path.join(run_dir, "checkpoints"))
     manager = ocp.CheckpointManager(directory) if os.path.isdir(directory) else None
     step = manager.latest_step() if manager else None
@@ -188,9 +225,8 @@ def restore_sac(run_dir: str, sac_like) -> tuple:
         if manager:
             manager.close()
         if os.path.exists(os.path.join(run_dir, POLICY_FILE)):
-            zeros = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), sac_like)
-            sac_state, env_steps, chunk = load_policy(run_dir, zeros)
-            return sac_state, chunk, env_steps
+            sac_state, info = load_policy(run_dir, zeros(), "latest")
+            return sac_state, {"policy": "latest", **info}
         raise FileNotFoundError(f"{run_dir}: no checkpoint under checkpoints/ and no {POLICY_FILE}")
     # An explicit device: the saved sharding names the training machine's (e.g. a GPU's).
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
@@ -199,4 +235,7 @@ def restore_sac(run_dir: str, sac_like) -> tuple:
     restored = manager.restore(step, args=ocp.args.PyTreeRestore(
         item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract), partial_restore=True))
     manager.close()
-    return restored["sac"], step, int(restored["env_steps"])
+    info = policy_info(run_dir, "latest")
+    evaluated = info is not None and info["chunk"] == step
+    return restored["sac"], {"policy": "latest", "chunk": step, "env_steps": int(restored["env_steps"]),
+                             "eval_return": info["eval_return"] if evaluated else float("nan")}

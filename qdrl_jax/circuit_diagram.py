@@ -18,6 +18,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from qdrl_jax.networks import full_theta, upgrade_circuit_params
+
 ENTANGLERS = ("cz", "cnot")
 
 
@@ -40,9 +42,10 @@ def gates(n: int, L: int, entangler: str = "cz") -> list[Gate]:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
     out = []
     for l in range(L + 1):
+        # The last layer has no RZ: it would commute with the Z readout (networks.Circuit).
+        rotations = ("RX", "RY", "RZ") if l < L else ("RX", "RY")
         for i in range(n):
-            out += [Gate(r, (i,), f"theta[{l},{i},{k}]", f"var {l}", (l, i, k))
-                    for k, r in enumerate(("RX", "RY", "RZ"))]
+            out += [Gate(r, (i,), f"theta[{l},{i},{k}]", f"var {l}", (l, i, k)) for k, r in enumerate(rotations)]
         if l == L:
             break
         out += [Gate(entangler.upper(), edge, "", f"ring {l}") for edge in ring(n)]
@@ -51,7 +54,7 @@ def gates(n: int, L: int, entangler: str = "cz") -> list[Gate]:
 
 
 def param_counts(n: int, L: int) -> dict[str, int]:
-    theta, lam = (L + 1) * n * 3, L * n
+    theta, lam = L * n * 3 + n * 2, L * n
     return {"theta": theta, "lam": lam, "total": theta + lam}
 
 
@@ -84,7 +87,7 @@ def draw(n: int, L: int, entangler: str = "cz") -> str:
     for label in dict.fromkeys(g.block for g in all_gates):
         block = [g for g in all_gates if g.block == label]
         if label.startswith("var"):  # one column per rotation axis
-            cols = [[g for g in block if g.name == r] for r in ("RX", "RY", "RZ")]
+            cols = [col for col in ([g for g in block if g.name == r] for r in ("RX", "RY", "RZ")) if col]
         else:
             cols = _columns(block)
         start = len(rows[0])
@@ -137,28 +140,33 @@ def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None) 
         f"  for l in 0..{L - 1}: RX(theta[l,i,0]) RY(theta[l,i,1]) RZ(theta[l,i,2]) on every qubit i;",
         f"                  ring {pairs};",
         "                  RX(lam[l,i] * x_i) on every qubit i",
-        f"  then RX RY RZ(theta[{L},i,:]) on every qubit; read out <Z_i> on every qubit.",
+        f"  then RX(theta[{L},i,0]) RY(theta[{L},i,1]) on every qubit; read out <Z_i> on every qubit",
+        "  (an RZ there would commute with the readout: it is not part of the circuit).",
         "  x = tanh(normalised observation) (or tanh(encoder(observation)) with an encoder).",
         "  RX(a) = exp(-i a X / 2) (PennyLane's convention); *-* is CZ, @-X is CNOT (control @).",
         "",
-        f"Parameters: theta [{L + 1}, {n}, 3] = {counts['theta']}, lam [{L}, {n}] = {counts['lam']}, "
+        f"Parameters: theta [{L}, {n}, 3] + final [{n}, 2] = {counts['theta']}, lam [{L}, {n}] = {counts['lam']}, "
         f"total {counts['total']}",
     ]
     if params is not None:
         theta, lam = (np.asarray(params[k], np.float64) for k in ("theta", "lam"))
-        text += ["", f"Values (radians): per qubit, theta[l, i, :] (RX RY RZ) for l = 0..{L}, then lam[l, i]:"]
+        text += ["", f"Values (radians): per qubit, theta[l, i, :] (RX RY RZ) for l = 0..{L - 1}, the final RX RY, "
+                     "then lam[l, i]:"]
         for i in range(n):
-            angles = "  ".join(" ".join(f"{a:+.3f}" for a in theta[l, i]) for l in range(L + 1))
+            angles = "  ".join(" ".join(f"{a:+.3f}" for a in theta[l, i, : 3 if l < L else 2]) for l in range(L + 1))
             scales = " ".join(f"{lam[l, i]:+.3f}" for l in range(L))
             text.append(f"  q{i}: {angles}   lam {scales}")
     return "\n".join(text) + "\n"
 
 
 def find_circuit_params(tree) -> dict | None:
-    """{"theta", "lam"} of the first circuit in a nested params dict (e.g. actor params)."""
+    """{"theta" [L+1, n, 3], "lam"} of the first circuit in a nested params dict (e.g. actor
+    params, whose final layer is networks.Circuit's theta_final)."""
     if isinstance(tree, dict) or hasattr(tree, "items"):
         if "theta" in tree and "lam" in tree:
-            return {"theta": np.asarray(tree["theta"]), "lam": np.asarray(tree["lam"])}
+            tree = upgrade_circuit_params(dict(tree))
+            theta = np.asarray(full_theta(np.asarray(tree["theta"]), np.asarray(tree["theta_final"])))
+            return {"theta": theta, "lam": np.asarray(tree["lam"])}
         for value in tree.values():
             found = find_circuit_params(value)
             if found is not None:

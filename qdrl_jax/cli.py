@@ -15,12 +15,13 @@ import jax
 import numpy as np
 
 from qdrl_jax import compile_cache, cuda_graphs, networks
-from qdrl_jax.checkpoint import CheckpointError, Checkpointer, error_reason, save_policy
+from qdrl_jax.checkpoint import CheckpointError, Checkpointer, error_reason, policy_info, policy_of, save_policy
 from qdrl_jax.config import Config
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.precision import use_training_precision
 from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, read_jsonl
 from qdrl_jax.sac import METRICS, resolve_qubits
+from qdrl_jax.stats import eval_figures
 from qdrl_jax.train import make_train, with_env_defaults
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
 
@@ -35,6 +36,11 @@ class NonFiniteError(FloatingPointError):
 
 class Interrupted(Exception):
     """Ctrl-C: the current chunk finished and a checkpoint was written."""
+
+
+# summary.json: the run's end, its evaluations' three figures and where the best one came from.
+SUMMARY_KEYS = ("env_steps", "episodes", "evaluations", "final_eval_return", "best_eval_return",
+                "best_eval_env_steps", "last3_eval_return")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -203,6 +209,12 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             stop.install()
         evals_left = sum(1 for c in range(start_chunk + 1, trainer.num_chunks + 1) if _evaluates(config, c, trainer))
         evals_done, eval_s, train_s = 0, 0.0, 0.0
+        # The best-evaluated policy is kept on the host and written with each checkpoint, so the
+        # policy_best.msgpack on disk never comes from past the run's newest checkpoint.
+        best = policy_info(run_dir, "best") if resume else None
+        best_return = best["eval_return"] if best else -np.inf
+        best_pending = None
+        evals = [r["eval_return"] for r in logged if r.get("eval_return") is not None]
         for c in range(start_chunk, trainer.num_chunks):
             t0 = time.perf_counter()
             state, out = chunk_fn(state)
@@ -220,6 +232,10 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
                 evals_done, evals_left = evals_done + 1, evals_left - 1
                 row["eval_return"] = float(np.mean(ev["return"]))
                 row["eval_forward_velocity"] = float(np.mean(ev["forward_velocity"]))
+                evals.append(row["eval_return"])
+                if row["eval_return"] > best_return:  # the chunk's next call donates state's buffers
+                    best_return = row["eval_return"]
+                    best_pending = (policy_of(state.sac), row["env_steps"], c + 1, best_return)
             _check_finite(row, out, checkpoints)
             runlog.write(row, rows)
             progress.update(row["env_steps"], row["sps"], row["avg_return"],
@@ -227,7 +243,11 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
             interrupted = stop is not None and stop.requested
             if last or interrupted or (c + 1) % config.checkpoint_every == 0:
                 checkpoints.save(c + 1, state)
-                save_policy(run_dir, state.sac, row["env_steps"], c + 1)
+                save_policy(run_dir, state.sac, row["env_steps"], c + 1, eval_return=row.get("eval_return", np.nan))
+                if best_pending is not None:
+                    save_policy(run_dir, *best_pending[:3], which="best", eval_return=best_pending[3])
+                    best = dict(zip(("env_steps", "chunk", "eval_return"), best_pending[1:]))
+                    best_pending = None
             summary = row
             if interrupted and not last:
                 checkpoints.wait()  # the checkpoint the message promises is complete
@@ -237,6 +257,12 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         if start_chunk < trainer.num_chunks:  # the phases of this invocation (a resume's, after one)
             phases.write_json(os.path.join(run_dir, "timings.json"), train_s=train_s, eval_s=eval_s,
                               wall_s=time.perf_counter() - t_start)
+        summary = {**summary, **eval_figures(evals), "evaluations": len(evals)}
+        if best is not None:  # the policy users get: the file's, as written with the checkpoints
+            summary.update(best_eval_return=best["eval_return"], best_eval_env_steps=best["env_steps"])
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+            json.dump({k: None if isinstance(v, float) and not np.isfinite(v) else v
+                       for k, v in ((k, summary.get(k)) for k in SUMMARY_KEYS)}, f, indent=2)
     finally:
         if stop is not None:
             stop.uninstall()
@@ -333,7 +359,16 @@ def main(argv=None) -> int:
     except Interrupted as err:
         print(f"interrupted: {err}", file=sys.stderr)
         return 130
-    ev = summary.get("eval_return")
     print(f"done: {summary.get('env_steps', 0):,} env steps, {summary.get('episodes', 0)} episodes, "
-          f"eval return {ev if ev is None else round(ev, 1)}")
+          + eval_line(summary))
     return 0
+
+
+def eval_line(summary: dict) -> str:
+    """The evaluations' three figures, for the done line."""
+    if not summary.get("evaluations"):
+        return "no evaluation"
+    best_at = summary.get("best_eval_env_steps")
+    return (f"eval return: final {summary['final_eval_return']:.1f}, best {summary['best_eval_return']:.1f}"
+            + (f" (at {best_at:,} env steps)" if best_at is not None else "")
+            + f", mean of the last 3 {summary['last3_eval_return']:.1f}")

@@ -30,6 +30,10 @@ class Circuit(nn.Module):
     of large observations onto small ones through the rotation's 2*pi period) while staying
     monotone, hence informative, over the few standard deviations that running observation
     normalisation leaves; the trainable input scales ``lam`` then choose each qubit's range.
+
+    The simulators' circuit ends in RX RY RZ on every qubit; an RZ there commutes with the Z
+    readout, so its angle cannot change the output. The layer holds only angles that can:
+    ``theta`` [L, n, 3] of the re-uploading layers and ``theta_final`` [n, 2], the last RX and RY.
     """
 
     n_qubits: int
@@ -39,9 +43,29 @@ class Circuit(nn.Module):
     @nn.compact
     def __call__(self, x):
         init = lambda key: quantum.init_params(key, self.n_qubits, self.n_layers)  # noqa: E731
-        theta = self.param("theta", lambda key: init(key)["theta"])
+        theta = self.param("theta", lambda key: init(key)["theta"][:-1])
+        theta_final = self.param("theta_final", lambda key: init(key)["theta"][-1, :, :2])
         lam = self.param("lam", lambda key: init(key)["lam"])
-        return quantum.expvals(jnp.tanh(x), theta, lam, method=self.method)
+        return quantum.expvals(jnp.tanh(x), full_theta(theta, theta_final), lam, method=self.method)
+
+
+def full_theta(theta, theta_final):
+    """The simulators' theta [L+1, n, 3]: the layers', then the final RX, RY with RZ(0) = 1."""
+    final = jnp.concatenate([theta_final, jnp.zeros_like(theta_final[:, :1])], axis=-1)
+    return jnp.concatenate([theta, final[None]], axis=0)
+
+
+def upgrade_circuit_params(tree):
+    """Params saved before the final RZ angles were dropped (theta [L+1, n, 3], no theta_final)
+    in today's layout: the same function, since those angles never changed the output."""
+    if not hasattr(tree, "items"):
+        return tree
+    tree = {k: upgrade_circuit_params(v) for k, v in tree.items()}
+    theta, lam = tree.get("theta"), tree.get("lam")
+    if "theta_final" not in tree and theta is not None and lam is not None and \
+            np.ndim(theta) == 3 and np.shape(theta)[0] == np.shape(lam)[0] + 1:
+        tree["theta"], tree["theta_final"] = theta[:-1], theta[-1, :, :2]
+    return tree
 
 
 class ClassicalActor(nn.Module):
@@ -130,7 +154,8 @@ def tanh_gaussian(mean, log_std, eps):
 def count_params(params) -> dict[str, int]:
     """Exact parameter count per top-level module and in total."""
     tree = params.get("params", params)
-    counts = {name: int(sum(np.size(x) for x in jax.tree_util.tree_leaves(sub))) for name, sub in tree.items()}
+    counts = {name: int(sum(np.prod(x.shape, dtype=int) for x in jax.tree_util.tree_leaves(sub)))
+              for name, sub in tree.items()}
     counts["total"] = sum(counts.values())
     return counts
 
@@ -140,7 +165,7 @@ def quantum_param_labels(params):
 
     def label(path, _):
         names = [getattr(k, "key", str(k)) for k in path]
-        if "theta" in names:
+        if "theta" in names or "theta_final" in names:
             return "circuit"
         if "lam" in names:
             return "input_scale"

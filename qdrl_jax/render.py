@@ -125,14 +125,14 @@ class Offscreen:
         self.ctx.free()
 
 
-def load_policy(run_dir: str, config: Config, env):
-    """(SAC functions, SACState, checkpoint step, env steps): checkpoint.restore_sac's."""
+def load_policy(run_dir: str, config: Config, env, which: str = "best", log=print):
+    """(SAC functions, SACState, info): checkpoint.restore_sac's `which` policy and its record."""
     from qdrl_jax.checkpoint import restore_sac
     from qdrl_jax.sac import make_sac
 
     sac = make_sac(config, env.observation_size, env.action_size)
-    sac_state, step, env_steps = restore_sac(run_dir, jax.eval_shape(sac.init, jax.random.PRNGKey(config.seed)))
-    return sac, sac_state, step, env_steps
+    sac_state, info = restore_sac(run_dir, jax.eval_shape(sac.init, jax.random.PRNGKey(config.seed)), which, log)
+    return sac, sac_state, info
 
 
 def _forward_x(env, ps):
@@ -210,10 +210,11 @@ def _frames(renderer: Offscreen, traj: dict, lengths: list[int], stride: int, dt
 
 def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_steps: int | None = None,
                width: int = 640, height: int = 480, stride: int | None = None, gif_downsample: int = 2,
-               seed: int = 0, log=print) -> list[str]:
-    """Renders `episodes` deterministic episodes of the run's latest checkpoint, back to back.
+               seed: int = 0, policy: str = "best", log=print) -> list[str]:
+    """Renders `episodes` deterministic episodes of the run's `policy` (best: the best-evaluated
+    one, policy_best.msgpack; latest: its latest checkpoint), back to back.
 
-    `out` is a path stem (default RUN_DIR/videos/policy-<checkpoint>); a .mp4 or .gif suffix
+    `out` is a path stem (default RUN_DIR/videos/<policy>-<chunk>); a .mp4 or .gif suffix
     writes only that format. `stride` renders every stride-th step (default: ~30 fps of
     simulated time, played back in real time). Returns the written paths: the videos, then a
     .json of per-episode return, length and mean forward velocity.
@@ -225,7 +226,8 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
         raise ValueError("the point task has no MuJoCo model to render")
     max_steps = max_steps or config.episode_length
     env = make_env(dataclasses.replace(config, episode_length=max_steps))
-    sac, sac_state, step, env_steps = load_policy(run_dir, config, env)
+    sac, sac_state, info = load_policy(run_dir, config, env, policy, log)
+    step, env_steps = info["chunk"], info["env_steps"]
     traj = rollout(env, sac, sac_state, episodes, max_steps, seed)
     lengths = [episode_length(traj, k) for k in range(episodes)]
     summary = [{"episode": k, "return": float(traj["reward"][k, : n + 1].sum()), "length": n,
@@ -234,10 +236,10 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
     stride = stride or max(1, round(1.0 / (30.0 * env.dt)))
     fps = 1.0 / (env.dt * stride)
-    stem = out or os.path.join(run_dir, "videos", f"policy-{step}")
+    stem = out or os.path.join(run_dir, "videos", f"{info['policy']}-{step}")
     stem, ext = os.path.splitext(stem) if stem.endswith((".mp4", ".gif")) else (stem, "")
     os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
-    footer = f"{config.env} {config.kind} SAC, seed {config.seed}, {env_steps:,} env steps"
+    footer = f"{config.env} {config.kind} SAC, seed {config.seed}, {info['policy']} policy, {env_steps:,} env steps"
     renderer = Offscreen(env.sys.mj_model.__copy__(), width, height)  # a copy: its buffers get resized
     gif, frames = [], 0
     # The ffmpeg subprocess trips JAX's os.fork warning; it execs at once, so nothing can deadlock.
@@ -262,9 +264,11 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
     # The CLI line that redoes this rendering, whoever called, so a report can cite it.
     command = ["qdrl-render", run_dir, "--episodes", str(episodes), "--out", stem + ext,
                "--max-steps", str(max_steps), "--width", str(width), "--height", str(height),
-               "--stride", str(stride), "--gif-downsample", str(gif_downsample), "--seed", str(seed)]
+               "--stride", str(stride), "--gif-downsample", str(gif_downsample), "--seed", str(seed),
+               "--policy", policy]
     with open(stem + ".json", "w") as f:
-        json.dump({"run": run_dir, "checkpoint": step, "env_steps": env_steps, "fps": fps, "stride": stride,
+        json.dump({"run": run_dir, "policy": info["policy"], "chunk": step, "env_steps": env_steps,
+                   "eval_return": info["eval_return"] if np.isfinite(info["eval_return"]) else None, "fps": fps, "stride": stride,
                    "frames": frames, "episodes": summary, "command": shlex.join(command)}, f, indent=2)
     written.append(stem + ".json")
     for s in summary:
@@ -281,7 +285,9 @@ def main(argv=None) -> int:
     parser.add_argument("run_dir", help="run directory (config.json, checkpoints/)")
     parser.add_argument("--episodes", type=int, default=1, help="episodes, rendered back to back")
     parser.add_argument("--out", default=None,
-                        help="output path stem (.mp4/.gif: only that format) [RUN_DIR/videos/policy-<ckpt>]")
+                        help="output path stem (.mp4/.gif: only that format) [RUN_DIR/videos/<policy>-<chunk>]")
+    parser.add_argument("--policy", choices=("best", "latest"), default="best",
+                        help="best: the best-evaluated policy (policy_best.msgpack); latest: the latest checkpoint")
     parser.add_argument("--max-steps", type=int, default=None, help="steps per episode [config's episode_length]")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
@@ -296,7 +302,7 @@ def main(argv=None) -> int:
     prepare_runtime(args)
     try:
         paths = render_run(args.run_dir, args.episodes, args.out, args.max_steps, args.width, args.height,
-                           args.stride, args.gif_downsample, args.seed)
+                           args.stride, args.gif_downsample, args.seed, args.policy)
     except (GLUnavailable, FileNotFoundError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

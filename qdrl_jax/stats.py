@@ -105,3 +105,13 @@ def moving_average(x, window: int) -> np.ndarray:
     hi = np.arange(1, x.size + 1)
     lo = np.maximum(hi - window, 0)
     return (csum[hi] - csum[lo]) / (hi - lo)
+
+
+def eval_figures(returns) -> dict:
+    """A run's evaluations, in order, as the three figures every summary shows: the final one,
+    the best, and the mean of the last 3 (one evaluation can fall far below its neighbours)."""
+    r = np.asarray([x for x in returns if x is not None], dtype=np.float64)
+    if r.size == 0:
+        return {"final_eval_return": math.nan, "best_eval_return": math.nan, "last3_eval_return": math.nan}
+    return {"final_eval_return": float(r[-1]), "best_eval_return": float(np.nanmax(r)) if np.isfinite(r).any()
+            else math.nan, "last3_eval_return": float(r[-3:].mean())}

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qdrl_jax import compile_cache, networks, sharding, stats
+from qdrl_jax.checkpoint import policy_of
 from qdrl_jax.cli import UsageError, chunk_row, writable_dir
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.config import VMAPPABLE, Config
@@ -30,7 +31,8 @@ from qdrl_jax.sac import METRICS
 from qdrl_jax.sweep import Member, Sweep, SweepError, make_sweep, member_slice, plan, shardable_circuits
 from qdrl_jax.train import with_env_defaults
 
-SUMMARY_METRICS = ("final_eval_return", "avg_return", "max_return", "episodes", "forward_velocity")
+SUMMARY_METRICS = ("final_eval_return", "best_eval_return", "last3_eval_return", "avg_return", "max_return",
+                   "episodes", "forward_velocity")
 
 
 class _MemberLog:
@@ -43,6 +45,7 @@ class _MemberLog:
         self.return_sum = self.velocity_sum = 0.0
         self.last: dict = {}
         self.evals: list = []
+        self.best = None  # (policy on the host, env steps, chunk, eval return) of the best evaluation
         self.diverged_at = None
 
     def add(self, row: dict, rows: list, params_finite: bool = True) -> None:
@@ -64,7 +67,8 @@ class _MemberLog:
             "avg_return": self.return_sum / n if self.episodes else float("nan"),
             "max_return": self.last.get("max_return", float("nan")),
             "forward_velocity": self.velocity_sum / n if self.episodes else float("nan"),
-            "final_eval_return": self.evals[-1]["eval_return"] if self.evals else float("nan"),
+            **stats.eval_figures([e["eval_return"] for e in self.evals]),
+            "best_eval_env_steps": self.best[1] if self.best else None,
             "evals": self.evals, "diverged_at_chunk": self.diverged_at,
         }
 
@@ -171,6 +175,10 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
                         ml.evals.append({"chunk": end, "env_steps": row["env_steps"],
                                          "eval_return": row["eval_return"],
                                          "eval_returns": [float(r) for r in evals["return"][i]]})
+                        if row["eval_return"] > (ml.best[3] if ml.best else -np.inf):
+                            # Before the next segment's call, which donates the state's buffers.
+                            ml.best = (policy_of(member_slice(state.sac, i)), row["env_steps"], end,
+                                       row["eval_return"])
                     ml.add(row, rows, bool(out["params_finite"]))
             progress(_progress_line(seg, sweep, end, logs, total_steps, sps * m_count))
     finally:
@@ -198,15 +206,19 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
 
 def save_members(state, logs, step: int, checkpoints: bool, log) -> None:
     """Into each member's run dir, after the logs so that a failed save loses no results: its
-    policy.msgpack (actor params, observation statistics; written even without checkpoints, and
-    enough to render or evaluate the member on another machine) and, with `checkpoints`, its
-    final TrainState, restorable like a train run's."""
+    policy.msgpack and policy_best.msgpack (actor params, observation statistics; written even
+    without checkpoints, and enough to render or evaluate the member on another machine) and,
+    with `checkpoints`, its final TrainState, restorable like a train run's."""
     from qdrl_jax.checkpoint import Checkpointer, save_policy
 
     for i, ml in enumerate(logs):
         member = member_slice(state, i)  # once per member: it slices the replay buffer too
         try:
-            save_policy(ml.dir, member.sac, int(member.env_steps), step)
+            last = ml.evals[-1] if ml.evals else {}
+            save_policy(ml.dir, member.sac, int(member.env_steps), step,
+                        eval_return=last["eval_return"] if last.get("chunk") == step else float("nan"))
+            if ml.best is not None:
+                save_policy(ml.dir, *ml.best[:3], which="best", eval_return=ml.best[3])
         except Exception as err:  # noqa: BLE001 - the training results are already on disk
             log(f"warning: no policy file for member {ml.member.name}: {type(err).__name__}: {err}")
         if not checkpoints:
@@ -238,12 +250,13 @@ def aggregate(member_summaries: list[dict]) -> list[dict]:
 
 
 def format_table(summary: dict) -> str:
-    lines = [f"{'config':<32} {'seeds':>5} {'final eval (mean [95% CI])':>30} {'IQM':>9} "
-             f"{'avg return':>10} {'max return':>10} {'episodes':>9}"]
+    lines = [f"{'config':<32} {'seeds':>5} {'final eval (mean [95% CI])':>30} {'IQM':>9} {'best eval':>9} "
+             f"{'last 3':>9} {'avg return':>10} {'max return':>10} {'episodes':>9}"]
     for c in summary["configs"]:
         ev = c["final_eval_return"]
         lines.append(f"{c['label'][:32]:<32} {ev['n']:>5} {ev['mean']:>10.1f} [{ev['mean_ci'][0]:>8.1f}, "
-                     f"{ev['mean_ci'][1]:>8.1f}] {ev['iqm']:>9.1f} {c['avg_return']['mean']:>10.1f} "
+                     f"{ev['mean_ci'][1]:>8.1f}] {ev['iqm']:>9.1f} {c['best_eval_return']['mean']:>9.1f} "
+                     f"{c['last3_eval_return']['mean']:>9.1f} {c['avg_return']['mean']:>10.1f} "
                      f"{c['max_return']['mean']:>10.1f} {c['episodes']['mean']:>9.0f}")
     lines.append(f"{summary['sps_total']:,.0f} env steps/s over all members (compile {summary['compile_s']:.0f} s, "
                  f"train {summary['train_s']:.0f} s, eval {summary['eval_s']:.0f} s)")

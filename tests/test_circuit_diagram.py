@@ -36,21 +36,21 @@ def test_drawing_lists_every_gate(tmp_path):
     rows = cd.draw(n, L).splitlines()
     qubit_rows = [r for r in rows if r.lstrip().startswith("q")]
     assert len(qubit_rows) == n
-    for row in qubit_rows:  # L+1 variational layers; L encodings; each qubit is in 2 ring CZs per layer
-        assert row.count("RY") == row.count("RZ") == L + 1
+    for row in qubit_rows:  # L+1 variational layers, the last without RZ; L encodings; 2 ring CZs per layer
+        assert row.count("RY") == L + 1 and row.count("RZ") == L
         assert row.count("RX(x)") == L and row.count("RX") == 2 * L + 1
         assert row.count("*") == 2 * L and row.endswith("<Z>")
     assert all(f"ring {l}" in rows[0] and f"enc {l}" in rows[0] for l in range(L))
-    assert len(cd.gates(n, L)) == (L + 1) * n * 3 + L * (n + n)
-    assert len(cd.gates(2, 1)) == 2 * 3 * 2 + 1 + 2  # n=2: a single CZ
+    assert len(cd.gates(n, L)) == L * n * 3 + n * 2 + L * (n + n)
+    assert len(cd.gates(2, 1)) == 2 * 3 + 2 * 2 + 1 + 2  # n=2: a single CZ
     cnot = [r for r in cd.draw(n, L, "cnot").splitlines() if r.lstrip().startswith("q")]
     assert sum(r.count("@") for r in cnot) == sum(r.count("-X-") for r in cnot) == n * L
 
     theta, lam = random_params(n, L)
     path = cd.write_circuit_diagram(str(tmp_path), n, L, params={"params": {"circuit": {"theta": theta, "lam": lam}}})
     text = Path(path).read_text()
-    assert "theta [3, 3, 3] = 27, lam [2, 3] = 6, total 33" in text
-    assert f"{theta[2, 1, 2]:+.3f}" in text and f"{lam[1, 2]:+.3f}" in text
+    assert "theta [2, 3, 3] + final [3, 2] = 24, lam [2, 3] = 6, total 30" in text
+    assert f"{theta[1, 1, 2]:+.3f}" in text and f"{theta[2, 1, 1]:+.3f}" in text and f"{lam[1, 2]:+.3f}" in text
 
 
 def test_cli_reads_trained_circuit_from_checkpoint(tmp_path, capsys):

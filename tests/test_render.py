@@ -39,6 +39,7 @@ def run_dir(tmp_path_factory):
     ckpt.save(1, {"sac": sac_state, "env_steps": np.int32(8)})
     ckpt.close()
     save_policy(str(out), sac_state, 8, 1)
+    save_policy(str(out), sac_state, 8, 1, which="best", eval_return=1.5)
     return str(out)
 
 
@@ -59,8 +60,10 @@ def test_render_writes_decodable_videos(run_dir):
     command = shlex.split(summary["command"])  # what a report cites to redo this rendering
     assert command[:2] == ["qdrl-render", run_dir]
     assert dict(zip(command[2::2], command[3::2])) == {
-        "--episodes": "2", "--out": os.path.join(run_dir, "videos", "policy-1"), "--max-steps": "5",
-        "--width": "64", "--height": "48", "--stride": "1", "--gif-downsample": "2", "--seed": "0"}
+        "--episodes": "2", "--out": os.path.join(run_dir, "videos", "best-1"), "--max-steps": "5",
+        "--width": "64", "--height": "48", "--stride": "1", "--gif-downsample": "2", "--seed": "0",
+        "--policy": "best"}
+    assert (summary["policy"], summary["chunk"], summary["eval_return"]) == ("best", 1, 1.5)
     try:
         import imageio_ffmpeg  # noqa: F401
     except ImportError:
@@ -89,11 +92,14 @@ def test_render_from_the_policy_file_alone_matches_the_checkpoint(run_dir, tmp_p
     bare.mkdir()
     for name in ("config.json", POLICY_FILE):
         shutil.copy(os.path.join(run_dir, name), bare / name)
-    kwargs = dict(episodes=1, max_steps=4, width=32, height=24, stride=1, gif_downsample=1, log=lambda *_: None)
-    full = render.render_run(run_dir, out=str(tmp_path / "full.gif"), **kwargs)
-    alone = render.render_run(str(bare), out=str(tmp_path / "alone.gif"), **kwargs)
-    assert json.loads(Path(full[-1]).read_text())["episodes"] == json.loads(Path(alone[-1]).read_text())["episodes"]
+    kwargs = dict(episodes=1, max_steps=4, width=32, height=24, stride=1, gif_downsample=1)
+    full = render.render_run(run_dir, out=str(tmp_path / "full.gif"), policy="latest", log=lambda *_: None, **kwargs)
+    said = []  # the default, best, falls back to the latest policy where a run has no best file
+    alone = render.render_run(str(bare), out=str(tmp_path / "alone.gif"), log=said.append, **kwargs)
+    assert any("no policy_best.msgpack" in line for line in said), said
+    record = lambda paths: json.loads(Path(paths[-1]).read_text())  # noqa: E731
+    assert record(full)["episodes"] == record(alone)["episodes"] and record(alone)["policy"] == "latest"
     np.testing.assert_array_equal(iio.imread(full[0], index=None), iio.imread(alone[0], index=None))
     (bare / POLICY_FILE).unlink()
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        render.render_run(str(bare), **kwargs)
+        render.render_run(str(bare), log=lambda *_: None, **kwargs)

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 from qdrl_jax import networks, normalization, replay
 from qdrl_jax.config import Config
@@ -82,3 +83,50 @@ def test_update_matches_direct_equations():
     moved = sum(float(jnp.abs(a - b).sum()) for a, b in zip(jax.tree_util.tree_leaves(new_state.actor_params),
                                                            jax.tree_util.tree_leaves(state.actor_params)))
     assert moved > 1e-4  # the comparison is not vacuous
+
+
+@pytest.mark.parametrize("obs_dim,n_qubits,n_layers,encoder", [(6, 6, 2, False), (9, 5, 1, True), (7, 7, 3, False)],
+                         ids=["qubit-per-obs", "encoder", "three-layers"])
+def test_every_counted_quantum_actor_parameter_can_change_the_output(obs_dim, n_qubits, n_layers, encoder):
+    """The count (params.json) holds only parameters with a nonzero gradient for some input: the
+    final layer's RZ angles, which commute with the Z readout, are not in the circuit."""
+    from qdrl_jax import quantum
+
+    actor = networks.QuantumActor(2, n_qubits, n_layers, encoder)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (16, obs_dim))
+    params = actor.init(jax.random.PRNGKey(0), obs[:1])
+    c = jax.random.normal(jax.random.PRNGKey(2), (2, 2))
+
+    def out(p, o):
+        mean, log_std = actor.apply(p, o)
+        return jnp.sum(mean * c[0] + log_std * c[1])
+
+    grads = jax.vmap(jax.grad(out), in_axes=(None, 0))(params, obs)  # one gradient per input
+    for path, g in jax.tree_util.tree_leaves_with_path(grads):
+        assert np.all(np.max(np.abs(np.asarray(g)), axis=0) > 1e-7), jax.tree_util.keystr(path)
+    L, n = n_layers, n_qubits
+    counts = networks.count_params(params)
+    assert counts["circuit"] == L * n * 3 + n * 2 + L * n
+    assert counts["total"] == counts["circuit"] + n * 4 + 4 + (obs_dim * n + n if encoder else 0)
+    # What was dropped: in the simulators' circuit the final RZ angles get no gradient at all.
+    p = quantum.init_params(jax.random.PRNGKey(3), n, L)
+    x = jax.random.uniform(jax.random.PRNGKey(4), (16, n), minval=-1.0, maxval=1.0)
+    g = jax.grad(lambda t: jnp.sum(quantum.expvals(x, t, p["lam"]) * c[0, 0]))(p["theta"])
+    assert np.max(np.abs(np.asarray(g[L, :, 2]))) < 1e-5  # float32 rounding, where the others are O(1)
+    assert np.all(np.abs(np.asarray(g[L, :, :2])) > 1e-3)
+
+
+def test_params_saved_with_the_final_rz_angles_load_as_the_same_actor():
+    """Policy files written before the final RZ angles were dropped (theta [L+1, n, 3]) load
+    through upgrade_circuit_params as the same function, whatever those angles held."""
+    actor = networks.QuantumActor(2, 5, 2, False)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8, 5))
+    params = actor.init(jax.random.PRNGKey(0), obs[:1])
+    circuit = params["params"]["circuit"]
+    old_theta = np.asarray(networks.full_theta(circuit["theta"], circuit["theta_final"])).copy()
+    old_theta[-1, :, 2] = np.random.default_rng(0).uniform(0, 2 * np.pi, 5)  # any final RZ angles
+    old = {"params": {**params["params"], "circuit": {"theta": old_theta, "lam": np.asarray(circuit["lam"])}}}
+    upgraded = networks.upgrade_circuit_params(old)
+    assert jax.tree_util.tree_structure(upgraded) == jax.tree_util.tree_structure(params)
+    for got, want in zip(actor.apply(upgraded, obs), actor.apply(params, obs)):
+        np.testing.assert_allclose(got, want, atol=1e-6)

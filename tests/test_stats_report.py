@@ -90,6 +90,7 @@ def test_moving_average_is_the_trailing_mean():
 
 GIF_1X1 = (b"GIF89a\x01\x00\x01\x00\x80\x00\x00\x00\x00\x00\xff\xff\xff!\xf9\x04\x01\x00\x00\x00\x00,"
            b"\x00\x00\x00\x00\x01\x00\x01\x00\x00\x02\x02D\x01\x00;")
+COUNTED = {"classical": 73_484, "quantum": 386}  # walker2d: the quantum circuit 170, head 216
 PARAMS = {"classical": {"actor": {"mlp": 73484, "total": 73484}, "critic": {"mlp": 140290, "total": 140290}},
           "quantum": {"actor": {"circuit": 187, "head": 216, "total": 403}, "critic": {"mlp": 140290, "total": 140290}}}
 
@@ -154,7 +155,8 @@ def test_report_regenerates_table_and_figures(tmp_path):
         assert cells[3].startswith(f"{episodes:.0f} [") and cells[4].startswith(f"{avg:.1f} [")
         assert cells[5].startswith(f"{best:.1f} [")
         assert cells[6].startswith(f"{np.mean([r['eval'] for r in runs]):.1f} [")
-        assert cells[-2].startswith(f"{PARAMS[label]['actor']['total']:,} (")
+        # Counted from the config, not from a run's params.json (this fixture's holds the old count).
+        assert cells[-2].startswith(f"{COUNTED[label]:,} (")
         s = data[label]["avg_return"]
         per_seed = [r["avg_return"] for r in runs]
         assert s["values"] == pytest.approx(per_seed)

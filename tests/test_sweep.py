@@ -108,11 +108,19 @@ def test_members_equal_their_runs_alone(tmp_path):
                         leaves(restored.sac.actor_params) + leaves(restored.sac.critic_params)):
             np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6)
         assert float(restored.sac.hparams["actor_lr"]) == np.float32(m.config.actor_lr)
-        policy, env_steps, chunk = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, restored.sac))
-        assert (env_steps, chunk) == (int(restored.env_steps), CHUNKS)
+        policy, info = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, restored.sac))
+        assert (info["env_steps"], info["chunk"]) == (int(restored.env_steps), CHUNKS)
         for got, want in zip(leaves((policy.actor_params, policy.obs_stats)),
                              leaves((restored.sac.actor_params, restored.sac.obs_stats))):
             np.testing.assert_array_equal(got, want)
+        # policy_best.msgpack: the member's best evaluation, and the summary's three figures.
+        best_chunk = max(logged, key=logged.get)
+        _, best = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, restored.sac), "best")
+        assert best["chunk"] == best_chunk and best["eval_return"] == pytest.approx(logged[best_chunk], rel=1e-6)
+        member = next(s for s in summary["members"] if s["name"] == m.name)
+        assert member["best_eval_return"] == pytest.approx(max(logged.values()), rel=1e-6)
+        assert member["final_eval_return"] == pytest.approx(logged[CHUNKS], rel=1e-6)
+        assert member["last3_eval_return"] == pytest.approx(np.mean(list(logged.values())), rel=1e-6)
         finals[m.name] = np.concatenate([x.ravel() for x in leaves(state.sac.actor_params)])
 
     # The tolerance is far below what the swept learning rate changes.

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from qdrl_jax import cli, precision, train
-from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.checkpoint import BEST_POLICY_FILE, Checkpointer, load_policy
 from qdrl_jax.cli import build_parser, explicit_flags, run
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
@@ -60,6 +60,38 @@ def test_resume_is_bit_identical(tmp_path):
     assert rows("full") == rows("split")
     episodes = lambda d: (tmp_path / d / "episodes.csv").read_text()  # noqa: E731
     assert episodes("full") == episodes("split")
+
+
+def test_best_policy_is_the_best_evaluation_and_survives_resume(tmp_path):
+    """policy_best.msgpack holds the best-evaluated policy (evaluated again with its chunk's key,
+    it scores its logged return exactly); summary.json gives final, best and the last 3's mean;
+    a run stopped and resumed keeps the same best policy as one that never stopped."""
+    full = point(total_steps=8000, eval_every=1, eval_episodes=2, checkpoint_every=2, out=str(tmp_path / "full"))
+    run(full, log=lambda *_: None)
+    evals = [(r["chunk"], r["eval_return"]) for r in read_jsonl(str(tmp_path / "full" / "metrics.jsonl"))]
+    returns = [ret for _, ret in evals]
+    best_chunk, best_return = max(evals, key=lambda e: e[1])
+    assert best_chunk != evals[-1][0], evals  # the test needs a best that is not the final policy
+    trainer = make_train(full)
+    sac_like = jax.eval_shape(trainer.sac.init, jax.random.PRNGKey(0))
+    policy, info = load_policy(str(tmp_path / "full"), jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype),
+                                                                               sac_like), "best")
+    assert info["chunk"] == best_chunk and info["eval_return"] == pytest.approx(best_return, rel=1e-6)
+    k_eval = jax.random.split(jax.random.PRNGKey(full.seed))[1]
+    again = jax.jit(trainer.evaluate_policy)(policy, jax.random.fold_in(k_eval, best_chunk))
+    assert float(np.mean(again["return"])) == pytest.approx(best_return, rel=1e-6)
+    summary = json.loads((tmp_path / "full" / "summary.json").read_text())
+    assert summary["final_eval_return"] == pytest.approx(returns[-1], rel=1e-6)
+    assert summary["best_eval_return"] == pytest.approx(best_return, rel=1e-6)
+    assert summary["best_eval_env_steps"] == info["env_steps"]
+    assert summary["last3_eval_return"] == pytest.approx(np.mean(returns[-3:]), rel=1e-6)
+    assert summary["evaluations"] == len(returns)
+    # Stopped at the best chunk: the resumed run must not take a later, worse policy as its best.
+    half = dataclasses.replace(full, total_steps=info["env_steps"], out=str(tmp_path / "split"))
+    run(half, log=lambda *_: None)
+    assert cli.main(["--resume", "--out", str(tmp_path / "split"), "--total-steps", "8000"]) == 0
+    for name in (BEST_POLICY_FILE, "summary.json"):
+        assert (tmp_path / "split" / name).read_bytes() == (tmp_path / "full" / name).read_bytes(), name
 
 
 @pytest.mark.parametrize("quantum", [False, True], ids=["classical", "quantum"])

@@ -80,7 +80,7 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch):
     spec.loader.exec_module(eval_gymnasium)
     result = eval_gymnasium.evaluate_run(str(run_dir), episodes=2, mjx_episodes=2, seed=0)
     assert json.loads((run_dir / "gymnasium_eval.json").read_text()) == result
-    assert result["checkpoint_chunk"] == trainer.num_chunks
+    assert result["chunk"] == trainer.num_chunks and result["policy"] == "best"  # one evaluation, at the end
     assert result["logged_eval_return"] == pytest.approx(summary["eval_return"], rel=1e-6)
     for episode in result["gymnasium_episodes"]:
         assert 1 <= episode["length"] <= config.episode_length and np.isfinite(episode["return"])
@@ -91,11 +91,13 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch):
     bare.mkdir()
     for name in ("config.json", "metrics.jsonl", "policy.msgpack"):
         shutil.copy(run_dir / name, bare / name)
-    again = eval_gymnasium.evaluate_run(str(bare), episodes=2, mjx_episodes=0, seed=0)  # 0: no second MJX compile
-    for key in ("gymnasium_episodes", "checkpoint_chunk", "env_steps", "logged_eval_return"):
+    again = eval_gymnasium.evaluate_run(str(bare), episodes=2, mjx_episodes=0, seed=0,  # 0: no second MJX compile
+                                        which="latest")
+    for key in ("gymnasium_episodes", "chunk", "env_steps", "logged_eval_return"):
         assert again[key] == result[key]
-    # theta [L+1, n, 3] and lam [L, n] at n=17 (one qubit per walker2d observation), L=2.
-    assert counts["actor"]["circuit"] == 3 * 17 * 3 + 2 * 17
+    # theta [L, n, 3], the final RX RY [n, 2] and lam [L, n] at n=17 (one qubit per walker2d
+    # observation), L=2: the final RZ angles, which cannot change the output, are not there.
+    assert counts["actor"]["circuit"] == 2 * 17 * 3 + 17 * 2 + 2 * 17
     assert counts["actor"]["head"] == 17 * 12 + 12
     ckpt = Checkpointer(str(run_dir / "checkpoints"))
     assert max(ckpt.all_steps()) == trainer.num_chunks
@@ -104,8 +106,9 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch):
     assert rows[-1]["nonfinite_resets"] == config.num_envs  # each env poisoned once, each reset
     state = ckpt.restore(ckpt.latest_step(), jax.eval_shape(trainer.init, jax.random.PRNGKey(config.seed)))
     # policy.msgpack, the kB-sized export beside the logs, holds exactly the checkpoint's policy.
-    policy, env_steps, chunk = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, state.sac))
-    assert (env_steps, chunk) == (int(state.env_steps), trainer.num_chunks)
+    policy, info = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, state.sac))
+    assert (info["env_steps"], info["chunk"]) == (int(state.env_steps), trainer.num_chunks)
+    assert info["eval_return"] == pytest.approx(summary["eval_return"], rel=1e-6)
     for got, want in zip(jax.tree_util.tree_leaves((policy.actor_params, policy.obs_stats)),
                          jax.tree_util.tree_leaves((state.sac.actor_params, state.sac.obs_stats))):
         np.testing.assert_array_equal(got, want)
