@@ -28,6 +28,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax.checkpoint import restore_sac  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
+from qdrl_jax.flags import add_policy_flag  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 
 
@@ -107,8 +108,7 @@ def main(argv=None) -> int:
     parser.add_argument("--mjx-episodes", type=int, default=None,
                         help="fresh MJX evaluation episodes (default: --episodes; 0 to skip and use the logged one)")
     parser.add_argument("--seed", type=int, default=0, help="Gymnasium reset seeds are seed, seed+1, ...")
-    parser.add_argument("--policy", choices=("best", "latest"), default="best",
-                        help="best: the best-evaluated policy (default); latest: the latest checkpoint")
+    add_policy_flag(parser)
     args = parser.parse_args(argv)
     members = os.path.join(args.path, "members")
     run_dirs = [os.path.join(members, d) for d in sorted(os.listdir(members))] if os.path.isdir(members) else [args.path]

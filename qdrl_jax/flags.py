@@ -93,6 +93,12 @@ def add_runtime_flags(parser: argparse.ArgumentParser) -> None:
                              "$QDRL_JAX_CACHE or ~/.cache/qdrl_jax/jax, so an identical run starts faster)")
 
 
+def add_policy_flag(parser: argparse.ArgumentParser) -> None:
+    """--policy of the commands that read a trained policy (render, export, eval_gymnasium.py)."""
+    parser.add_argument("--policy", choices=("best", "latest"), default="best",
+                        help="best: the best-evaluated policy (policy_best.msgpack); latest: the latest checkpoint")
+
+
 def prepare_runtime(args) -> None:
     """Before anything compiles: the compilation cache, and one line where jax sees no GPU that
     the machine has."""

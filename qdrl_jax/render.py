@@ -278,7 +278,7 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, add_runtime_flags, prepare_runtime
+    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, prepare_runtime
 
     parser = Parser(prog="qdrl-render", description=__doc__.split("\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -286,8 +286,7 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=1, help="episodes, rendered back to back")
     parser.add_argument("--out", default=None,
                         help="output path stem (.mp4/.gif: only that format) [RUN_DIR/videos/<policy>-<chunk>]")
-    parser.add_argument("--policy", choices=("best", "latest"), default="best",
-                        help="best: the best-evaluated policy (policy_best.msgpack); latest: the latest checkpoint")
+    add_policy_flag(parser)
     parser.add_argument("--max-steps", type=int, default=None, help="steps per episode [config's episode_length]")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)

@@ -71,7 +71,7 @@ def test_code_holds_no_measurement_diary():
 
 def test_console_scripts_exist():
     scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
-    assert set(scripts) == {"qdrl-train", "qdrl-sweep", "qdrl-render"}
+    assert set(scripts) == {"qdrl-train", "qdrl-sweep", "qdrl-render", "qdrl-export"}
     for target in scripts.values():
         module, _, func = target.partition(":")
         assert callable(getattr(importlib.import_module(module), func)), target
