@@ -20,7 +20,7 @@ import numpy as np
 
 from qdrl_jax.networks import full_theta, upgrade_circuit_params
 
-ENTANGLERS = ("cz", "cnot")
+ENTANGLERS = ("cz", "cnot", "none")
 
 
 class Gate(NamedTuple):
@@ -48,7 +48,7 @@ def gates(n: int, L: int, entangler: str = "cz") -> list[Gate]:
             out += [Gate(r, (i,), f"theta[{l},{i},{k}]", f"var {l}", (l, i, k)) for k, r in enumerate(rotations)]
         if l == L:
             break
-        out += [Gate(entangler.upper(), edge, "", f"ring {l}") for edge in ring(n)]
+        out += [Gate(entangler.upper(), edge, "", f"ring {l}") for edge in (ring(n) if entangler != "none" else [])]
         out += [Gate("RX", (i,), f"lam[{l},{i}]*x[{i}]", f"enc {l}", (l, i)) for i in range(n)]
     return out
 
@@ -131,8 +131,11 @@ def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None) 
     counts = param_counts(n, L)
     ent = entangler.upper()
     pairs = ", ".join(f"{ent}({a},{b})" for a, b in ring(n)) or "none (1 qubit)"
+    if entangler == "none":
+        pairs = "none (no entangler: independent qubits)"
     text = [
-        f"Actor circuit: {n} qubit(s), {L} re-uploading layer(s), {ent} ring entangler",
+        f"Actor circuit: {n} qubit(s), {L} re-uploading layer(s), "
+        + ("no entangler" if entangler == "none" else f"{ent} ring entangler"),
         "",
         draw(n, L, entangler),
         "",

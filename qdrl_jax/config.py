@@ -29,6 +29,7 @@ class Config:
     n_qubits: int = _f(0, "0: one qubit per observation dim when obs_dim <= 32, else 17 with an encoder")
     n_layers: int = _f(2, "re-uploading layers L of the circuit")
     qubits_per_obs: bool = _f(False, "force n_qubits = obs_dim (e.g. 244 for humanoid), no encoder")
+    entangler: str = _f("cz", "the circuits' entangling ring: cz | none (independent qubits: the no-entanglement control)")
     circuit_method: str = _f("auto", "circuit simulator: auto | statevector | lightcone | heisenberg | heisenberg_fused")
     seed: int = _f(0, "random seed (params, envs, exploration)")
     # Budget. Env steps count transitions summed over all envs (brax's convention).

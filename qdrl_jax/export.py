@@ -42,15 +42,15 @@ def circuit_of(actor_params, obs_stats, obs) -> dict:
             "head_kernel": np.asarray(p["head"]["kernel"], np.float64), "head_bias": np.asarray(p["head"]["bias"], np.float64)}
 
 
-def to_qasm(theta, lam, x, fmt: str = "qasm3", header: str = "") -> str:
+def to_qasm(theta, lam, x, fmt: str = "qasm3", header: str = "", entangler: str = "cz") -> str:
     """OpenQASM text of the circuit with these angles: every gate of circuit_diagram.gates (the
-    actor's CZ ring), encoding angles lam[l, i] * x[i] evaluated, then Z measured on every qubit.
+    actor's ring), encoding angles lam[l, i] * x[i] evaluated, then Z measured on every qubit.
     Angles are written with repr, so they read back as the same float64."""
     L, n = np.shape(lam)
     lines = ["OPENQASM 3.0;", 'include "stdgates.inc";'] if fmt == "qasm3" else ["OPENQASM 2.0;", 'include "qelib1.inc";']
     lines += [f"// {line}" for line in header.splitlines()]
     lines += [f"qubit[{n}] q;", f"bit[{n}] c;"] if fmt == "qasm3" else [f"qreg q[{n}];", f"creg c[{n}];"]
-    for g in circuit_diagram.gates(n, L):
+    for g in circuit_diagram.gates(n, L, entangler):
         if g.param:
             angle = float(theta[g.index]) if len(g.index) == 3 else float(lam[g.index] * x[g.index[1]])
             lines.append(f"{g.name.lower()}({angle!r}) q[{g.wires[0]}];")
@@ -83,18 +83,19 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
     circuit = circuit_of(sac_state.actor_params, sac_state.obs_stats, obs)
     with _x64():  # the exact <Z_i> a QPU's estimates converge to
         expvals = np.asarray(quantum.expvals(jnp.asarray(circuit["x"]), jnp.asarray(circuit["theta"]),
-                                             jnp.asarray(circuit["lam"])), np.float64)
+                                             jnp.asarray(circuit["lam"]), entangler=config.entangler), np.float64)
     action = np.tanh(expvals @ circuit["head_kernel"] + circuit["head_bias"])[: env.action_size]
     L, n = circuit["lam"].shape
     stem = out or os.path.join(run_dir, "export", f"circuit-{info['policy']}-{info['chunk']}")
     os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
     header = (f"qdrl-jax {config.env} quantum actor, seed {config.seed}: {info['policy']} policy, chunk {info['chunk']} "
-              f"({info['env_steps']:,} env steps)\n{n} qubits, {L} re-uploading layers, CZ ring; the encoding "
+              f"({info['env_steps']:,} env steps)\n{n} qubits, {L} re-uploading layers, "
+              f"{'no entangler' if config.entangler == 'none' else 'CZ ring'}; the encoding "
               f"angles are those of the observation in {os.path.basename(stem)}.json")
     with open(stem + ".qasm", "w") as f:
-        f.write(to_qasm(circuit["theta"], circuit["lam"], circuit["x"], fmt, header))
+        f.write(to_qasm(circuit["theta"], circuit["lam"], circuit["x"], fmt, header, config.entangler))
     record = {"run": run_dir, "policy": info["policy"], "chunk": info["chunk"], "env_steps": info["env_steps"],
-              "format": fmt, "n_qubits": n, "n_layers": L, "observation": obs.tolist(),
+              "format": fmt, "n_qubits": n, "n_layers": L, "entangler": config.entangler, "observation": obs.tolist(),
               "circuit_input": circuit["x"].tolist(), "expvals": expvals.tolist(), "action": action.tolist(),
               "head": {"kernel": circuit["head_kernel"].tolist(), "bias": circuit["head_bias"].tolist(),
                        "action": f"tanh(expvals @ kernel + bias)[:{env.action_size}]"}}

@@ -39,6 +39,7 @@ class Circuit(nn.Module):
     n_qubits: int
     n_layers: int
     method: str = "auto"
+    entangler: str = "cz"
 
     @nn.compact
     def __call__(self, x):
@@ -46,7 +47,8 @@ class Circuit(nn.Module):
         theta = self.param("theta", lambda key: init(key)["theta"][:-1])
         theta_final = self.param("theta_final", lambda key: init(key)["theta"][-1, :, :2])
         lam = self.param("lam", lambda key: init(key)["lam"])
-        return quantum.expvals(jnp.tanh(x), full_theta(theta, theta_final), lam, method=self.method)
+        return quantum.expvals(jnp.tanh(x), full_theta(theta, theta_final), lam, method=self.method,
+                               entangler=self.entangler)
 
 
 def full_theta(theta, theta_final):
@@ -86,11 +88,12 @@ class QuantumActor(nn.Module):
     n_layers: int
     use_encoder: bool
     method: str = "auto"
+    entangler: str = "cz"
 
     @nn.compact
     def __call__(self, obs):
         x = nn.Dense(self.n_qubits, name="encoder")(obs) if self.use_encoder else obs
-        z = Circuit(self.n_qubits, self.n_layers, self.method, name="circuit")(x)
+        z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, name="circuit")(x)
         out = nn.Dense(2 * self.act_dim, name="head")(z)
         return jnp.split(out, 2, axis=-1)
 
@@ -109,11 +112,12 @@ class QuantumQ(nn.Module):
     n_qubits: int
     n_layers: int
     method: str = "auto"
+    entangler: str = "cz"
 
     @nn.compact
     def __call__(self, obs, action):
         x = nn.Dense(self.n_qubits, name="encoder")(jnp.concatenate([obs, action], -1))
-        z = Circuit(self.n_qubits, self.n_layers, self.method, name="circuit")(x)
+        z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, name="circuit")(x)
         return nn.Dense(1, name="head")(z)[..., 0]
 
 

@@ -68,12 +68,13 @@ def critic_qubits(config: Config, obs_dim: int, act_dim: int) -> int:
 def build_networks(config: Config, obs_dim: int, act_dim: int):
     if config.quantum:
         n_qubits, use_encoder = resolve_qubits(config, obs_dim)
-        actor = networks.QuantumActor(act_dim, n_qubits, config.n_layers, use_encoder, config.circuit_method)
+        actor = networks.QuantumActor(act_dim, n_qubits, config.n_layers, use_encoder, config.circuit_method,
+                                      config.entangler)
     else:
         actor = networks.ClassicalActor(act_dim, tuple(config.hidden))
     if config.quantum_critic:
         critic = networks.twin(networks.QuantumQ, n_qubits=critic_qubits(config, obs_dim, act_dim), n_layers=config.n_layers,
-                               method=config.circuit_method)
+                               method=config.circuit_method, entangler=config.entangler)
     else:
         critic = networks.twin(networks.ClassicalQ, hidden=tuple(config.hidden))
     return actor, critic

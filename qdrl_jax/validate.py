@@ -44,6 +44,8 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
         raise ConfigError(f"--hidden widths must be positive, got {config.hidden}")
     from qdrl_jax.quantum import METHODS
 
+    if config.entangler not in ("cz", "none"):
+        raise ConfigError(f"--entangler must be cz or none, got {config.entangler!r}")
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
     if config.mjx_step and config.env == "point":
@@ -74,7 +76,9 @@ def circuit_method(config: Config, n: int) -> str:
     """The simulator a circuit of n qubits runs: config.circuit_method, "auto" resolved here."""
     from qdrl_jax import quantum
 
-    return quantum.select_method(n, config.n_layers, "cz") if config.circuit_method == "auto" else config.circuit_method
+    if config.circuit_method == "auto":
+        return quantum.select_method(n, config.n_layers, config.entangler)
+    return config.circuit_method
 
 
 def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
@@ -87,6 +91,9 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
         if method.startswith("heisenberg"):
             from qdrl_jax.quantum.heisenberg import MAX_LAYERS, supports
 
+            if config.entangler != "cz":
+                raise ConfigError(f"--circuit-method {method} is the closed form of the CZ ring; with "
+                                  f"--entangler {config.entangler} use lightcone (or auto)")
             if not supports(n, config.n_layers):
                 raise ConfigError(f"--circuit-method {method} needs 1 <= --n-layers <= {MAX_LAYERS} and "
                                   f"2 * n_layers + 1 <= qubits (got {config.n_layers} layers, {n} qubits); "

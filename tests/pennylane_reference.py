@@ -22,7 +22,7 @@ x64 = functools.partial(jax.experimental.enable_x64 if _enable_x64 is None else 
 
 @functools.lru_cache(maxsize=None)
 def pl_circuit(n, L, entangler="cz"):
-    gate = {"cz": qml.CZ, "cnot": qml.CNOT}[entangler]
+    gate = {"cz": qml.CZ, "cnot": qml.CNOT, "none": None}[entangler]
 
     @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
     def circuit(theta, lam, x):  # one sample: default.qubit's broadcasting breaks at 12 wires
@@ -32,7 +32,7 @@ def pl_circuit(n, L, entangler="cz"):
 
         for layer in range(L):
             variational(theta[layer])
-            for a, b in ring_edges(n):
+            for a, b in ring_edges(n) if gate else []:
                 gate(wires=[a, b])
             for q in range(n):
                 qml.RX(lam[layer, q] * x[q], wires=q)

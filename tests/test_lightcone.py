@@ -105,6 +105,20 @@ def test_244_qubits_gradient_support_is_the_window():
     assert np.all(jx[dist >= L] == 0) and np.all(jx[dist < L] != 0)
 
 
+@pytest.mark.parametrize("n,L", [(2, 1), (5, 2), (6, 3)])
+def test_no_entangler_matches_pennylane_and_the_statevector(n, L):
+    """entangler "none", the no-entanglement control: n independent qubits, through the light cone
+    (each cone one qubit) and the state vector, against PennyLane without the ring."""
+    theta, lam, x, c = random_inputs(n, L)
+    want = pl_values(theta, lam, x, "none")
+    for method in ("lightcone", "statevector", "auto"):
+        np.testing.assert_allclose(ours(theta, lam, x, method=method, entangler="none"), want, atol=1e-5)
+    for g, r in zip(our_grads(theta, lam, x, c, method="lightcone", entangler="none"), pl_grads(theta, lam, x, c, "none")):
+        np.testing.assert_allclose(g, r, atol=1e-4)
+    with pytest.raises(ValueError, match="CZ"):
+        ours(theta, lam, x, method="heisenberg", entangler="none")
+
+
 def test_cnot_is_rejected_and_auto_selection():
     t, l, x = jnp.zeros((3, 9, 3)), jnp.zeros((2, 9)), jnp.zeros((1, 9))
     with pytest.raises(ValueError, match="CZ"):
@@ -117,6 +131,7 @@ def test_cnot_is_rejected_and_auto_selection():
         assert Q.select_method(17, 3, "cz", backend) == "lightcone"  # no closed form beyond 2 layers
         assert Q.select_method(5, 2, "cz", backend) == "statevector"  # 2L+1 = n: one full state is cheaper
         assert Q.select_method(17, 2, "cnot", backend) == "statevector"
+        assert Q.select_method(17, 2, "none", backend) == "lightcone"  # no ring: each cone one qubit
         assert Q.select_method(30, 15, "cz", backend) == "statevector"  # too big: expvals raises, not select
     assert Q.select_method(17, 2, "cz", "cpu") == "heisenberg"
     assert Q.select_method(17, 2, "cz", "gpu") == "heisenberg_fused"  # both measured fastest, exact there

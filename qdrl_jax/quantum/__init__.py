@@ -13,7 +13,8 @@ method: "statevector" (fused full state, n <= MAX_STATEVECTOR_QUBITS; the refere
 (the same light cone in closed form: Z_i pulled back as Pauli strings, real elementwise arithmetic
 fused by XLA; CZ only, 1 <= L <= 2, 2L+1 <= n), "heisenberg_fused" (the same closed form as one
 Pallas kernel forward and one backward, for GPUs) or "auto" (select_method).
-entangler: "cz" or "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)).
+entangler: "cz", "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)) or
+"none" (no ring: n independent qubits, the no-entanglement control; statevector and lightcone).
 """
 
 import functools
@@ -29,7 +30,7 @@ from .statevector import MAX_STATEVECTOR_QUBITS, statevector_bytes
 # amplitudes per sample; the bound only guards against absurd configs.
 MAX_QUBITS = 1024
 METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_fused")
-ENTANGLERS = ("cz", "cnot")
+ENTANGLERS = ("cz", "cnot", "none")
 # Methods that run as Pallas kernels: opaque custom calls on a GPU, which XLA cannot partition.
 PALLAS_METHODS = frozenset({"heisenberg_fused"})
 _IMPLS = {"statevector": statevector.expvals, "lightcone": lightcone.expvals, "heisenberg": heisenberg.expvals,
@@ -47,10 +48,13 @@ AUTO_CLOSED_FORM = {"cpu": "heisenberg", "gpu": "heisenberg_fused"}
 def select_method(n, L, entangler="cz", backend=None):
     """What method "auto" resolves to on `backend` (default: jax's): with a CZ ring and 2L+1 < n
     (every cone a strict sub-window of the ring) the backend's closed form where it has one and
-    L <= 2, else "lightcone"; otherwise "statevector". It does not check size limits
-    (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals raises on those."""
+    L <= 2, else "lightcone"; without a ring "lightcone" (each cone one qubit); otherwise
+    "statevector". It does not check size limits (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals
+    raises on those."""
     if entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
+    if entangler == "none":
+        return "lightcone"
     if entangler != "cz" or 2 * L + 1 >= n:
         return "statevector"
     closed_form = AUTO_CLOSED_FORM.get(backend or jax.default_backend())

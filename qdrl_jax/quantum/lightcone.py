@@ -89,6 +89,8 @@ def _apply_group(psi, w, lo, mats):
 
 def expvals(x, theta, lam, *, entangler="cz", group=DEFAULT_GROUP):
     """<Z_i> for x [B, n] (flat batch) by light-cone simulation."""
+    if entangler == "none":
+        return _independent_qubits(x, theta, lam)
     if entangler != "cz":
         raise ValueError(f"light-cone simulation needs the diagonal CZ ring (got entangler={entangler!r}): "
                          "a CNOT ring is not diagonal, so Z_i's cone is not a bounded window; "
@@ -119,3 +121,15 @@ def expvals(x, theta, lam, *, entangler="cz", group=DEFAULT_GROUP):
     p = jnp.real(psi) ** 2 + jnp.imag(psi) ** 2
     z = (p * _signs(w, [(c, c)])).sum(0)  # (-1)^(bit_c & bit_c) is the Z eigenvalue
     return jnp.broadcast_to(z, (x.shape[0], n)).astype(rdt)  # L=0 has no x dependence
+
+
+def _independent_qubits(x, theta, lam):
+    """Without a ring every cone is its own qubit: <Z_i> of V_0|0> then U_1..U_L, one 2-vector each."""
+    rdt, cdt = real_and_complex_dtypes(x, theta, lam)
+    x, theta, lam = x.astype(rdt), theta.astype(rdt), lam.astype(rdt)
+    v0, F = fused_layers(x, theta, lam, cdt)  # [n, 2], [B, L, n, 2, 2]
+    psi = jnp.broadcast_to(v0, (x.shape[0],) + v0.shape)  # [B, n, 2]
+    for layer in range(lam.shape[0]):
+        psi = (F[:, layer] * psi[..., None, :]).sum(-1)  # elementwise: no matmul precision at play
+    p = jnp.real(psi) ** 2 + jnp.imag(psi) ** 2
+    return (p[..., 0] - p[..., 1]).astype(rdt)

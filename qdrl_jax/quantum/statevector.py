@@ -242,9 +242,9 @@ def expvals(x, theta, lam, *, entangler="cz", chunk=DEFAULT_CHUNK, remat=None):
     if entangler == "cz":
         psi = _first_chunk_cz(v0, Ms[0], n, len(ops[0][1]))
         ops, Ms = ops[1:], Ms[1:]
-    else:
-        psi0 = _kron_vec([v0[q] for q in range(n)])[_cnot_ring_gather(n)]
-        psi = jnp.broadcast_to(psi0, (B, 2**n))
+    else:  # the CNOT ring's first ring is a permutation; no ring ("none") leaves the product state
+        psi0 = _kron_vec([v0[q] for q in range(n)])
+        psi = jnp.broadcast_to(psi0[_cnot_ring_gather(n)] if entangler == "cnot" else psi0, (B, 2**n))
     if remat is None:
         remat = _residual_bytes(B, n, len(Ms), jnp.dtype(cdt).itemsize) > REMAT_BYTES
     if remat:
