@@ -126,7 +126,7 @@ def _render_column(col: list[Gate], n: int) -> list[str]:
     return cells
 
 
-def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None) -> str:
+def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None, readout: str = "z") -> str:
     """Drawing, gate order, parameter counts and (when given) the parameter values."""
     counts = param_counts(n, L)
     ent = entangler.upper()
@@ -143,7 +143,8 @@ def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None) 
         f"  for l in 0..{L - 1}: RX(theta[l,i,0]) RY(theta[l,i,1]) RZ(theta[l,i,2]) on every qubit i;",
         f"                  ring {pairs};",
         "                  RX(lam[l,i] * x_i) on every qubit i",
-        f"  then RX(theta[{L},i,0]) RY(theta[{L},i,1]) on every qubit; read out <Z_i> on every qubit",
+        f"  then RX(theta[{L},i,0]) RY(theta[{L},i,1]) on every qubit; read out <Z_i> on every qubit"
+        + (" and <Z_i Z_i+1> around the ring" if readout == "zz" else ""),
         "  (an RZ there would commute with the readout: it is not part of the circuit).",
         "  x = tanh(normalised observation) (or tanh(encoder(observation)) with an encoder).",
         "  RX(a) = exp(-i a X / 2) (PennyLane's convention); *-* is CZ, @-X is CNOT (control @).",
@@ -178,14 +179,14 @@ def find_circuit_params(tree) -> dict | None:
 
 
 def write_circuit_diagram(run_dir: str, n_qubits: int, n_layers: int, params=None,
-                          entangler: str = "cz") -> str:
+                          entangler: str = "cz", readout: str = "z") -> str:
     """Writes RUN_DIR/circuit.txt; `params` may be {"theta", "lam"} or a whole params tree."""
     if params is not None:
         params = find_circuit_params(params)
     path = os.path.join(run_dir, "circuit.txt")
     os.makedirs(run_dir, exist_ok=True)
     with open(path, "w") as f:
-        f.write(describe(n_qubits, n_layers, entangler, params))
+        f.write(describe(n_qubits, n_layers, entangler, params, readout))
     return path
 
 

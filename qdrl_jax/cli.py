@@ -189,7 +189,7 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
 
                 n_qubits = resolve_qubits(config, trainer.env.observation_size)[0]
                 write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params,
-                                      entangler=config.entangler)
+                                      entangler=config.entangler, readout=config.readout)
         log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
         if config.quantum or config.quantum_critic:  # "auto" depends on the backend: say what runs
             log("circuit simulator: " + circuit_methods(config))

@@ -6,9 +6,10 @@
 The circuit is the actor's (circuit_diagram.gates) with the trained angles of the run's policy
 (best by default) and the data-encoding angles RX(lam * x) of one observation, x = tanh of the
 observation normalised with the run's statistics (through the linear encoder where the actor has
-one), then Z measured on every qubit. A QPU estimates <Z_i> from its bit strings; the linear head
-in the .json beside the .qasm maps them to the action, tanh(head(<Z>))[:act_dim]. The .json also
-holds this simulator's exact <Z_i> and action for that observation, to check a QPU's run against.
+one), then Z measured on every qubit. A QPU estimates <Z_i> (with readout zz also <Z_i Z_i+1>)
+from its bit strings; the linear head in the .json beside the .qasm maps them to the action,
+tanh(head(expvals))[:act_dim]. The .json also holds this simulator's exact expectations and
+action for that observation, to check a QPU's run against.
 """
 
 from __future__ import annotations
@@ -83,7 +84,8 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
     circuit = circuit_of(sac_state.actor_params, sac_state.obs_stats, obs)
     with _x64():  # the exact <Z_i> a QPU's estimates converge to
         expvals = np.asarray(quantum.expvals(jnp.asarray(circuit["x"]), jnp.asarray(circuit["theta"]),
-                                             jnp.asarray(circuit["lam"]), entangler=config.entangler), np.float64)
+                                             jnp.asarray(circuit["lam"]), entangler=config.entangler,
+                                             readout=config.readout), np.float64)
     action = np.tanh(expvals @ circuit["head_kernel"] + circuit["head_bias"])[: env.action_size]
     L, n = circuit["lam"].shape
     stem = out or os.path.join(run_dir, "export", f"circuit-{info['policy']}-{info['chunk']}")
@@ -95,7 +97,8 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
     with open(stem + ".qasm", "w") as f:
         f.write(to_qasm(circuit["theta"], circuit["lam"], circuit["x"], fmt, header, config.entangler))
     record = {"run": run_dir, "policy": info["policy"], "chunk": info["chunk"], "env_steps": info["env_steps"],
-              "format": fmt, "n_qubits": n, "n_layers": L, "entangler": config.entangler, "observation": obs.tolist(),
+              "format": fmt, "n_qubits": n, "n_layers": L, "entangler": config.entangler, "readout": config.readout,
+              "observation": obs.tolist(),
               "circuit_input": circuit["x"].tolist(), "expvals": expvals.tolist(), "action": action.tolist(),
               "head": {"kernel": circuit["head_kernel"].tolist(), "bias": circuit["head_bias"].tolist(),
                        "action": f"tanh(expvals @ kernel + bias)[:{env.action_size}]"}}

@@ -40,6 +40,7 @@ class Circuit(nn.Module):
     n_layers: int
     method: str = "auto"
     entangler: str = "cz"
+    readout: str = "z"  # "zz": <Z_i Z_i+1> around the ring after the n <Z_i>
 
     @nn.compact
     def __call__(self, x):
@@ -48,7 +49,7 @@ class Circuit(nn.Module):
         theta_final = self.param("theta_final", lambda key: init(key)["theta"][-1, :, :2])
         lam = self.param("lam", lambda key: init(key)["lam"])
         return quantum.expvals(jnp.tanh(x), full_theta(theta, theta_final), lam, method=self.method,
-                               entangler=self.entangler)
+                               entangler=self.entangler, readout=self.readout)
 
 
 def full_theta(theta, theta_final):
@@ -89,11 +90,12 @@ class QuantumActor(nn.Module):
     use_encoder: bool
     method: str = "auto"
     entangler: str = "cz"
+    readout: str = "z"
 
     @nn.compact
     def __call__(self, obs):
         x = nn.Dense(self.n_qubits, name="encoder")(obs) if self.use_encoder else obs
-        z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, name="circuit")(x)
+        z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, self.readout, name="circuit")(x)
         out = nn.Dense(2 * self.act_dim, name="head")(z)
         return jnp.split(out, 2, axis=-1)
 
@@ -113,11 +115,12 @@ class QuantumQ(nn.Module):
     n_layers: int
     method: str = "auto"
     entangler: str = "cz"
+    readout: str = "z"
 
     @nn.compact
     def __call__(self, obs, action):
         x = nn.Dense(self.n_qubits, name="encoder")(jnp.concatenate([obs, action], -1))
-        z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, name="circuit")(x)
+        z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, self.readout, name="circuit")(x)
         return nn.Dense(1, name="head")(z)[..., 0]
 
 

@@ -69,12 +69,12 @@ def build_networks(config: Config, obs_dim: int, act_dim: int):
     if config.quantum:
         n_qubits, use_encoder = resolve_qubits(config, obs_dim)
         actor = networks.QuantumActor(act_dim, n_qubits, config.n_layers, use_encoder, config.circuit_method,
-                                      config.entangler)
+                                      config.entangler, config.readout)
     else:
         actor = networks.ClassicalActor(act_dim, tuple(config.hidden))
     if config.quantum_critic:
         critic = networks.twin(networks.QuantumQ, n_qubits=critic_qubits(config, obs_dim, act_dim), n_layers=config.n_layers,
-                               method=config.circuit_method, entangler=config.entangler)
+                               method=config.circuit_method, entangler=config.entangler, readout=config.readout)
     else:
         critic = networks.twin(networks.ClassicalQ, hidden=tuple(config.hidden))
     return actor, critic

@@ -46,6 +46,8 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
 
     if config.entangler not in ("cz", "none"):
         raise ConfigError(f"--entangler must be cz or none, got {config.entangler!r}")
+    if config.readout not in ("z", "zz"):
+        raise ConfigError(f"--readout must be z or zz, got {config.readout!r}")
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
     if config.mjx_step and config.env == "point":
@@ -77,7 +79,7 @@ def circuit_method(config: Config, n: int) -> str:
     from qdrl_jax import quantum
 
     if config.circuit_method == "auto":
-        return quantum.select_method(n, config.n_layers, config.entangler)
+        return quantum.select_method(n, config.n_layers, config.entangler, readout=config.readout)
     return config.circuit_method
 
 
@@ -94,6 +96,9 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
             if config.entangler != "cz":
                 raise ConfigError(f"--circuit-method {method} is the closed form of the CZ ring; with "
                                   f"--entangler {config.entangler} use lightcone (or auto)")
+            if config.readout != "z":
+                raise ConfigError(f"--circuit-method {method} reads <Z_i> only; with --readout {config.readout} "
+                                  "use lightcone (or auto)")
             if not supports(n, config.n_layers):
                 raise ConfigError(f"--circuit-method {method} needs 1 <= --n-layers <= {MAX_LAYERS} and "
                                   f"2 * n_layers + 1 <= qubits (got {config.n_layers} layers, {n} qubits); "

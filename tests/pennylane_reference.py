@@ -21,7 +21,7 @@ x64 = functools.partial(jax.experimental.enable_x64 if _enable_x64 is None else 
 
 
 @functools.lru_cache(maxsize=None)
-def pl_circuit(n, L, entangler="cz"):
+def pl_circuit(n, L, entangler="cz", readout="z"):
     gate = {"cz": qml.CZ, "cnot": qml.CNOT, "none": None}[entangler]
 
     @qml.qnode(qml.device("default.qubit", wires=n), interface="autograd")
@@ -37,19 +37,20 @@ def pl_circuit(n, L, entangler="cz"):
             for q in range(n):
                 qml.RX(lam[layer, q] * x[q], wires=q)
         variational(theta[L])
-        return [qml.expval(qml.PauliZ(q)) for q in range(n)]
+        singles = [qml.expval(qml.PauliZ(q)) for q in range(n)]
+        return singles + ([qml.expval(qml.PauliZ(a) @ qml.PauliZ(b)) for a, b in ring_edges(n)] if readout == "zz" else [])
 
     return circuit
 
 
-def pl_values(theta, lam, x, entangler="cz"):
-    circ = pl_circuit(x.shape[-1], lam.shape[0], entangler)
+def pl_values(theta, lam, x, entangler="cz", readout="z"):
+    circ = pl_circuit(x.shape[-1], lam.shape[0], entangler, readout)
     return np.array([np.stack(circ(pnp.array(theta), pnp.array(lam), pnp.array(xb))) for xb in x])
 
 
-def pl_grads(theta, lam, x, c, entangler="cz"):
-    """Gradients of sum_{b,i} c_i <Z_i>(x_b) w.r.t. (theta, lam, x)."""
-    circ = pl_circuit(x.shape[-1], lam.shape[0], entangler)
+def pl_grads(theta, lam, x, c, entangler="cz", readout="z"):
+    """Gradients of sum_{b,i} c_i <O_i>(x_b) w.r.t. (theta, lam, x), O the readout's observables."""
+    circ = pl_circuit(x.shape[-1], lam.shape[0], entangler, readout)
     cost = lambda t, l, xx: sum(pnp.sum(pnp.stack(circ(t, l, xx[b])) * c) for b in range(len(x)))
     args = [pnp.array(a, requires_grad=True) for a in (theta, lam, x)]
     return [np.asarray(g) for g in qml.grad(cost, argnums=[0, 1, 2])(*args)]

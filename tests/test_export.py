@@ -47,8 +47,8 @@ def pennylane_expvals(qasm: str, n: int) -> np.ndarray:
     return np.array(circuit(), np.float64)
 
 
-@pytest.mark.parametrize("overrides", [{}, {"n_qubits": 3}, {"entangler": "none"}],
-                         ids=["qubit-per-obs", "encoder", "no-entangler"])
+@pytest.mark.parametrize("overrides", [{}, {"n_qubits": 3}, {"entangler": "none"}, {"readout": "zz"}],
+                         ids=["qubit-per-obs", "encoder", "no-entangler", "pair-readout"])
 def test_qasm_read_back_by_pennylane_gives_our_expvals(tmp_path, overrides):
     sac, state = quantum_run(tmp_path / "run", **overrides)
     qasm_path, json_path = export.export_run(str(tmp_path / "run"), obs=OBS, log=lambda *_: None)
@@ -59,7 +59,8 @@ def test_qasm_read_back_by_pennylane_gives_our_expvals(tmp_path, overrides):
     n, L = record["n_qubits"], record["n_layers"]
     rings = 0 if overrides.get("entangler") == "none" else L * n  # a ring of n CZs per layer
     assert qasm.count("\nrz(") == L * n and qasm.count("\ncz ") == rings  # and no final RZ
-    np.testing.assert_allclose(pennylane_expvals(qasm, n), record["expvals"], atol=1e-6)
+    assert len(record["expvals"]) == (2 * n if overrides.get("readout") == "zz" else n)
+    np.testing.assert_allclose(pennylane_expvals(qasm, n), record["expvals"][:n], atol=1e-6)
     # The record's action is the policy's, through the head it lists.
     want = np.asarray(sac.deterministic_policy(state, np.asarray([OBS], np.float32))[0])
     np.testing.assert_allclose(record["action"], want, atol=1e-5)

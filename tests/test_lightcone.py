@@ -119,6 +119,25 @@ def test_no_entangler_matches_pennylane_and_the_statevector(n, L):
         ours(theta, lam, x, method="heisenberg", entangler="none")
 
 
+@pytest.mark.parametrize("n,L,entangler", [(7, 2, "cz"), (6, 2, "cz"), (8, 3, "cz"), (5, 2, "cz"), (3, 1, "cz"),
+                                         (5, 2, "none")])
+def test_pair_readout_matches_pennylane(n, L, entangler):
+    """readout "zz": <Z_i> then <Z_i Z_i+1> around the ring, from pair cones 2L+2 wide (the whole
+    ring at n = 2L+2, the state vector beyond), against PennyLane's Z@Z expectations."""
+    theta, lam, x, _ = random_inputs(n, L)
+    c = np.random.default_rng(n + L).normal(size=Q.readout_size(n, "zz"))
+    want = pl_values(theta, lam, x, entangler, "zz")
+    assert want.shape == (x.shape[0], 2 * n)
+    for method in ("lightcone", "statevector", "auto"):
+        np.testing.assert_allclose(ours(theta, lam, x, method=method, entangler=entangler, readout="zz"), want,
+                                   atol=1e-5)
+    for g, r in zip(our_grads(theta, lam, x, c, method="lightcone", entangler=entangler, readout="zz"),
+                    pl_grads(theta, lam, x, c, entangler, "zz")):
+        np.testing.assert_allclose(g, r, atol=1e-4)
+    with pytest.raises(ValueError, match="reads <Z_i> only"):
+        ours(theta, lam, x, method="heisenberg", readout="zz")
+
+
 def test_cnot_is_rejected_and_auto_selection():
     t, l, x = jnp.zeros((3, 9, 3)), jnp.zeros((2, 9)), jnp.zeros((1, 9))
     with pytest.raises(ValueError, match="CZ"):
@@ -132,6 +151,7 @@ def test_cnot_is_rejected_and_auto_selection():
         assert Q.select_method(5, 2, "cz", backend) == "statevector"  # 2L+1 = n: one full state is cheaper
         assert Q.select_method(17, 2, "cnot", backend) == "statevector"
         assert Q.select_method(17, 2, "none", backend) == "lightcone"  # no ring: each cone one qubit
+        assert Q.select_method(17, 2, "cz", backend, readout="zz") == "lightcone"  # closed forms read Z only
         assert Q.select_method(30, 15, "cz", backend) == "statevector"  # too big: expvals raises, not select
     assert Q.select_method(17, 2, "cz", "cpu") == "heisenberg"
     assert Q.select_method(17, 2, "cz", "gpu") == "heisenberg_fused"  # both measured fastest, exact there

@@ -57,6 +57,8 @@ def assert_same_state(a, b):
     (["--env", "point", "--quantum", "--circuit-method", "lightcone_kernel"], "--circuit-method must be one of"),
     (["--env", "point", "--mjx-step"], "the point env has no MJX"),
     (["--env", "point", "--quantum", "--entangler", "cnot"], "--entangler must be cz or none"),
+    (["--env", "point", "--quantum", "--readout", "x"], "--readout must be z or zz"),
+    (["--env", "point", "--quantum", "--readout", "zz", "--circuit-method", "heisenberg"], "reads <Z_i> only"),
     (["--env", "point", "--quantum", "--entangler", "none", "--circuit-method", "heisenberg"], "closed form of the CZ ring"),
     (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be positive"),  # a negative value, not a flag
     (["--env", "point", "--critic-lr", "nan"], "--critic-lr must be positive"),

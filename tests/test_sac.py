@@ -85,14 +85,15 @@ def test_update_matches_direct_equations():
     assert moved > 1e-4  # the comparison is not vacuous
 
 
-@pytest.mark.parametrize("obs_dim,n_qubits,n_layers,encoder", [(6, 6, 2, False), (9, 5, 1, True), (7, 7, 3, False)],
-                         ids=["qubit-per-obs", "encoder", "three-layers"])
-def test_every_counted_quantum_actor_parameter_can_change_the_output(obs_dim, n_qubits, n_layers, encoder):
+@pytest.mark.parametrize("obs_dim,n_qubits,n_layers,encoder,readout", [
+    (6, 6, 2, False, "z"), (9, 5, 1, True, "z"), (7, 7, 3, False, "z"), (6, 6, 2, False, "zz")],
+    ids=["qubit-per-obs", "encoder", "three-layers", "pair-readout"])
+def test_every_counted_quantum_actor_parameter_can_change_the_output(obs_dim, n_qubits, n_layers, encoder, readout):
     """The count (params.json) holds only parameters with a nonzero gradient for some input: the
     final layer's RZ angles, which commute with the Z readout, are not in the circuit."""
     from qdrl_jax import quantum
 
-    actor = networks.QuantumActor(2, n_qubits, n_layers, encoder)
+    actor = networks.QuantumActor(2, n_qubits, n_layers, encoder, readout=readout)
     obs = jax.random.normal(jax.random.PRNGKey(1), (16, obs_dim))
     params = actor.init(jax.random.PRNGKey(0), obs[:1])
     c = jax.random.normal(jax.random.PRNGKey(2), (2, 2))
@@ -107,7 +108,8 @@ def test_every_counted_quantum_actor_parameter_can_change_the_output(obs_dim, n_
     L, n = n_layers, n_qubits
     counts = networks.count_params(params)
     assert counts["circuit"] == L * n * 3 + n * 2 + L * n
-    assert counts["total"] == counts["circuit"] + n * 4 + 4 + (obs_dim * n + n if encoder else 0)
+    head_inputs = quantum.readout_size(n, readout)
+    assert counts["total"] == counts["circuit"] + head_inputs * 4 + 4 + (obs_dim * n + n if encoder else 0)
     # What was dropped: in the simulators' circuit the final RZ angles get no gradient at all.
     p = quantum.init_params(jax.random.PRNGKey(3), n, L)
     x = jax.random.uniform(jax.random.PRNGKey(4), (16, n), minval=-1.0, maxval=1.0)

@@ -4,7 +4,7 @@ Circuit on n qubits, L layers, input x in R^n: for l = 0..L-1: RX, RY, RZ(theta[
 every qubit; CZ(i, i+1 mod n) ring (n=2: one CZ, n=1: none); RX(lam[l, i] * x_i). Then a
 final RX, RY, RZ(theta[L]) layer and readout <Z_i> for all i. theta: [L+1, n, 3], lam: [L, n].
 
-    expvals(x, theta, lam, *, method="auto", entangler="cz") -> [..., n]
+    expvals(x, theta, lam, *, method="auto", entangler="cz", readout="z") -> [..., n] (or [..., n + pairs])
 
 x may have any leading batch shape (or none). float32 in -> float32 out (complex64 inside);
 with jax x64 enabled, float64 inputs compute in complex128. jit/vmap/grad-able in all args.
@@ -15,6 +15,8 @@ fused by XLA; CZ only, 1 <= L <= 2, 2L+1 <= n), "heisenberg_fused" (the same clo
 Pallas kernel forward and one backward, for GPUs) or "auto" (select_method).
 entangler: "cz", "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one CNOT(0, 1)) or
 "none" (no ring: n independent qubits, the no-entanglement control; statevector and lightcone).
+readout: "z" (<Z_i>) or "zz" (<Z_i>, then <Z_a Z_b> for the ring's pairs (a, b) = (i, i+1 mod n):
+readout_size(n, "zz") values; statevector and lightcone).
 """
 
 import functools
@@ -31,12 +33,13 @@ from .statevector import MAX_STATEVECTOR_QUBITS, statevector_bytes
 MAX_QUBITS = 1024
 METHODS = ("auto", "statevector", "lightcone", "heisenberg", "heisenberg_fused")
 ENTANGLERS = ("cz", "cnot", "none")
+READOUTS = ("z", "zz")
 # Methods that run as Pallas kernels: opaque custom calls on a GPU, which XLA cannot partition.
 PALLAS_METHODS = frozenset({"heisenberg_fused"})
 _IMPLS = {"statevector": statevector.expvals, "lightcone": lightcone.expvals, "heisenberg": heisenberg.expvals,
           "heisenberg_fused": heisenberg_fused.expvals}
 
-__all__ = ["expvals", "select_method", "METHODS", "AUTO_CLOSED_FORM", "PALLAS_METHODS", "param_shapes",
+__all__ = ["expvals", "select_method", "readout_size", "METHODS", "READOUTS", "AUTO_CLOSED_FORM", "PALLAS_METHODS", "param_shapes",
            "init_params", "statevector_bytes", "MAX_STATEVECTOR_QUBITS", "MAX_QUBITS"]
 
 
@@ -45,11 +48,19 @@ __all__ = ["expvals", "select_method", "METHODS", "AUTO_CLOSED_FORM", "PALLAS_ME
 AUTO_CLOSED_FORM = {"cpu": "heisenberg", "gpu": "heisenberg_fused"}
 
 
-def select_method(n, L, entangler="cz", backend=None):
+def readout_size(n, readout="z"):
+    """How many values expvals returns per sample: n, plus the ring's pairs for "zz"."""
+    from .gates import ring_edges
+
+    return n + (len(ring_edges(n)) if readout == "zz" else 0)
+
+
+def select_method(n, L, entangler="cz", backend=None, readout="z"):
     """What method "auto" resolves to on `backend` (default: jax's): with a CZ ring and 2L+1 < n
     (every cone a strict sub-window of the ring) the backend's closed form where it has one and
     L <= 2, else "lightcone"; without a ring "lightcone" (each cone one qubit); otherwise
-    "statevector". It does not check size limits (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals
+    "statevector". The closed forms read <Z_i> only: readout "zz" gets the light cone where they
+    would run. It does not check size limits (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals
     raises on those."""
     if entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
@@ -57,6 +68,8 @@ def select_method(n, L, entangler="cz", backend=None):
         return "lightcone"
     if entangler != "cz" or 2 * L + 1 >= n:
         return "statevector"
+    if readout == "zz":
+        return "lightcone"
     closed_form = AUTO_CLOSED_FORM.get(backend or jax.default_backend())
     return closed_form if closed_form and heisenberg.supports(n, L) else "lightcone"
 
@@ -75,8 +88,8 @@ def init_params(rng, n, L):
 
 # jitted so that direct (eager) calls run as one compiled program instead of ~100 dispatches;
 # under an outer jit/vmap/grad it is simply inlined.
-@functools.partial(jax.jit, static_argnames=("method", "entangler"))
-def expvals(x, theta, lam, *, method="auto", entangler="cz"):
+@functools.partial(jax.jit, static_argnames=("method", "entangler", "readout"))
+def expvals(x, theta, lam, *, method="auto", entangler="cz", readout="z"):
     """<Z_i> [..., n] of the re-uploading circuit; see the module docstring."""
     x, theta, lam = jnp.asarray(x), jnp.asarray(theta), jnp.asarray(lam)
     if theta.ndim != 3 or theta.shape[-1] != 3 or lam.ndim != 2:
@@ -89,9 +102,16 @@ def expvals(x, theta, lam, *, method="auto", entangler="cz"):
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if n > MAX_QUBITS:
         raise ValueError(f"n={n} exceeds MAX_QUBITS={MAX_QUBITS}")
+    if readout not in READOUTS:
+        raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
     if method == "auto":
-        method = select_method(n, L, entangler)
+        method = select_method(n, L, entangler, readout=readout)
     elif entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
-    out = _IMPLS[method](x.reshape(-1, n), theta, lam, entangler=entangler)
-    return out.reshape(x.shape[:-1] + (n,))
+    if readout == "z":
+        out = _IMPLS[method](x.reshape(-1, n), theta, lam, entangler=entangler)
+    elif method in ("statevector", "lightcone"):
+        out = _IMPLS[method](x.reshape(-1, n), theta, lam, entangler=entangler, readout=readout)
+    else:
+        raise ValueError(f"method {method!r} reads <Z_i> only; readout {readout!r} needs statevector or lightcone")
+    return out.reshape(x.shape[:-1] + (out.shape[-1],))

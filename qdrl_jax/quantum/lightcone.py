@@ -27,7 +27,9 @@ U_0 on all of W, ring-0 edges of the path W, and for j = 1..L: U_j on |o| <= L-j
 (that would need an end in S_{r-1} with r-1 >= L), so the window is a path, not a ring --
 also when n = 2L+1, where W covers every qubit but the wrap edge between its two ends still
 cancels. Only when n <= 2L do the intervals overlap themselves; the cone is then the whole
-ring and we simply run the full state vector once. Corollary: x_q and lam[l, q] (inside U_{l+1})
+ring and we simply run the full state vector once. The pair readout Z_i Z_i+1 starts from
+support {i, i+1}; the same argument, with S_r = {i-r, ..., i+1+r}, gives windows of 2L+2 qubits
+(read out on the two centre bits), a path again up to n = 2L+2. Corollary: x_q and lam[l, q] (inside U_{l+1})
 reach <Z_i> only from ring distance <= L-l-1, so the input cone is 2L-1 wide, theta's 2L+1.
 
 Formulation
@@ -47,24 +49,25 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import statevector
-from .gates import fused_layers, real_and_complex_dtypes
+from .gates import fused_layers, real_and_complex_dtypes, ring_edges, z_table
 
 MAX_WINDOW = 20
 DEFAULT_GROUP = 3
 
 
-def cone_program(L):
-    """Static gate list of one cone on window bits 0..2L (offset = bit - L).
+def cone_program(L, span=1):
+    """Static gate list of one cone on window bits 0..2L+span-1, read out on its `span` centre
+    bits L.. (span 2: the pair Z_i Z_i+1, whose cone is the union of both qubits' cones).
 
     Returns (init_edges, steps, center) with steps a list of (layer j, gate bits, edges after).
     """
-    w, c = 2 * L + 1, L
+    w, c = 2 * L + span, L
     init = [(b, b + 1) for b in range(w - 1)]
     steps = []
     for j in range(1, L + 1):
         r = L - j
-        gbits = list(range(c - r, c + r + 1))
-        edges = [(b, b + 1) for b in range(c - r, c + r)] if j < L else []
+        gbits = list(range(c - r, c + span + r))
+        edges = [(b, b + 1) for b in range(c - r, c + span - 1 + r)] if j < L else []
         steps.append((j, gbits, edges))
     return init, steps, c
 
@@ -87,24 +90,38 @@ def _apply_group(psi, w, lo, mats):
     return out.reshape((2**w,) + out.shape[3:])
 
 
-def expvals(x, theta, lam, *, entangler="cz", group=DEFAULT_GROUP):
-    """<Z_i> for x [B, n] (flat batch) by light-cone simulation."""
+def expvals(x, theta, lam, *, entangler="cz", readout="z", group=DEFAULT_GROUP):
+    """<Z_i> for x [B, n] (flat batch) by light-cone simulation; readout "zz" appends
+    <Z_i Z_i+1> for the ring's pairs (gates.ring_edges), each from its own cone."""
     if entangler == "none":
-        return _independent_qubits(x, theta, lam)
+        z = _independent_qubits(x, theta, lam)
+        if readout == "zz":
+            pairs = np.array(ring_edges(x.shape[-1]), int).reshape(-1, 2)
+            z = jnp.concatenate([z, z[:, pairs[:, 0]] * z[:, pairs[:, 1]]], -1)
+        return z
     if entangler != "cz":
         raise ValueError(f"light-cone simulation needs the diagonal CZ ring (got entangler={entangler!r}): "
                          "a CNOT ring is not diagonal, so Z_i's cone is not a bounded window; "
                          "use method='statevector'")
     n, L = x.shape[-1], lam.shape[0]
-    w = 2 * L + 1
-    if w > n:  # the cone is the whole ring
-        return statevector.expvals(x, theta, lam, entangler="cz")
-    if w > MAX_WINDOW:
-        raise ValueError(f"light-cone window 2L+1={w} exceeds {MAX_WINDOW} qubits")
+    spans = (1, 2) if readout == "zz" else (1,)
+    if 2 * L + max(spans) > n:  # a cone is the whole ring
+        return statevector.expvals(x, theta, lam, entangler="cz", readout=readout)
+    if 2 * L + max(spans) > MAX_WINDOW:
+        raise ValueError(f"light-cone window 2L+{max(spans)}={2 * L + max(spans)} exceeds {MAX_WINDOW} qubits")
     rdt, cdt = real_and_complex_dtypes(x, theta, lam)
     x, theta, lam = x.astype(rdt), theta.astype(rdt), lam.astype(rdt)
     v0, F = fused_layers(x, theta, lam, cdt)  # [n, 2], [B, L, n, 2, 2]
-    init, steps, c = cone_program(L)
+    outs = [_cones(v0, F, n, L, span, group) for span in spans]
+    if readout == "zz" and n == 2:
+        outs[1] = outs[1][:, :1]  # n = 2 has a single pair
+    return jnp.broadcast_to(jnp.concatenate(outs, 0).T, (x.shape[0], sum(o.shape[0] for o in outs))).astype(rdt)
+
+
+def _cones(v0, F, n, L, span, group):
+    """[n, B] (B = 1 when L = 0): cone i's readout, Z on window bit L (span 1) or Z Z on bits L, L+1."""
+    w = 2 * L + span
+    init, steps, c = cone_program(L, span)
     idx = (np.arange(n)[:, None] + np.arange(w)[None, :] - c) % n  # cone i, bit b -> qubit
     vw = jnp.take(v0, idx, axis=0, mode="clip")  # [n, w, 2]
     Fw = jnp.moveaxis(jnp.take(F, idx, axis=2, mode="clip"), (-2, -1), (0, 1))  # [2, 2, B, L, n, w]
@@ -119,8 +136,8 @@ def expvals(x, theta, lam, *, entangler="cz", group=DEFAULT_GROUP):
         if edges:
             psi = psi * _signs(w, edges)
     p = jnp.real(psi) ** 2 + jnp.imag(psi) ** 2
-    z = (p * _signs(w, [(c, c)])).sum(0)  # (-1)^(bit_c & bit_c) is the Z eigenvalue
-    return jnp.broadcast_to(z, (x.shape[0], n)).astype(rdt)  # L=0 has no x dependence
+    zz = np.prod(z_table(w)[:, c: c + span], axis=1)[:, None, None]  # the readout's eigenvalues
+    return (p * zz).sum(0).T  # [n, B]
 
 
 def _independent_qubits(x, theta, lam):

@@ -204,6 +204,15 @@ def _readout(psi, n):
     return jnp.concatenate([za, h[..., :b].sum(1)], -1)
 
 
+def _readout_pairs(psi, n):
+    """<Z_a Z_b> [B, pairs] of a [B, 2^n] state for the ring's pairs (a, b)."""
+    p = jnp.real(psi) ** 2 + jnp.imag(psi) ** 2
+    z = z_table(n)
+    table = np.stack([z[:, a] * z[:, b] for a, b in ring_edges(n)], 1).astype(p.dtype) if n > 1 \
+        else np.zeros((2, 0), p.dtype)
+    return jnp.einsum("bx,xj->bj", p, table, precision=HIGHEST)
+
+
 def _run_ops(ops, psi, Ms):
     it = iter(Ms)
     for kind, arg, *_ in ops:
@@ -220,8 +229,9 @@ def _residual_bytes(batch, n, nchunks, itemsize=8):
     return batch * 2**n * itemsize * nchunks
 
 
-def expvals(x, theta, lam, *, entangler="cz", chunk=DEFAULT_CHUNK, remat=None):
-    """<Z_i> for x [B, n] (flat batch); see the package docstring for the contract.
+def expvals(x, theta, lam, *, entangler="cz", readout="z", chunk=DEFAULT_CHUNK, remat=None):
+    """<Z_i> for x [B, n] (flat batch), then with readout "zz" <Z_a Z_b> for the ring's pairs
+    (gates.ring_edges); see the package docstring for the contract.
 
     chunk: slots per gemm (k); remat: None decides by residual size at trace time, which sees
     only the batch inside any vmap -- pass True explicitly when vmapping large batches.
@@ -236,7 +246,10 @@ def expvals(x, theta, lam, *, entangler="cz", chunk=DEFAULT_CHUNK, remat=None):
     B = x.shape[0]
     if L == 0:
         z0 = jnp.abs(v0[:, 0]) ** 2 - jnp.abs(v0[:, 1]) ** 2
-        return jnp.broadcast_to(z0, (B, n)).astype(rdt)
+        if readout == "zz":
+            pairs = np.array(ring_edges(n), int).reshape(-1, 2)
+            z0 = jnp.concatenate([z0, z0[pairs[:, 0]] * z0[pairs[:, 1]]])
+        return jnp.broadcast_to(z0, (B, z0.shape[0])).astype(rdt)
     ops = _plan(n, L, chunk, entangler)
     Ms = _chunk_matrices(F, [(slots, mask) for kind, slots, mask in (o for o in ops if o[0] == "chunk")])
     if entangler == "cz":
@@ -263,7 +276,10 @@ def expvals(x, theta, lam, *, entangler="cz", chunk=DEFAULT_CHUNK, remat=None):
             used += nm
     else:
         psi = _run_ops(ops, psi, Ms)
-    return _readout(psi, n).astype(rdt)
+    z = _readout(psi, n)
+    if readout == "zz":
+        z = jnp.concatenate([z, _readout_pairs(psi, n)], -1)
+    return z.astype(rdt)
 
 
 def statevector_bytes(batch, n, with_backward=True, layers=2, chunk=DEFAULT_CHUNK, itemsize=8):
