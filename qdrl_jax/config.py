@@ -31,6 +31,8 @@ class Config:
     qubits_per_obs: bool = _f(False, "force n_qubits = obs_dim (e.g. 244 for humanoid), no encoder")
     entangler: str = _f("cz", "the circuits' entangling ring: cz | none (independent qubits: the no-entanglement control)")
     readout: str = _f("z", "circuit readout: z (<Z_i>) | zz (<Z_i> and <Z_i Z_i+1> around the ring: twice the head's inputs)")
+    shots: int = _f(0, "the actor's readout as N-shot estimates, as a QPU gives them (0: exact expectations)")
+    readout_error: float = _f(0.0, "probability that each measured bit of the actor's readout flips")
     circuit_method: str = _f("auto", "circuit simulator: auto | statevector | lightcone | heisenberg | heisenberg_fused")
     seed: int = _f(0, "random seed (params, envs, exploration)")
     # Budget. Env steps count transitions summed over all envs (brax's convention).

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qdrl_jax import quantum
+from qdrl_jax.quantum import noise
 
 
 class MLP(nn.Module):
@@ -41,6 +42,8 @@ class Circuit(nn.Module):
     method: str = "auto"
     entangler: str = "cz"
     readout: str = "z"  # "zz": <Z_i Z_i+1> around the ring after the n <Z_i>
+    readout_error: float = 0.0  # each measured bit flipped with this probability (quantum.noise)
+    shots: int = 0  # 0: exact expectations; N: N-shot estimates, where the caller gives a "shots" rng
 
     @nn.compact
     def __call__(self, x):
@@ -48,8 +51,12 @@ class Circuit(nn.Module):
         theta = self.param("theta", lambda key: init(key)["theta"][:-1])
         theta_final = self.param("theta_final", lambda key: init(key)["theta"][-1, :, :2])
         lam = self.param("lam", lambda key: init(key)["lam"])
-        return quantum.expvals(jnp.tanh(x), full_theta(theta, theta_final), lam, method=self.method,
-                               entangler=self.entangler, readout=self.readout)
+        z = quantum.expvals(jnp.tanh(x), full_theta(theta, theta_final), lam, method=self.method,
+                            entangler=self.entangler, readout=self.readout)
+        z = noise.with_readout_error(z, self.readout_error)
+        if self.shots and self.has_rng("shots"):
+            z = noise.sampled(self.make_rng("shots"), z, self.shots)
+        return z
 
 
 def full_theta(theta, theta_final):
@@ -91,11 +98,14 @@ class QuantumActor(nn.Module):
     method: str = "auto"
     entangler: str = "cz"
     readout: str = "z"
+    readout_error: float = 0.0
+    shots: int = 0
 
     @nn.compact
     def __call__(self, obs):
         x = nn.Dense(self.n_qubits, name="encoder")(obs) if self.use_encoder else obs
-        z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, self.readout, name="circuit")(x)
+        z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, self.readout, self.readout_error,
+                    self.shots, name="circuit")(x)
         out = nn.Dense(2 * self.act_dim, name="head")(z)
         return jnp.split(out, 2, axis=-1)
 

@@ -34,7 +34,7 @@ class SACState:
 class SAC(NamedTuple):
     init: Callable  # (key, hparams) -> SACState
     policy: Callable  # (state, obs, key) -> stochastic action, for acting in the envs
-    deterministic_policy: Callable  # (state, obs) -> tanh(mean), for evaluation
+    deterministic_policy: Callable  # (state, obs, shot_key=None) -> tanh(mean), for evaluation
     update_many: Callable  # (state, batches [G, B, ...], key) -> (state, mean metrics)
     actor: Any
     critic: Any
@@ -69,7 +69,7 @@ def build_networks(config: Config, obs_dim: int, act_dim: int):
     if config.quantum:
         n_qubits, use_encoder = resolve_qubits(config, obs_dim)
         actor = networks.QuantumActor(act_dim, n_qubits, config.n_layers, use_encoder, config.circuit_method,
-                                      config.entangler, config.readout)
+                                      config.entangler, config.readout, config.readout_error, config.shots)
     else:
         actor = networks.ClassicalActor(act_dim, tuple(config.hidden))
     if config.quantum_critic:
@@ -97,9 +97,17 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
     critic_tx = lambda hp: optax.adam(hp["critic_lr"])  # noqa: E731
     alpha_tx = lambda hp: optax.adam(hp["alpha_lr"])  # noqa: E731
 
-    def distribution(actor_params, obs):
-        mean, raw_log_std = actor.apply(actor_params, obs)
+    def distribution(actor_params, obs, shot_key=None):
+        """With config.shots, a shot_key samples the circuit's readout (networks.Circuit)."""
+        mean, raw_log_std = actor.apply(actor_params, obs, rngs={} if shot_key is None else {"shots": shot_key})
         return mean, networks.clamp_log_std(raw_log_std)
+
+    def shot_keys(key, num=None):
+        """(key, keys for the readout's shots) -- (key, None) without shots, leaving the stream as it is."""
+        if not config.shots:
+            return key, None
+        key, k_shots = jax.random.split(key)
+        return key, (k_shots if num is None else jax.random.split(k_shots, num))
 
     def init(key, hparams=None):
         hp = default_hparams(config) if hparams is None else hparams
@@ -124,16 +132,17 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         return normalization.normalize(state.obs_stats, obs)
 
     def policy(state, obs, key):
-        mean, log_std = distribution(state.actor_params, normalize(state, obs))
+        key, k_shots = shot_keys(key)
+        mean, log_std = distribution(state.actor_params, normalize(state, obs), k_shots)
         return networks.tanh_gaussian_sample(mean, log_std, key)[0]
 
-    def deterministic_policy(state, obs):
-        return jnp.tanh(distribution(state.actor_params, normalize(state, obs))[0])
+    def deterministic_policy(state, obs, shot_key=None):
+        return jnp.tanh(distribution(state.actor_params, normalize(state, obs), shot_key)[0])
 
     def normalize_batch(state, batch: Transition) -> Transition:
         return batch.replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
 
-    def policy_pass(actor_params, obs, next_obs, eps_next, eps_actor):
+    def policy_pass(actor_params, obs, next_obs, eps_next, eps_actor, shot_key=None):
         """Actions and log-probs for obs and next_obs, with the vjp that pulls the obs half back.
 
         One actor pass over [obs; next_obs] serves both the target (next half, no gradient) and
@@ -142,7 +151,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         """
         b = obs.shape[0]
         (both_action, both_logp), policy_vjp = jax.vjp(
-            lambda p: networks.tanh_gaussian(*distribution(p, jnp.concatenate([obs, next_obs])),
+            lambda p: networks.tanh_gaussian(*distribution(p, jnp.concatenate([obs, next_obs]), shot_key),
                                              jnp.concatenate([eps_actor, eps_next])),
             actor_params)
         return (both_action[:b], both_logp[:b]), (both_action[b:], both_logp[b:]), policy_vjp
@@ -162,14 +171,14 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
             a_grad, state.actor_opt, state.actor_params)
         return optax.apply_updates(state.actor_params, a_updates), actor_opt, a_loss
 
-    def update_normalized(state: SACState, batch: Transition, eps_next, eps_actor):
+    def update_normalized(state: SACState, batch: Transition, eps_next, eps_actor, shot_key=None):
         """One SAC update on an already normalised batch, with the policy noise given."""
         hp = state.hparams
         obs, next_obs = batch.obs, batch.next_obs
         weight = batch.valid
         alpha = jnp.exp(state.log_alpha)
 
-        pass_out = policy_pass(state.actor_params, obs, next_obs, eps_next, eps_actor)
+        pass_out = policy_pass(state.actor_params, obs, next_obs, eps_next, eps_actor, shot_key)
         (_, logp), (next_action, next_logp), _ = pass_out
         next_q = jnp.min(critic.apply(state.target_critic_params, next_obs, next_action), axis=0)
         bootstrap = hp["gamma"] * (1.0 - batch.terminated) * (next_q - alpha * next_logp)
@@ -213,6 +222,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         """
         batches = normalize_batch(state, batches)
         num = jax.tree_util.tree_leaves(batches)[0].shape[0]
+        key, k_shots = shot_keys(key, num)
         noise = jax.random.normal(key, (2,) + batches.action.shape, batches.action.dtype)
 
         def body(carry, xs):
@@ -221,7 +231,8 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
             return (sac_state, jax.tree_util.tree_map(jnp.add, total, metrics)), None
 
         zeros = {name: jnp.float32(0) for name in METRICS}
-        (state, total), _ = jax.lax.scan(body, (state, zeros), (batches, noise[0], noise[1]))
+        xs = (batches, noise[0], noise[1]) + (() if k_shots is None else (k_shots,))
+        (state, total), _ = jax.lax.scan(body, (state, zeros), xs)
         return state, jax.tree_util.tree_map(lambda x: x / num, total)
 
     return SAC(init=init, policy=policy, deterministic_policy=deterministic_policy,

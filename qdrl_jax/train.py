@@ -166,8 +166,9 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
         zeros = jnp.zeros(config.eval_episodes)
 
         def step(carry, _):
-            env_state, alive, ret, vel, length = carry
-            action = sac.deterministic_policy(sac_state, env_state.obs)
+            env_state, alive, ret, vel, length, k_shots = carry
+            k_shots, shot_key = jax.random.split(k_shots) if config.shots else (k_shots, None)  # sampled anew each step
+            action = sac.deterministic_policy(sac_state, env_state.obs, shot_key)
             env_state = eval_step(env_state, action)
             live = alive * env_state.valid
             ret = ret + live * env_state.reward
@@ -175,10 +176,10 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
             vel = jnp.where((alive > 0) & (env_state.done > 0), env_state.metrics.completed_forward_velocity, vel)
             length = length + live
             alive = alive * (1.0 - env_state.done)
-            return (env_state, alive, ret, vel, length), None
+            return (env_state, alive, ret, vel, length, k_shots), None
 
-        carry = (env_state, jnp.ones(config.eval_episodes), zeros, zeros, zeros)
-        (_, _, ret, vel, length), _ = env_loop(step, carry, config.episode_length)
+        carry = (env_state, jnp.ones(config.eval_episodes), zeros, zeros, zeros, jax.random.fold_in(rng, 1))
+        (_, _, ret, vel, length, _), _ = env_loop(step, carry, config.episode_length)
         return {"return": ret, "forward_velocity": vel, "length": length}
 
     def train(rng, hparams=None):

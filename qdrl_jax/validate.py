@@ -48,12 +48,31 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
         raise ConfigError(f"--entangler must be cz or none, got {config.entangler!r}")
     if config.readout not in ("z", "zz"):
         raise ConfigError(f"--readout must be z or zz, got {config.readout!r}")
+    _validate_noise(config)
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
     if config.mjx_step and config.env == "point":
         raise ConfigError("--mjx-step sets how MJX steps; the point env has no MJX")
     if config.quantum or config.quantum_critic:
         _validate_circuits(config, memory_bytes)
+
+
+def _validate_noise(config: Config) -> None:
+    """--shots and --readout-error: what a QPU does to the actor's readout (quantum.noise)."""
+    if config.shots < 0:
+        raise ConfigError(f"--shots must be 0 (exact expectations) or a positive number of shots, got {config.shots}")
+    if not 0 <= config.readout_error < 1:
+        raise ConfigError(f"--readout-error is a probability in [0, 1), got {config.readout_error}")
+    if not (config.shots or config.readout_error):
+        return
+    if not config.quantum:
+        raise ConfigError("--shots and --readout-error act on the quantum actor's readout; add --quantum")
+    if config.quantum_critic:
+        raise ConfigError("--shots and --readout-error act on the actor only: the quantum critics would run "
+                          "exact; drop --quantum-critic")
+    if config.shots and config.readout == "zz":
+        raise ConfigError("--shots samples each qubit's marginal, exact for <Z_i> but not for <Z_i Z_i+1>; "
+                          "use --readout z")
 
 
 def circuit_qubits(config: Config) -> list[int]:

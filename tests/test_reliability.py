@@ -58,6 +58,10 @@ def assert_same_state(a, b):
     (["--env", "point", "--mjx-step"], "the point env has no MJX"),
     (["--env", "point", "--quantum", "--entangler", "cnot"], "--entangler must be cz or none"),
     (["--env", "point", "--quantum", "--readout", "x"], "--readout must be z or zz"),
+    (["--env", "point", "--quantum", "--shots", "-5"], "--shots must be 0"),
+    (["--env", "point", "--quantum", "--readout-error", "1.5"], "probability in [0, 1)"),
+    (["--env", "point", "--shots", "100"], "add --quantum"),
+    (["--env", "point", "--quantum", "--shots", "100", "--readout", "zz"], "not for <Z_i Z_i+1>"),
     (["--env", "point", "--quantum", "--readout", "zz", "--circuit-method", "heisenberg"], "reads <Z_i> only"),
     (["--env", "point", "--quantum", "--entangler", "none", "--circuit-method", "heisenberg"], "closed form of the CZ ring"),
     (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be positive"),  # a negative value, not a flag

@@ -94,10 +94,12 @@ def test_best_policy_is_the_best_evaluation_and_survives_resume(tmp_path):
         assert (tmp_path / "split" / name).read_bytes() == (tmp_path / "full" / name).read_bytes(), name
 
 
-@pytest.mark.parametrize("quantum", [False, True], ids=["classical", "quantum"])
-def test_sac_learns_point_task(tmp_path, quantum):
+@pytest.mark.parametrize("kind", [{}, {"quantum": True}, {"quantum": True, "shots": 100, "readout_error": 0.02}],
+                         ids=["classical", "quantum", "quantum-100-shots"])
+def test_sac_learns_point_task(tmp_path, kind):
     # Random actions score about -55 on this task; a policy that heads for the target about -5.
-    config = point(quantum=quantum, total_steps=12000, out=str(tmp_path / "run"))
+    # With 100 shots a readout is off by up to 0.1 (1 sigma), as on a QPU, in acting, updates and evaluation.
+    config = point(**kind, total_steps=12000, out=str(tmp_path / "run"))
     trainer = make_train(config)
     untrained = trainer.init(jax.random.PRNGKey(0))
     before = float(np.mean(jax.jit(trainer.evaluate)(untrained, jax.random.PRNGKey(1))["return"]))
