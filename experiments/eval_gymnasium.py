@@ -4,13 +4,13 @@
   python experiments/eval_gymnasium.py SWEEP_DIR                     # every member of a sweep
 
 Loads the run's best-evaluated policy (policy_best.msgpack), or with --policy latest its latest
-checkpoint (or, without one, its policy.msgpack), and runs its
-deterministic policy (tanh of the actor's mean, with the run's observation normalisation) for
-K episodes in Walker2d-v4, whose observation is ours (qpos[1:], clip(qvel, -10, 10)), and in
-our MJX env on separate eval envs. The physics
-differ (brax's walker XML with Euler vs Gymnasium's RK4 model with all geoms colliding), so
-this measures how far the MJX-trained policy transfers. Writes gymnasium_eval.json into the
-run directory, which experiments/report.py picks up.
+checkpoint (or, without one, its policy.msgpack), and runs its deterministic policy (tanh of the
+actor's mean, with the run's observation normalisation) for K episodes in Walker2d-v4, whose
+observation is ours (qpos[1:], clip(qvel, -10, 10)), and in our MJX env on separate eval envs.
+The physics differ (brax's walker XML with Euler vs Gymnasium's RK4 model with all geoms
+colliding), so this measures how far the MJX-trained policy transfers. A run trained with
+--shots acts on exact expectations in Gymnasium and on sampled ones in MJX. Writes
+gymnasium_eval.json into the run directory, which experiments/report.py picks up.
 """
 
 from __future__ import annotations

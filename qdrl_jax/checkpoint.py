@@ -115,8 +115,9 @@ def _quiet_abandoned_reads(directory: str) -> None:
     RuntimeError each) and their tasks' errors go unretrieved (logged by asyncio when collected).
     Both only repeat, on stderr, that the checkpoint is damaged, which the caller reports. They
     can fire before the failure reaches restore()'s caller, so the hook and the filter go in before
-    the first read: they drop exactly those two messages (the second only when it names a directory
-    read from) and pass everything else on."""
+    the first read, for the rest of the process: the hook drops every "Event loop is closed"
+    RuntimeError (in this program only orbax's event loop closes under running reads), the filter
+    only unretrieved task errors that name a directory read from; everything else passes on."""
     if not _RESTORED:
         previous = sys.unraisablehook
 
@@ -173,6 +174,20 @@ def _write_bytes(path: str, blob: bytes) -> None:
         f.write(blob)
 
 
+def _actor_fits(manager, step: int, sac_like) -> bool:
+    """Whether checkpoint `step` holds an actor of sac_like's layout (paths and shapes), read from
+    its metadata: a restore that fails leaves orbax's reads behind, which complain at exit."""
+    meta = manager.item_metadata(step)
+    meta = getattr(meta, "tree", meta)
+    try:
+        stored = meta["sac"]["actor_params"]
+    except (KeyError, TypeError):
+        return False
+    layout = lambda tree: sorted((jax.tree_util.keystr(p), tuple(x.shape))  # noqa: E731
+                                 for p, x in jax.tree_util.tree_leaves_with_path(tree))
+    return layout(stored) == layout(sac_like.actor_params)
+
+
 def policy_info(run_dir: str, which: str = "latest") -> dict | None:
     """{"env_steps", "chunk", "eval_return"} of a policy file, None where there is none. Files
     written before eval_return was stored give NaN."""
@@ -219,22 +234,33 @@ def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
         if log is not None:
             log(f"{run_dir} has no {BEST_POLICY_FILE}: using its latest policy")
     directory = os.path.abspath(os.path.join(run_dir, "checkpoints"))
-    manager = ocp.CheckpointManager(directory) if os.path.isdir(directory) else None
+    # The PyTree handler (what StandardSave writes through) is named so that metadata loads.
+    manager = ocp.CheckpointManager(directory, item_handlers=ocp.PyTreeCheckpointHandler()) \
+        if os.path.isdir(directory) else None
     step = manager.latest_step() if manager else None
-    if step is None:
+    stale = step is not None and not _actor_fits(manager, step, sac_like)
+    if step is None or stale:
         if manager:
             manager.close()
         if os.path.exists(os.path.join(run_dir, POLICY_FILE)):
+            if stale and log is not None:  # e.g. a quantum actor saved before the final RZ angles went
+                log(f"{run_dir}: checkpoint {step} holds an actor of another layout; using its {POLICY_FILE}")
             sac_state, info = load_policy(run_dir, zeros(), "latest")
             return sac_state, {"policy": "latest", **info}
+        if stale:
+            raise ValueError(f"{run_dir}: checkpoint {step} holds an actor of another layout than this version's, "
+                             f"and there is no {POLICY_FILE}")
         raise FileNotFoundError(f"{run_dir}: no checkpoint under checkpoints/ and no {POLICY_FILE}")
     # An explicit device: the saved sharding names the training machine's (e.g. a GPU's).
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
                                       {"sac": sac_like, "env_steps": jax.ShapeDtypeStruct((), jnp.int32)})
-    restored = manager.restore(step, args=ocp.args.PyTreeRestore(
-        item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract), partial_restore=True))
-    manager.close()
+    _quiet_abandoned_reads(directory)
+    try:
+        restored = manager.restore(step, args=ocp.args.PyTreeRestore(
+            item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract), partial_restore=True))
+    finally:
+        manager.close()
     info = policy_info(run_dir, "latest")
     evaluated = info is not None and info["chunk"] == step
     return restored["sac"], {"policy": "latest", "chunk": step, "env_steps": int(restored["env_steps"]),

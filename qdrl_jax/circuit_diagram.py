@@ -238,27 +238,26 @@ def _gate_applier(n: int, L: int, entangler: str):
 
 
 def _run_params(run_dir: str):
-    """(n, L, entangler, {"theta", "lam"} or None) of a run: from its latest checkpoint if any."""
+    """(n, L, entangler, readout, {"theta", "lam"} or None) of a run: from its latest checkpoint if any."""
     from qdrl_jax.config import Config
 
     config = Config.from_dict(json.loads(Path(run_dir, "config.json").read_text()))
-    entangler = getattr(config, "entangler", "cz")
     if not config.quantum:
         raise ValueError(f"{run_dir} trained a classical actor (no circuit)")
     params = _checkpoint_circuit(os.path.join(run_dir, "checkpoints"))
     if params is not None:
         L, n = params["lam"].shape
-        return n, L, entangler, params
+        return n, L, config.entangler, config.readout, params
     from qdrl_jax.sac import resolve_qubits
     from qdrl_jax.train import make_env
 
     n, _ = resolve_qubits(config, make_env(config).observation_size)
-    return n, config.n_layers, entangler, None
+    return n, config.n_layers, config.entangler, config.readout, None
 
 
 def _checkpoint_circuit(directory: str):
-    """theta/lam of the latest checkpoint's actor, read alone (the checkpoint's metadata gives
-    their shapes, so neither the env nor the replay buffer is needed)."""
+    """find_circuit_params of the latest checkpoint's actor circuit, read alone (the checkpoint's
+    metadata gives its shapes, so neither the env nor the replay buffer is needed)."""
     if not os.path.isdir(directory):
         return None
     import jax
@@ -276,10 +275,10 @@ def _checkpoint_circuit(directory: str):
         cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])  # not the trainer's device
         item = {"sac": {"actor_params": {"params": {"circuit": {
             k: jax.ShapeDtypeStruct(tuple(circuit[k].shape), circuit[k].dtype, sharding=cpu)
-            for k in ("theta", "lam")}}}}}
+            for k in circuit}}}}}  # theta, lam and (since the final RZ went) theta_final
         restored = manager.restore(step, args=ocp.args.PyTreeRestore(
             item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
-        return {k: np.asarray(v) for k, v in restored["sac"]["actor_params"]["params"]["circuit"].items()}
+        return find_circuit_params({k: np.asarray(v) for k, v in restored["sac"]["actor_params"]["params"]["circuit"].items()})
     finally:
         manager.close()
 
@@ -291,17 +290,18 @@ def main(argv=None) -> int:
     parser.add_argument("--n-qubits", type=int, default=4)
     parser.add_argument("--n-layers", type=int, default=2)
     parser.add_argument("--entangler", choices=ENTANGLERS, default="cz")
+    parser.add_argument("--readout", choices=("z", "zz"), default="z")
     parser.add_argument("--run", default=None, help="run directory: draw its circuit and trained angles")
     args = parser.parse_args(argv)
     if args.run:
         try:
-            n, L, entangler, params = _run_params(args.run)
+            n, L, entangler, readout, params = _run_params(args.run)
         except (FileNotFoundError, ValueError) as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
     else:
-        n, L, entangler, params = args.n_qubits, args.n_layers, args.entangler, None
-    print(describe(n, L, entangler, params), end="")
+        n, L, entangler, readout, params = args.n_qubits, args.n_layers, args.entangler, args.readout, None
+    print(describe(n, L, entangler, params, readout), end="")
     return 0
 
 

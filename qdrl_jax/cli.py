@@ -212,10 +212,11 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         evals_done, eval_s, train_s = 0, 0.0, 0.0
         # The best-evaluated policy is kept on the host and written with each checkpoint, so the
         # policy_best.msgpack on disk never comes from past the run's newest checkpoint.
-        best = policy_info(run_dir, "best") if resume else None
-        best_return = best["eval_return"] if best else -np.inf
-        best_pending = None
         evals = [r["eval_return"] for r in logged if r.get("eval_return") is not None]
+        best = policy_info(run_dir, "best") if resume else None
+        # A run from before best files were kept has none: a new one must beat its logged evaluations.
+        best_return = best["eval_return"] if best else max(evals, default=-np.inf)
+        best_pending = None
         for c in range(start_chunk, trainer.num_chunks):
             t0 = time.perf_counter()
             state, out = chunk_fn(state)

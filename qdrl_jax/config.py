@@ -30,7 +30,7 @@ class Config:
     n_layers: int = _f(2, "re-uploading layers L of the circuit")
     qubits_per_obs: bool = _f(False, "force n_qubits = obs_dim (e.g. 244 for humanoid), no encoder")
     entangler: str = _f("cz", "the circuits' entangling ring: cz | none (independent qubits: the no-entanglement control)")
-    readout: str = _f("z", "circuit readout: z (<Z_i>) | zz (<Z_i> and <Z_i Z_i+1> around the ring: twice the head's inputs)")
+    readout: str = _f("z", "circuit readout: z (<Z_i>) | zz (<Z_i>, then <Z_i Z_i+1> for each pair of the ring)")
     shots: int = _f(0, "the actor's readout as N-shot estimates, as a QPU gives them (0: exact expectations)")
     readout_error: float = _f(0.0, "probability that each measured bit of the actor's readout flips")
     circuit_method: str = _f("auto", "circuit simulator: auto | statevector | lightcone | heisenberg | heisenberg_fused")

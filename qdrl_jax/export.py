@@ -46,7 +46,8 @@ def circuit_of(actor_params, obs_stats, obs) -> dict:
 def to_qasm(theta, lam, x, fmt: str = "qasm3", header: str = "", entangler: str = "cz") -> str:
     """OpenQASM text of the circuit with these angles: every gate of circuit_diagram.gates (the
     actor's ring), encoding angles lam[l, i] * x[i] evaluated, then Z measured on every qubit.
-    Angles are written with repr, so they read back as the same float64."""
+    Angles are written positionally with the fewest digits that read back as the same float64
+    (OpenQASM 2's reals need a decimal point)."""
     L, n = np.shape(lam)
     lines = ["OPENQASM 3.0;", 'include "stdgates.inc";'] if fmt == "qasm3" else ["OPENQASM 2.0;", 'include "qelib1.inc";']
     lines += [f"// {line}" for line in header.splitlines()]
@@ -54,7 +55,9 @@ def to_qasm(theta, lam, x, fmt: str = "qasm3", header: str = "", entangler: str 
     for g in circuit_diagram.gates(n, L, entangler):
         if g.param:
             angle = float(theta[g.index]) if len(g.index) == 3 else float(lam[g.index] * x[g.index[1]])
-            lines.append(f"{g.name.lower()}({angle!r}) q[{g.wires[0]}];")
+            if not np.isfinite(angle):
+                raise ValueError(f"the circuit's angle of {g.param} is {angle}: the policy holds non-finite parameters")
+            lines.append(f"{g.name.lower()}({np.format_float_positional(angle, unique=True, trim='0')}) q[{g.wires[0]}];")
         else:
             lines.append(f"{g.name.lower()} " + ", ".join(f"q[{w}]" for w in g.wires) + ";")
     lines.append("c = measure q;" if fmt == "qasm3" else "measure q -> c;")

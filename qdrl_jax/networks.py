@@ -53,7 +53,7 @@ class Circuit(nn.Module):
         lam = self.param("lam", lambda key: init(key)["lam"])
         z = quantum.expvals(jnp.tanh(x), full_theta(theta, theta_final), lam, method=self.method,
                             entangler=self.entangler, readout=self.readout)
-        z = noise.with_readout_error(z, self.readout_error)
+        z = noise.with_readout_error(z, self.readout_error, singles=self.n_qubits)
         if self.shots and self.has_rng("shots"):
             z = noise.sampled(self.make_rng("shots"), z, self.shots)
         return z

@@ -162,12 +162,17 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
 
     def evaluate_policy(sac_state: SACState, rng):
         eval_reset, eval_step = jax.vmap(eval_env.reset), jax.vmap(eval_env.step)
+        k_shots = None
+        if config.shots:  # the readout's shots: keys of their own, sampled anew each step
+            rng, k_shots = jax.random.split(rng)
         env_state = eval_reset(jax.random.split(rng, config.eval_episodes))
         zeros = jnp.zeros(config.eval_episodes)
 
         def step(carry, _):
-            env_state, alive, ret, vel, length, k_shots = carry
-            k_shots, shot_key = jax.random.split(k_shots) if config.shots else (k_shots, None)  # sampled anew each step
+            (env_state, alive, ret, vel, length), k_shots = carry
+            shot_key = None
+            if k_shots is not None:
+                k_shots, shot_key = jax.random.split(k_shots)
             action = sac.deterministic_policy(sac_state, env_state.obs, shot_key)
             env_state = eval_step(env_state, action)
             live = alive * env_state.valid
@@ -176,10 +181,10 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
             vel = jnp.where((alive > 0) & (env_state.done > 0), env_state.metrics.completed_forward_velocity, vel)
             length = length + live
             alive = alive * (1.0 - env_state.done)
-            return (env_state, alive, ret, vel, length, k_shots), None
+            return ((env_state, alive, ret, vel, length), k_shots), None
 
-        carry = (env_state, jnp.ones(config.eval_episodes), zeros, zeros, zeros, jax.random.fold_in(rng, 1))
-        (_, _, ret, vel, length, _), _ = env_loop(step, carry, config.episode_length)
+        carry = ((env_state, jnp.ones(config.eval_episodes), zeros, zeros, zeros), k_shots)
+        ((_, _, ret, vel, length), _), _ = env_loop(step, carry, config.episode_length)
         return {"return": ret, "forward_velocity": vel, "length": length}
 
     def train(rng, hparams=None):

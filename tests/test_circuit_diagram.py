@@ -53,14 +53,19 @@ def test_drawing_lists_every_gate(tmp_path):
     assert f"{theta[1, 1, 2]:+.3f}" in text and f"{theta[2, 1, 1]:+.3f}" in text and f"{lam[1, 2]:+.3f}" in text
 
 
-def test_cli_reads_trained_circuit_from_checkpoint(tmp_path, capsys):
+@pytest.mark.parametrize("layout", ["today", "with-final-rz"])
+def test_cli_reads_trained_circuit_from_checkpoint(tmp_path, capsys, layout):
     # The actor-params path of a real run's checkpoint; other TrainState fields are not read.
+    # Runs save theta [L, n, 3] and theta_final [n, 2]; older ones theta [L+1, n, 3].
     theta, lam = random_params(5, 2)
+    circuit = {"theta": theta, "lam": lam} if layout != "today" else \
+        {"theta": theta[:2], "theta_final": np.ascontiguousarray(theta[2, :, :2]), "lam": lam}
     (tmp_path / "config.json").write_text(Config(quantum=True, n_layers=2).to_json())
     ckpt = Checkpointer(str(tmp_path / "checkpoints"))
-    ckpt.save(3, {"sac": {"actor_params": {"params": {"circuit": {"theta": theta, "lam": lam},
+    ckpt.save(3, {"sac": {"actor_params": {"params": {"circuit": circuit,
                                                       "head": {"kernel": np.zeros((5, 4), np.float32)}}}}})
     ckpt.close()
     assert cd.main(["--run", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "5 qubit(s), 2 re-uploading layer(s)" in out and f"{theta[0, 4, 1]:+.3f}" in out
+    assert f"{theta[2, 3, 1]:+.3f}" in out  # the final RY

@@ -84,3 +84,28 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys):
     assert export.main([str(classical)]) == 2
     assert "classical actor" in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "run" / "export")  # nothing written by a refused export
+
+
+def test_a_run_saved_with_the_final_rz_angles_exports_from_its_policy_file(tmp_path):
+    """A quantum run from before the final RZ angles were dropped: its checkpoint no longer fits
+    the actor, so the latest policy comes from its policy.msgpack (upgraded), saying so."""
+    from qdrl_jax.checkpoint import Checkpointer
+    from qdrl_jax.networks import full_theta
+
+    run_dir = tmp_path / "run"
+    sac, state = quantum_run(run_dir)
+    (run_dir / "policy_best.msgpack").unlink()
+    circuit = state.actor_params["params"]["circuit"]
+    old = {"params": {**state.actor_params["params"], "circuit": {
+        "theta": np.asarray(full_theta(circuit["theta"], circuit["theta_final"])), "lam": np.asarray(circuit["lam"])}}}
+    save_policy(str(run_dir), {"actor_params": old, "obs_stats": state.obs_stats}, 100, 2)
+    ckpt = Checkpointer(str(run_dir / "checkpoints"))
+    ckpt.save(2, {"sac": state.replace(actor_params=old), "env_steps": np.int32(100)})
+    ckpt.close()
+    said = []
+    qasm_path, json_path = export.export_run(str(run_dir), obs=OBS, policy="latest", log=said.append)
+    assert any("holds an actor of another layout" in line and "policy.msgpack" in line for line in said), said
+    want = np.asarray(sac.deterministic_policy(state, np.asarray([OBS], np.float32))[0])
+    np.testing.assert_allclose(json.loads(open(json_path).read())["action"], want, atol=1e-5)
+    angles = [ln.split("(")[1].split(")")[0] for ln in open(qasm_path).read().splitlines() if ln.startswith("r")]
+    assert angles and all("." in a and "e" not in a for a in angles)  # OpenQASM 2's reals: a decimal point

@@ -120,14 +120,14 @@ def test_no_entangler_matches_pennylane_and_the_statevector(n, L):
 
 
 @pytest.mark.parametrize("n,L,entangler", [(7, 2, "cz"), (6, 2, "cz"), (8, 3, "cz"), (5, 2, "cz"), (3, 1, "cz"),
-                                         (5, 2, "none")])
+                                         (2, 0, "cz"), (2, 1, "cz"), (5, 2, "none")])
 def test_pair_readout_matches_pennylane(n, L, entangler):
     """readout "zz": <Z_i> then <Z_i Z_i+1> around the ring, from pair cones 2L+2 wide (the whole
     ring at n = 2L+2, the state vector beyond), against PennyLane's Z@Z expectations."""
     theta, lam, x, _ = random_inputs(n, L)
     c = np.random.default_rng(n + L).normal(size=Q.readout_size(n, "zz"))
     want = pl_values(theta, lam, x, entangler, "zz")
-    assert want.shape == (x.shape[0], 2 * n)
+    assert want.shape == (x.shape[0], Q.readout_size(n, "zz")) == (x.shape[0], n + (1 if n == 2 else n))
     for method in ("lightcone", "statevector", "auto"):
         np.testing.assert_allclose(ours(theta, lam, x, method=method, entangler=entangler, readout="zz"), want,
                                    atol=1e-5)

@@ -23,7 +23,7 @@ def circuit_inputs(seed=0):
     return rng.uniform(0, 2 * np.pi, (L + 1, N, 3)), rng.uniform(-1.5, 1.5, (L, N)), rng.uniform(-1, 1, N)
 
 
-def pennylane(theta, lam, x, flip=None, **device):
+def pennylane(theta, lam, x, flip=None, pairs=False, **device):
     """<Z_i> of the circuit on PennyLane's default.qubit, or with `flip` on default.mixed with a
     bit-flip channel of that probability on every qubit before the readout: a readout error
     (default.mixed's own readout_prob fails in PennyLane 0.45's measure)."""
@@ -41,18 +41,22 @@ def pennylane(theta, lam, x, flip=None, **device):
                 getattr(qml, g.name)(wires=list(g.wires))
         for q in range(N):
             qml.BitFlip(flip, wires=q)
-        return tuple(qml.expval(qml.PauliZ(q)) for q in range(N))
+        singles = [qml.expval(qml.PauliZ(q)) for q in range(N)]
+        return tuple(singles + ([qml.expval(qml.PauliZ(q) @ qml.PauliZ((q + 1) % N)) for q in range(N)] if pairs else []))
 
     name = "default.qubit" if flip is None else "default.mixed"
     return np.array(qml.qnode(qml.device(name, wires=N, **device), interface="autograd")(circuit)(), np.float64)
 
 
 @pytest.mark.parametrize("p", [0.0, 0.03, 0.2])
-def test_readout_error_matches_pennylane_default_mixed(p):
+@pytest.mark.parametrize("readout", ["z", "zz"])
+def test_readout_error_matches_pennylane_default_mixed(p, readout):
+    """<Z_i> scale by 1 - 2p, the pairs <Z_i Z_i+1> by (1 - 2p)^2."""
     theta, lam, x = circuit_inputs()
     with x64():
-        ours = np.asarray(noise.with_readout_error(Q.expvals(jnp.asarray(x), jnp.asarray(theta), jnp.asarray(lam)), p))
-    np.testing.assert_allclose(ours, pennylane(theta, lam, x, flip=p), atol=1e-6)
+        z = Q.expvals(jnp.asarray(x), jnp.asarray(theta), jnp.asarray(lam), readout=readout)
+        ours = np.asarray(noise.with_readout_error(z, p, singles=N))
+    np.testing.assert_allclose(ours, pennylane(theta, lam, x, flip=p, pairs=readout == "zz"), atol=1e-6)
 
 
 def test_shots_are_unbiased_with_the_binomial_variance_and_agree_with_pennylane():

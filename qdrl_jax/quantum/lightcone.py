@@ -114,7 +114,7 @@ def expvals(x, theta, lam, *, entangler="cz", readout="z", group=DEFAULT_GROUP):
     v0, F = fused_layers(x, theta, lam, cdt)  # [n, 2], [B, L, n, 2, 2]
     outs = [_cones(v0, F, n, L, span, group) for span in spans]
     if readout == "zz" and n == 2:
-        outs[1] = outs[1][:, :1]  # n = 2 has a single pair
+        outs[1] = outs[1][:1]  # n = 2 has a single pair (cones 0 and 1 both read Z_0 Z_1)
     return jnp.broadcast_to(jnp.concatenate(outs, 0).T, (x.shape[0], sum(o.shape[0] for o in outs))).astype(rdt)
 
 

@@ -1,9 +1,11 @@
 """What a quantum processor does to the readout: bit flips and a finite number of shots.
 
-Both act on each qubit's Z measurement alone, so they apply to the exact <Z_i> of any simulator:
+Both act on each qubit's Z measurement alone, so they apply to the exact expectations of any
+simulator:
 
 * Readout error p (each measured bit flipped with probability p, independently): the outcome
-  +-1 keeps its sign with probability 1 - p, so E[outcome] = (1 - p) <Z> - p <Z> = (1 - 2p) <Z>.
+  +-1 keeps its sign with probability 1 - p, so E[outcome] = (1 - p) <Z> - p <Z> = (1 - 2p) <Z>;
+  a product of two qubits' outcomes, independently flipped, (1 - 2p)^2 <Z_i Z_j>.
 * N shots: the estimate of <Z_i> is the mean of N outcomes +-1, i.e. 2 k / N - 1 with
   k ~ Binomial(N, (1 + <Z_i>) / 2), exactly the distribution of a QPU's estimate from N bit
   strings. Sampling each qubit's marginal is exact for the <Z_i> but not for correlators such
@@ -18,9 +20,14 @@ import jax
 import jax.numpy as jnp
 
 
-def with_readout_error(z, p: float):
-    """The expectation of a readout whose bits flip with probability p: (1 - 2p) z."""
-    return (1.0 - 2.0 * p) * z if p else z
+def with_readout_error(z, p: float, singles: int | None = None):
+    """The expectations of a readout whose bits flip with probability p: (1 - 2p) for the first
+    `singles` values (<Z_i>; default all), (1 - 2p)^2 for the rest (the pairs <Z_i Z_i+1>)."""
+    if not p:
+        return z
+    singles = z.shape[-1] if singles is None else singles
+    scale = jnp.where(jnp.arange(z.shape[-1]) < singles, 1.0 - 2.0 * p, (1.0 - 2.0 * p) ** 2)
+    return scale.astype(z.dtype) * z
 
 
 def sampled(key, z, shots: int):
