@@ -29,6 +29,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import stats  # noqa: E402
+from qdrl_jax.runlog import json_safe  # noqa: E402
 
 FIGURES = {
     "return_per_episode.png": "Return per training episode",
@@ -411,7 +412,7 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
     with open(os.path.join(out_dir, "REPORT.md"), "w") as f:
         f.write("\n".join(lines))
     with open(os.path.join(out_dir, "report.json"), "w") as f:
-        json.dump(_clean(data), f, indent=2)
+        json.dump(json_safe(data), f, indent=2)
     return os.path.join(out_dir, "REPORT.md")
 
 
@@ -426,16 +427,6 @@ def gif_caption(gif_path: str, out_dir: str) -> str:
     return (f": `{run}` after {info.get('env_steps', 0):,} env steps, deterministic episode return "
             f"{ep['return']:.1f} over {ep['length']} steps, {ep['forward_velocity']:+.2f} m/s"
             + (f" (`{info['command']}`)" if info.get("command") else ""))
-
-
-def _clean(obj):
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def main(argv=None) -> int:

@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 
 from qdrl_jax.networks import full_theta, upgrade_circuit_params
+from qdrl_jax.quantum import READOUTS
 
 ENTANGLERS = ("cz", "cnot", "none")
 
@@ -290,7 +291,7 @@ def main(argv=None) -> int:
     parser.add_argument("--n-qubits", type=int, default=4)
     parser.add_argument("--n-layers", type=int, default=2)
     parser.add_argument("--entangler", choices=ENTANGLERS, default="cz")
-    parser.add_argument("--readout", choices=("z", "zz"), default="z")
+    parser.add_argument("--readout", choices=READOUTS, default="z")
     parser.add_argument("--run", default=None, help="run directory: draw its circuit and trained angles")
     args = parser.parse_args(argv)
     if args.run:

@@ -19,7 +19,7 @@ from qdrl_jax.checkpoint import CheckpointError, Checkpointer, error_reason, pol
 from qdrl_jax.config import Config
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.precision import use_training_precision
-from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, read_jsonl
+from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_safe, read_jsonl
 from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.stats import eval_figures
 from qdrl_jax.train import make_train, with_env_defaults
@@ -263,8 +263,7 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         if best is not None:  # the policy users get: the file's, as written with the checkpoints
             summary.update(best_eval_return=best["eval_return"], best_eval_env_steps=best["env_steps"])
         with open(os.path.join(run_dir, "summary.json"), "w") as f:
-            json.dump({k: None if isinstance(v, float) and not np.isfinite(v) else v
-                       for k, v in ((k, summary.get(k)) for k in SUMMARY_KEYS)}, f, indent=2)
+            json.dump(json_safe({k: summary.get(k) for k in SUMMARY_KEYS}), f, indent=2)
     finally:
         if stop is not None:
             stop.uninstall()

@@ -51,6 +51,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from qdrl_jax.config import Config  # noqa: E402
+from qdrl_jax.runlog import json_safe  # noqa: E402
 
 
 class GLUnavailable(RuntimeError):
@@ -267,9 +268,10 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
                "--stride", str(stride), "--gif-downsample", str(gif_downsample), "--seed", str(seed),
                "--policy", policy]
     with open(stem + ".json", "w") as f:
-        json.dump({"run": run_dir, "policy": info["policy"], "chunk": step, "env_steps": env_steps,
-                   "eval_return": info["eval_return"] if np.isfinite(info["eval_return"]) else None, "fps": fps, "stride": stride,
-                   "frames": frames, "episodes": summary, "command": shlex.join(command)}, f, indent=2)
+        record = {"run": run_dir, "policy": info["policy"], "chunk": step, "env_steps": env_steps,
+                  "eval_return": info["eval_return"], "fps": fps, "stride": stride,
+                  "frames": frames, "episodes": summary, "command": shlex.join(command)}
+        json.dump(json_safe(record), f, indent=2)
     written.append(stem + ".json")
     for s in summary:
         log(f"episode {s['episode']}: return {s['return']:.1f}, length {s['length']}, "

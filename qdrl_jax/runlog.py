@@ -23,6 +23,19 @@ def _clean(value):
     return value
 
 
+def json_safe(obj):
+    """obj for json.dump: numpy scalars as Python numbers, NaN and inf as null, through dicts and lists."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
 def read_jsonl(path: str) -> list[dict]:
     if not os.path.exists(path):
         return []

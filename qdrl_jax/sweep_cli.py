@@ -26,7 +26,7 @@ from qdrl_jax.cli import UsageError, chunk_row, writable_dir
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.precision import use_training_precision
-from qdrl_jax.runlog import RunLog
+from qdrl_jax.runlog import RunLog, json_safe
 from qdrl_jax.sac import METRICS
 from qdrl_jax.sweep import Member, Sweep, SweepError, make_sweep, member_slice, plan, shardable_circuits
 from qdrl_jax.train import with_env_defaults
@@ -195,7 +195,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         "device": meta["device"],
     }
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump(_json_clean(summary), f, indent=2)
+        json.dump(json_safe(summary), f, indent=2)
     for ml in logs:
         if ml.diverged_at is not None:
             log(f"warning: member {ml.member.name} had non-finite losses or parameters from chunk {ml.diverged_at}")
@@ -286,18 +286,6 @@ def _duration(seconds: float) -> str:
         return "--:--"
     m, s = divmod(int(seconds), 60)
     return f"{m // 60}:{m % 60:02d}:{s:02d}"
-
-
-def _json_clean(obj):
-    if isinstance(obj, dict):
-        return {k: _json_clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_clean(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
 
 
 # -- command line -----------------------------------------------------------------------------

@@ -42,12 +42,12 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
         raise ConfigError(f"--gamma and --tau must lie in (0, 1], got {config.gamma} and {config.tau}")
     if any(w <= 0 for w in config.hidden):
         raise ConfigError(f"--hidden widths must be positive, got {config.hidden}")
-    from qdrl_jax.quantum import METHODS
+    from qdrl_jax.quantum import METHODS, READOUTS
 
-    if config.entangler not in ("cz", "none"):
+    if config.entangler not in ("cz", "none"):  # the ones the light cone runs (no CNOT ring)
         raise ConfigError(f"--entangler must be cz or none, got {config.entangler!r}")
-    if config.readout not in ("z", "zz"):
-        raise ConfigError(f"--readout must be z or zz, got {config.readout!r}")
+    if config.readout not in READOUTS:
+        raise ConfigError(f"--readout must be {' or '.join(READOUTS)}, got {config.readout!r}")
     _validate_noise(config)
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")

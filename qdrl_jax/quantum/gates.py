@@ -74,6 +74,13 @@ def ring_edges(n):
     return [(i, (i + 1) % n) for i in range(n)]
 
 
+def with_pair_products(z):
+    """z [..., n] of independent qubits, then z_a z_b for the ring's pairs (a, b): <Z_a Z_b> of a
+    product state."""
+    pairs = np.array(ring_edges(z.shape[-1]), int).reshape(-1, 2)
+    return jnp.concatenate([z, z[..., pairs[:, 0]] * z[..., pairs[:, 1]]], -1)
+
+
 def bits(nbits):
     """[2^nbits, nbits] 0/1 table, column j = bit of position j (MSB first)."""
     idx = np.arange(2 ** nbits)

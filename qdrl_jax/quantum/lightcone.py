@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import statevector
-from .gates import fused_layers, real_and_complex_dtypes, ring_edges, z_table
+from .gates import fused_layers, real_and_complex_dtypes, with_pair_products, z_table
 
 MAX_WINDOW = 20
 DEFAULT_GROUP = 3
@@ -95,10 +95,7 @@ def expvals(x, theta, lam, *, entangler="cz", readout="z", group=DEFAULT_GROUP):
     <Z_i Z_i+1> for the ring's pairs (gates.ring_edges), each from its own cone."""
     if entangler == "none":
         z = _independent_qubits(x, theta, lam)
-        if readout == "zz":
-            pairs = np.array(ring_edges(x.shape[-1]), int).reshape(-1, 2)
-            z = jnp.concatenate([z, z[:, pairs[:, 0]] * z[:, pairs[:, 1]]], -1)
-        return z
+        return with_pair_products(z) if readout == "zz" else z
     if entangler != "cz":
         raise ValueError(f"light-cone simulation needs the diagonal CZ ring (got entangler={entangler!r}): "
                          "a CNOT ring is not diagonal, so Z_i's cone is not a bounded window; "

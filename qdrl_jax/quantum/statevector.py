@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .gates import bits, fused_layers, real_and_complex_dtypes, ring_edges, z_table
+from .gates import bits, fused_layers, real_and_complex_dtypes, ring_edges, with_pair_products, z_table
 
 HIGHEST = jax.lax.Precision.HIGHEST
 # 20 qubits = 8 MiB per complex64 sample state; a SAC batch of 256 with ~8 saved chunk states
@@ -246,9 +246,8 @@ def expvals(x, theta, lam, *, entangler="cz", readout="z", chunk=DEFAULT_CHUNK, 
     B = x.shape[0]
     if L == 0:
         z0 = jnp.abs(v0[:, 0]) ** 2 - jnp.abs(v0[:, 1]) ** 2
-        if readout == "zz":
-            pairs = np.array(ring_edges(n), int).reshape(-1, 2)
-            z0 = jnp.concatenate([z0, z0[pairs[:, 0]] * z0[pairs[:, 1]]])
+        if readout == "zz":  # no layer, no ring: a product state
+            z0 = with_pair_products(z0)
         return jnp.broadcast_to(z0, (B, z0.shape[0])).astype(rdt)
     ops = _plan(n, L, chunk, entangler)
     Ms = _chunk_matrices(F, [(slots, mask) for kind, slots, mask in (o for o in ops if o[0] == "chunk")])
