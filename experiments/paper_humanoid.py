@@ -1,11 +1,12 @@
 """The paper's comparison on Humanoid: classical vs quantum SAC, seeds vmapped, equal env steps.
 
-  python experiments/paper_humanoid.py                      # 2M steps, 5 seeds per method
-  python experiments/paper_humanoid.py --steps 500000 --seeds 3 --name humanoid-short
+  python experiments/paper_humanoid.py                      # 1M steps, 5 seeds per method
+  python experiments/paper_humanoid.py --steps 3000000 --name humanoid-3m
 
 Same flags as paper_walker2d.py. Humanoid's 244-dim observation is more than the paper's 17
-qubits, so the quantum actor gets a linear encoder to 17 qubits (`--n-qubits`,
-`--qubits-per-obs` after `--` change that); SAC settings are brax's humanoid ones (config.py).
+qubits, so `quantum` gets a linear encoder to 17 qubits and `quantum-244` one qubit per
+observation (`--qubits-per-obs`); SAC settings are brax's humanoid ones (config.py). The report
+says whether any policy walks (deterministic evaluation at >= 1 m/s forward).
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from paper_walker2d import run_paper  # noqa: E402
+from paper_walker2d import METHODS, run_paper  # noqa: E402
 
 if __name__ == "__main__":
-    raise SystemExit(run_paper("humanoid", script="paper_humanoid.py", default_steps=2_000_000))
+    raise SystemExit(run_paper("humanoid", script="paper_humanoid.py", name="humanoid-1m",
+                               methods={**METHODS, "quantum-244": ["--quantum", "--qubits-per-obs"]}))

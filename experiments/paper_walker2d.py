@@ -14,7 +14,7 @@ envs every --eval-every chunks. Each sweep writes experiments/results/<name>/raw
 episodes.csv, policy.msgpack and policy_best.msgpack, which a study commits for --report-only and
 eval_gymnasium.py; its checkpoints/ and tb/ are git-ignored), the exact commands go to
 commands.txt, and experiments/report.py then writes REPORT.md, report.json and the figures into
-experiments/results/<name>/ (GIFs named classical.gif / quantum.gif placed there are embedded).
+experiments/results/<name>/ (GIFs named <method>.gif placed there are embedded).
 """
 
 from __future__ import annotations
@@ -29,14 +29,15 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path[:0] = [ROOT, HERE]
 
-METHODS = ("classical", "quantum")
+# Each method is one sweep: its name (the results' raw/<name>/ and the report's label) and flags.
+METHODS = {"classical": ["--no-quantum"], "quantum": ["--quantum"]}
 # --quick: a CPU smoke test of the whole pipeline (minutes, mostly compilation), not an experiment.
 QUICK = ["--num-envs", "4", "--batch-size", "16", "--updates-per-step", "1", "--learning-starts", "64",
          "--buffer-size", "1024", "--steps-per-chunk", "8", "--hidden", "32,32", "--episode-length", "50"]
 
 
-def sweep_argv(env: str, method: str, args, extra: list[str], out: str) -> list[str]:
-    argv = ["--env", env, "--quantum" if method == "quantum" else "--no-quantum", "--seeds", str(args.seeds),
+def sweep_argv(env: str, flags: list[str], args, extra: list[str], out: str) -> list[str]:
+    argv = ["--env", env, *flags, "--seeds", str(args.seeds),
             "--seed", str(args.first_seed), "--total-steps", str(args.steps), "--eval-every", str(args.eval_every),
             "--eval-episodes", str(args.eval_episodes), "--out", out]
     if args.num_envs:
@@ -44,29 +45,31 @@ def sweep_argv(env: str, method: str, args, extra: list[str], out: str) -> list[
     return argv + (QUICK if args.quick else []) + extra
 
 
-def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_steps: int = 1_000_000) -> int:
+def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_steps: int = 1_000_000,
+              methods: dict[str, list[str]] = METHODS, name: str | None = None,
+              title: str = "classical vs quantum SAC") -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     argv = argv[:argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("Walker2d", env))
-    parser.add_argument("--name", default=env, help="results/<name> directory (default: the env)")
+    parser.add_argument("--name", default=name or env, help=f"results/<name> directory (default: {name or env})")
     parser.add_argument("--steps", type=int, default=default_steps,
                         help=f"env steps per seed, summed over envs (default: {default_steps:,})")
     parser.add_argument("--seeds", type=int, default=5, help="seeds per method (default: 5)")
     parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--eval-every", type=int, default=10, help="chunks between deterministic evaluations")
-    parser.add_argument("--eval-episodes", type=int, default=16)
+    parser.add_argument("--eval-every", type=int, default=12, help="chunks between deterministic evaluations")
+    parser.add_argument("--eval-episodes", type=int, default=8)
     parser.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (default: env's)")
-    parser.add_argument("--methods", default=",".join(METHODS), help="comma list of classical, quantum")
+    parser.add_argument("--methods", default=",".join(methods), help=f"comma list of {', '.join(methods)}")
     parser.add_argument("--report-only", action="store_true", help="only regenerate the report from the logs")
     parser.add_argument("--gifs", action="store_true",
                         help="with --report-only: first render each method's best seed (from its checkpoint or "
                              "policy.msgpack, e.g. on a machine with OpenGL after training on one without)")
     parser.add_argument("--quick", action="store_true", help="tiny nets, envs and episodes: a CPU smoke test")
     args = parser.parse_args(argv)
-    methods = [m for m in args.methods.split(",") if m]
-    if set(methods) - set(METHODS) or args.seeds < 1:
-        parser.error(f"--methods takes {', '.join(METHODS)}; --seeds at least 1")
+    chosen = [m for m in args.methods.split(",") if m]
+    if set(chosen) - set(methods) or args.seeds < 1:
+        parser.error(f"--methods takes {', '.join(methods)}; --seeds at least 1")
     os.chdir(ROOT)  # paths in the logged commands are relative to the repository root
     rel = os.path.join("experiments", "results", args.name)
     os.makedirs(rel, exist_ok=True)
@@ -74,8 +77,8 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
     if not args.report_only:
         from qdrl_jax import sweep_cli
 
-        for method in methods:
-            s_argv = sweep_argv(env, method, args, extra, os.path.join(rel, "raw", method))
+        for method in chosen:
+            s_argv = sweep_argv(env, methods[method], args, extra, os.path.join(rel, "raw", method))
             commands.append("python -m qdrl_jax.sweep " + shlex.join(s_argv))
             print(f"== {method}: {commands[-1]}", flush=True)
             code = sweep_cli.main(s_argv)
@@ -85,11 +88,11 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
             f.write(f"python experiments/{script} " + shlex.join(argv + (["--", *extra] if extra else [])) + "\n")
             f.writelines(c + "\n" for c in commands)
     if not args.report_only or args.gifs:
-        for method in methods:
+        for method in chosen:
             render_best_seed(rel, method)
     import report
 
-    return report.main([rel, "--title", f"{args.name}: classical vs quantum SAC"])
+    return report.main([rel, "--title", f"{args.name}: {title}"])
 
 
 def render_best_seed(rel: str, method: str) -> None:

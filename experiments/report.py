@@ -48,7 +48,10 @@ COLUMNS = (  # (key in run summary, header, format)
     ("last3_eval_return", "mean of the last 3 evals", "{:.1f}"),
     ("sps", "steps/s", "{:,.0f}"),
     ("forward_velocity", "running speed (m/s)", "{:.2f}"),
+    ("final_eval_forward_velocity", "final eval forward velocity (m/s)", "{:.2f}"),
 )
+BASELINE = "quantum"  # a design study's default circuit, against which its variants are read
+WALKING = 1.0  # m/s of eval forward velocity: "walks" in the Humanoid study (issue 46)
 
 
 # ------------------------------------------------------------------ loading
@@ -105,15 +108,28 @@ def summarize_run(rows: list[dict], episodes: dict) -> dict:
         **stats.eval_figures([r["eval_return"] for r in evals]),
         "sps": float(np.nanmean(sps)) if sps and np.isfinite(sps).any() else math.nan,
         "forward_velocity": float(episodes["forward_velocity"].mean()) if returns.size else math.nan,
+        "final_eval_forward_velocity": _num(evals[-1].get("eval_forward_velocity")) if evals else math.nan,
+        "max_eval_forward_velocity": max((_num(r.get("eval_forward_velocity")) for r in evals), default=math.nan),
         "env_steps": int(rows[-1]["env_steps"]) if rows else 0,
         "wall_s": _num(rows[-1].get("wall_s")) if rows else math.nan,
     }
 
 
+def sweep_name(run: dict) -> str | None:
+    """The sweep directory a run is a member of (<sweep>/members/<member>), or None."""
+    parent = os.path.dirname(run["dir"])
+    return os.path.basename(os.path.dirname(parent)) if os.path.basename(parent) == "members" else None
+
+
+def is_quantum(runs: list[dict]) -> bool:
+    return bool(runs[0]["config"].get("quantum"))
+
+
 def group_runs(runs: list[dict]) -> dict[str, list[dict]]:
-    """Runs of the same config (seed and out aside), labelled by kind and by what else differs
-    between configs of that kind (so a classical baseline is not labelled with the circuit
-    learning rates a quantum sweep beside it varied, which it never used)."""
+    """Runs of the same config (seed and out aside). Where each config is one sweep of its own
+    (a study's raw/<method>/), the sweep's name labels it; otherwise the kind and what else
+    differs between configs of that kind (so a classical baseline is not labelled with the
+    circuit learning rates a quantum sweep beside it varied, which it never used)."""
     keyed: dict[str, list] = {}
     for run in runs:
         key = json.dumps({k: v for k, v in run["config"].items() if k not in IGNORED_KEYS}, sort_keys=True)
@@ -125,6 +141,11 @@ def group_runs(runs: list[dict]) -> dict[str, list[dict]]:
                        if any(c.get(k) != o.get(k) for o in kind_configs)} - {"quantum"})
 
     by_kind = {q: differing([c for c in configs if bool(c.get("quantum")) == q]) for q in (False, True)}
+    sweeps = [{sweep_name(r) for r in members} for members in keyed.values()]
+    if all(len(n) == 1 and None not in n for n in sweeps) and len(set().union(*sweeps)) == len(sweeps):
+        groups = {sweep_name(members[0]): sorted(members, key=lambda r: r["config"].get("seed", 0))
+                  for members in keyed.values()}
+        return dict(sorted(groups.items(), key=lambda kv: (is_quantum(kv[1]), kv[0] != "quantum", kv[0])))
     groups = {}
     for (key, members), cfg in zip(keyed.items(), configs):
         quantum = bool(cfg.get("quantum"))
@@ -280,7 +301,7 @@ def build_tables(groups: dict) -> tuple[list[str], dict]:
             s = r["summary"]
             cells = " | ".join("n/a" if not math.isfinite(s[k]) else f.format(s[k]) for k, _, f in COLUMNS)
             lines.append(f"| {label} | {r['config'].get('seed')} | {s['env_steps']:,} | {cells} | `{r['name']}` |")
-    lines += comparison(groups)
+    lines += design_table(groups) + walking(groups) + comparison(groups)
     sweeps = sweep_throughput(groups)
     if sweeps:
         lines += ["", "### Sweep programs (all seeds of a method vmapped into one program)", "",
@@ -307,14 +328,18 @@ def build_tables(groups: dict) -> tuple[list[str], dict]:
 def comparison(groups: dict) -> list[str]:
     """Quantum minus classical, per metric, with a two-sample bootstrap interval, said in words:
     one table per (classical, quantum) pair of groups."""
-    classical = [label for label in groups if label.split(" ")[0] == "classical"]
-    quantum = [label for label in groups if label.split(" ")[0] == "quantum"]
+    classical = [label for label, runs in groups.items() if not is_quantum(runs)]
+    quantum = [label for label, runs in groups.items() if is_quantum(runs)]
+    design = is_design(groups)
+    if design:  # its own table holds the variants
+        quantum = [BASELINE]
     pairs = [(c, q) for c in classical for q in quantum]
     if not pairs:
         return []
     lines = ["", "### Quantum minus classical (difference of seed means, 95% two-sample bootstrap CI)"]
-    if len(quantum) > 1:
-        lines += ["", f"{len(quantum)} quantum configurations. The best of them on these same seeds overstates what "
+    tuned = [label for label in quantum if "(" in label]  # configs of one sweep's grid
+    if design or len(tuned) > 1:
+        lines += ["", f"{len(groups) - len(classical)} quantum configurations. The best of them on these same seeds overstates what "
                       "that configuration would do on fresh seeds (it was picked for being high): confirm a pick "
                       "with new seeds before reading its interval as a result."]
     for c_label, q_label in pairs:
@@ -335,6 +360,68 @@ def comparison(groups: dict) -> list[str]:
             lines.append(f"| {header} | {fmt.format(a.mean())} | {fmt.format(b.mean())} | "
                          f"{fmt.format(b.mean() - a.mean())} [{fmt.format(lo)}, {fmt.format(hi)}] | {reading} |")
     return lines
+
+
+def is_design(groups: dict) -> bool:
+    """One classical group, the default circuit as BASELINE, and at least two variants of it."""
+    kinds = [is_quantum(runs) for runs in groups.values()]
+    return BASELINE in groups and kinds.count(False) == 1 and kinds.count(True) >= 3
+
+
+def design_table(groups: dict) -> list[str]:
+    """A design study (one classical group, the default quantum config named "quantum", and
+    variants of it): each variant's final evaluation against the quantum baseline and against
+    classical, and the share of the quantum-classical gap it closes (point estimate)."""
+    if not is_design(groups):
+        return []
+    classical = [label for label, runs in groups.items() if not is_quantum(runs)]
+    variants = [label for label, runs in groups.items() if is_quantum(runs) and label != BASELINE]
+    key = "final_eval_return"
+    final = {label: np.array([_num(r["summary"][key]) for r in runs]) for label, runs in groups.items()}
+    base, cls = final[BASELINE], final[classical[0]]
+    gap = cls.mean() - base.mean()
+    lines = ["", f"### Each quantum variant against `{BASELINE}` (the default circuit) and `{classical[0]}`", "",
+             "Final eval return, mean across seeds [95% bootstrap CI]; differences of seed means with 95% "
+             "two-sample bootstrap CIs; *gap closed*: (variant − quantum) / (classical − quantum), "
+             "of the means.", "",
+             f"| config | seeds | actor params | final eval | − {BASELINE} | − {classical[0]} | gap closed |",
+             "| --- | ---: | --- | --- | --- | --- | ---: |"]
+    for label in [classical[0], BASELINE, *variants]:
+        v = final[label]
+        s = stats.summarize(v)
+        cells = [f"{label}", str(v.size), _params(groups[label])[0], _cell(s, "{:,.0f}")]
+        if label == classical[0]:
+            cells += ["", "", ""]
+        elif label == BASELINE:
+            lo, hi = stats.bootstrap_diff_ci(cls, base)
+            cells += ["", f"{base.mean() - cls.mean():,.0f} [{lo:,.0f}, {hi:,.0f}]", "0%"]
+        else:
+            diffs = []
+            for ref in (base, cls):
+                lo, hi = stats.bootstrap_diff_ci(ref, v)
+                diffs.append(f"{v.mean() - ref.mean():,.0f} [{lo:,.0f}, {hi:,.0f}]")
+            share = f"{(v.mean() - base.mean()) / gap:.0%}" if gap > 0 else "n/a"
+            cells += [*diffs, share]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def walking(groups: dict) -> list[str]:
+    """Humanoid runs that walk: their deterministic evaluation at >= WALKING m/s, at the end or
+    at any evaluation."""
+    if any(r["config"].get("env") != "humanoid" for runs in groups.values() for r in runs):
+        return []
+    rows = []
+    for label, runs in groups.items():
+        final = [_num(r["summary"]["final_eval_forward_velocity"]) for r in runs]
+        peak = [_num(r["summary"]["max_eval_forward_velocity"]) for r in runs]
+        if not np.isfinite(final).any():
+            return []
+        rows.append(f"| {label} | {sum(f >= WALKING for f in final)} of {len(runs)} | "
+                    f"{sum(p >= WALKING for p in peak)} of {len(runs)} | {np.nanmax(peak):.2f} |")
+    return ["", f"### Walking: deterministic evaluation at ≥ {WALKING:g} m/s forward", "",
+            "| method | seeds walking at the end | seeds walking at any evaluation | fastest evaluation (m/s) |",
+            "| --- | --- | --- | ---: |", *rows]
 
 
 def sweep_throughput(groups: dict) -> list[tuple]:
@@ -398,7 +485,8 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
              "program's total is that times the number of members, listed below the tables). Bands in "
              "the figures are 95% bootstrap intervals of the mean across seeds. Parameter counts are "
              "exact (`qdrl_jax.networks.count_params`).", "",
-             "## Commands", "", "```", *commands_text(paths, out_dir, argv), "```", "", "## Results", "", *table, ""]
+             *notes(out_dir), "## Commands", "", "```", *commands_text(paths, out_dir, argv), "```", "",
+             "## Results", "", *table, ""]
     lines += ["## Figures", ""]
     for name in figures:
         lines += [f"### {FIGURES[name]}", "", f"![{FIGURES[name]}]({name})", ""]
@@ -414,6 +502,15 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
     with open(os.path.join(out_dir, "report.json"), "w") as f:
         json.dump(json_safe(data), f, indent=2)
     return os.path.join(out_dir, "REPORT.md")
+
+
+def notes(out_dir: str) -> list[str]:
+    """The study's own reading of its results (out_dir/notes.md, written by hand), ahead of the
+    regenerated tables."""
+    path = os.path.join(out_dir, "notes.md")
+    if not os.path.exists(path):
+        return []
+    return ["## Reading", "", open(path).read().strip(), ""]
 
 
 def gif_caption(gif_path: str, out_dir: str) -> str:

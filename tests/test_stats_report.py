@@ -98,7 +98,7 @@ PARAMS = {"classical": {"actor": {"mlp": 73484, "total": 73484}, "critic": {"mlp
 def write_run(run_dir, quantum: bool, seed: int, rng, **overrides) -> dict:
     """A run directory as cli.run or a sweep member writes it, with random but known contents."""
     os.makedirs(run_dir)
-    config = Config(env="walker2d", quantum=quantum, seed=seed, out=str(run_dir), total_steps=4000, **overrides)
+    config = Config(**{"env": "walker2d", **overrides}, quantum=quantum, seed=seed, out=str(run_dir), total_steps=4000)
     (run_dir / "config.json").write_text(config.to_json())
     (run_dir / "params.json").write_text(json.dumps(PARAMS["quantum" if quantum else "classical"]))
     n = int(rng.integers(20, 40))
@@ -113,9 +113,11 @@ def write_run(run_dir, quantum: bool, seed: int, rng, **overrides) -> dict:
                "sps": float(rng.uniform(1e4, 2e4)), "wall_s": 10.0 * c}
         if c % 2 == 0:
             row["eval_return"] = float(rng.normal(280, 20))
+            row["eval_forward_velocity"] = float(rng.uniform(0.0, 2.0))
         rows.append(row)
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    return {"episodes": n, "avg_return": returns.mean(), "max_return": returns.max(), "eval": rows[-1]["eval_return"]}
+    return {"episodes": n, "avg_return": returns.mean(), "max_return": returns.max(), "eval": rows[-1]["eval_return"],
+            "velocities": [r["eval_forward_velocity"] for r in rows if "eval_forward_velocity" in r]}
 
 
 def test_report_regenerates_table_and_figures(tmp_path):
@@ -192,6 +194,50 @@ def test_report_of_a_quantum_tuning_sweep_beside_a_classical_baseline(tmp_path):
         row = next(line for line in section.splitlines() if line.startswith("| average return |"))
         diff = np.mean([r["avg_return"] for r in truth[label]]) - classical_avg
         assert f"| {classical_avg:.1f} | " in row and f"| {diff:.1f} [" in row
+
+
+def test_design_study_rows_against_the_default_circuit(tmp_path):
+    """Sweeps of their own (a study's raw/<row>/) are labelled by their names; with a classical
+    baseline, the default circuit "quantum" and variants, each variant is read against both, with
+    the share of the gap it closes, and only the default circuit gets the pairwise table."""
+    rng = np.random.default_rng(3)
+    results = tmp_path / "results"
+    rows = {"classical": (False, {}), "quantum": (True, {}), "quantum-L1": (True, {"n_layers": 1}),
+            "quantum-no-entangler": (True, {"entangler": "none"})}
+    truth = {name: [write_run(results / "raw" / name / "members" / f"c0-s{seed}", q, seed, rng, **kw)
+                    for seed in range(3)] for name, (q, kw) in rows.items()}
+    (results / "notes.md").write_text("**The reading.** Written by hand.\n")
+    report = load_report()
+    assert report.main([str(results), "--window", "5"]) == 0
+    text = (results / "REPORT.md").read_text()
+    assert list(json.loads((results / "report.json").read_text())) == list(rows)
+    assert text.index("## Reading\n\n**The reading.** Written by hand.") < text.index("## Commands")
+    final = {name: np.array([r["eval"] for r in runs]) for name, runs in truth.items()}
+    gap = final["classical"].mean() - final["quantum"].mean()
+    design = text.split("### Each quantum variant", 1)[1]
+    for name in ("quantum-L1", "quantum-no-entangler"):
+        row = next(line for line in design.splitlines() if line.startswith(f"| {name} | 3 | "))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        lo, hi = stats.bootstrap_diff_ci(final["quantum"], final[name])
+        assert cells[4] == f"{final[name].mean() - final['quantum'].mean():,.0f} [{lo:,.0f}, {hi:,.0f}]"
+        assert cells[6] == f"{(final[name].mean() - final['quantum'].mean()) / gap:.0%}"
+    assert "#### " not in text and "| quantum - classical | reading |" in text  # one pairwise table
+    assert "Walking" not in text  # walker2d: no walking table
+
+
+def test_humanoid_report_says_which_runs_walk(tmp_path):
+    rng = np.random.default_rng(4)
+    results = tmp_path / "results"
+    truth = {name: [write_run(results / name / "members" / f"c0-s{seed}", q, seed, rng, env="humanoid")
+                    for seed in range(4)] for name, q in (("classical", False), ("quantum", True))}
+    report = load_report()
+    assert report.main([str(results), "--window", "5"]) == 0
+    text = (results / "REPORT.md").read_text()
+    for name, runs in truth.items():
+        end = sum(r["velocities"][-1] >= 1.0 for r in runs)
+        ever = sum(max(r["velocities"]) >= 1.0 for r in runs)
+        fastest = max(max(r["velocities"]) for r in runs)
+        assert f"| {name} | {end} of 4 | {ever} of 4 | {fastest:.2f} |" in text
 
 
 def test_the_committed_study_report_regenerates_from_its_committed_files(tmp_path, monkeypatch):
