@@ -33,6 +33,13 @@ class Config:
     readout: str = _f("z", "circuit readout: z (<Z_i>) | zz (<Z_i>, then <Z_i Z_i+1> for each pair of the ring)")
     shots: int = _f(0, "the actor's readout as N-shot estimates, as a QPU gives them (0: exact expectations)")
     readout_error: float = _f(0.0, "probability that each measured bit of the actor's readout flips")
+    shots_gradient: str = _f("exact", "the actor circuit's gradient: exact (the exact expectation's gradient under "
+                                      "a sampled forward: the control) | parameter-shift (as on hardware: each "
+                                      "shifted circuit sampled with the same --shots, costing 2 circuit "
+                                      "evaluations per angle; with --shots 0 the rule on exact expectations)")
+    depolarizing: float = _f(0.0, "depolarizing noise of this probability on every gate of the actor's circuit: "
+                                  "a single-qubit channel after each rotation, a two-qubit one on each pair "
+                                  "after each CZ ring (0: noiseless)")
     circuit_method: str = _f("auto", "circuit simulator: auto | statevector | lightcone | heisenberg | heisenberg_fused")
     seed: int = _f(0, "random seed (params, envs, exploration)")
     # Budget. Env steps count transitions summed over all envs (brax's convention).

@@ -101,8 +101,9 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
         f.write(to_qasm(circuit["theta"], circuit["lam"], circuit["x"], fmt, header, config.entangler))
     record = {"run": run_dir, "policy": info["policy"], "chunk": info["chunk"], "env_steps": info["env_steps"],
               "format": fmt, "n_qubits": n, "n_layers": L, "entangler": config.entangler, "readout": config.readout,
-              # What the run simulated of a QPU's readout; expvals and action are the ideal circuit's.
-              "trained_with": {"shots": config.shots, "readout_error": config.readout_error},
+              # What the run simulated of a QPU's noise; expvals and action are the ideal circuit's.
+              "trained_with": {"shots": config.shots, "readout_error": config.readout_error,
+                               "depolarizing": config.depolarizing, "shots_gradient": config.shots_gradient},
               "observation": obs.tolist(),
               "circuit_input": circuit["x"].tolist(), "expvals": expvals.tolist(), "action": action.tolist(),
               "head": {"kernel": circuit["head_kernel"].tolist(), "bias": circuit["head_bias"].tolist(),

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qdrl_jax import quantum
-from qdrl_jax.quantum import noise
+from qdrl_jax.quantum import noise, parameter_shift
 
 
 class MLP(nn.Module):
@@ -44,6 +44,10 @@ class Circuit(nn.Module):
     readout: str = "z"  # "zz": <Z_i Z_i+1> around the ring after the n <Z_i>
     readout_error: float = 0.0  # each measured bit flipped with this probability (quantum.noise)
     shots: int = 0  # 0: exact expectations; N: N-shot estimates, where the caller gives a "shots" rng
+    depolarizing: float = 0.0  # depolarizing gate noise of this probability (quantum.depolarizing)
+    # "exact": autodiff of the exact expectations (under shots, noise.sampled's straight-through
+    # gradient); "parameter-shift": the shift rule, its shifted circuits sampled with the same shots.
+    shots_gradient: str = "exact"
 
     @nn.compact
     def __call__(self, x):
@@ -51,10 +55,22 @@ class Circuit(nn.Module):
         theta = self.param("theta", lambda key: init(key)["theta"][:-1])
         theta_final = self.param("theta_final", lambda key: init(key)["theta"][-1, :, :2])
         lam = self.param("lam", lambda key: init(key)["lam"])
-        z = quantum.expvals(jnp.tanh(x), full_theta(theta, theta_final), lam, method=self.method,
-                            entangler=self.entangler, readout=self.readout)
+        x, theta = jnp.tanh(x), full_theta(theta, theta_final)
+        circuit = dict(method=self.method, entangler=self.entangler, readout=self.readout,
+                       depolarizing=self.depolarizing)
+        sample = bool(self.shots) and self.has_rng("shots")
+        if self.shots_gradient == "parameter-shift":
+            # Its forward key is the one the exact gradient's forward draws (the first make_rng),
+            # so both sample the same readout; the shifted circuits get a key of their own.
+            keys = (self.make_rng("shots"), self.make_rng("shots")) if sample else (None, None)
+            return parameter_shift.expvals(x, theta, lam, *keys, shots=self.shots if sample else 0,
+                                           readout_error=self.readout_error, **circuit)
+        if self.shots_gradient != "exact":
+            raise ValueError(f"shots_gradient must be one of {parameter_shift.GRADIENTS}, got {self.shots_gradient!r}")
+        # Gate noise acts inside the circuit; readout error and shots then act on its expectations.
+        z = quantum.expvals(x, theta, lam, **circuit)
         z = noise.with_readout_error(z, self.readout_error, singles=self.n_qubits)
-        if self.shots and self.has_rng("shots"):
+        if sample:
             z = noise.sampled(self.make_rng("shots"), z, self.shots)
         return z
 
@@ -100,12 +116,14 @@ class QuantumActor(nn.Module):
     readout: str = "z"
     readout_error: float = 0.0
     shots: int = 0
+    depolarizing: float = 0.0
+    shots_gradient: str = "exact"
 
     @nn.compact
     def __call__(self, obs):
         x = nn.Dense(self.n_qubits, name="encoder")(obs) if self.use_encoder else obs
         z = Circuit(self.n_qubits, self.n_layers, self.method, self.entangler, self.readout, self.readout_error,
-                    self.shots, name="circuit")(x)
+                    self.shots, self.depolarizing, self.shots_gradient, name="circuit")(x)
         out = nn.Dense(2 * self.act_dim, name="head")(z)
         return jnp.split(out, 2, axis=-1)
 

@@ -69,7 +69,8 @@ def build_networks(config: Config, obs_dim: int, act_dim: int):
     if config.quantum:
         n_qubits, use_encoder = resolve_qubits(config, obs_dim)
         actor = networks.QuantumActor(act_dim, n_qubits, config.n_layers, use_encoder, config.circuit_method,
-                                      config.entangler, config.readout, config.readout_error, config.shots)
+                                      config.entangler, config.readout, config.readout_error, config.shots,
+                                      config.depolarizing, config.shots_gradient)
     else:
         actor = networks.ClassicalActor(act_dim, tuple(config.hidden))
     if config.quantum_critic:
@@ -147,9 +148,17 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
 
         One actor pass over [obs; next_obs] serves both the target (next half, no gradient) and
         the actor loss (obs half): actor params do not change between the two, and at these batch
-        sizes a pass costs its kernel launches, not its rows.
+        sizes a pass costs its kernel launches, not its rows. The parameter-shift gradient's
+        backward pass costs 2K circuits per row (quantum.parameter_shift), rows of zero cotangent
+        included, so there the next half runs as a pass of its own, outside the vjp.
         """
         b = obs.shape[0]
+        if config.quantum and config.shots_gradient == "parameter-shift":
+            k_obs, k_next = (None, None) if shot_key is None else jax.random.split(shot_key)
+            next_out = networks.tanh_gaussian(*distribution(actor_params, next_obs, k_next), eps_next)
+            out, obs_vjp = jax.vjp(lambda p: networks.tanh_gaussian(*distribution(p, obs, k_obs), eps_actor),
+                                   actor_params)
+            return out, next_out, lambda cotangents: obs_vjp(tuple(c[:b] for c in cotangents))
         (both_action, both_logp), policy_vjp = jax.vjp(
             lambda p: networks.tanh_gaussian(*distribution(p, jnp.concatenate([obs, next_obs]), shot_key),
                                              jnp.concatenate([eps_actor, eps_next])),

@@ -49,6 +49,8 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
     if config.readout not in READOUTS:
         raise ConfigError(f"--readout must be {' or '.join(READOUTS)}, got {config.readout!r}")
     _validate_noise(config)
+    _validate_shots_gradient(config)
+    _validate_depolarizing(config)
     if config.circuit_method not in METHODS:
         raise ConfigError(f"--circuit-method must be one of {', '.join(METHODS)}, got {config.circuit_method!r}")
     if config.mjx_step and config.env == "point":
@@ -75,6 +77,50 @@ def _validate_noise(config: Config) -> None:
                           "use --readout z")
 
 
+def _validate_shots_gradient(config: Config) -> None:
+    """--shots-gradient: how the actor's circuit is differentiated (quantum.parameter_shift). The
+    shift rule is exact for every readout and noise the actor simulates (depolarizing, readout
+    error: linear in the state, independent of the angles), so only its place is checked."""
+    from qdrl_jax.quantum.parameter_shift import GRADIENTS
+
+    if config.shots_gradient not in GRADIENTS:
+        raise ConfigError(f"--shots-gradient must be {' or '.join(GRADIENTS)}, got {config.shots_gradient!r}")
+    if config.shots_gradient == "exact":
+        return
+    if not config.quantum:
+        raise ConfigError("--shots-gradient parameter-shift differentiates the quantum actor's circuit; add --quantum")
+    if config.quantum_critic:
+        raise ConfigError("--shots-gradient parameter-shift acts on the actor only: the quantum critics would train "
+                          "by autodiff; drop --quantum-critic")
+
+
+def _validate_depolarizing(config: Config) -> None:
+    """--depolarizing: gate noise of the actor's circuit, simulated as density-matrix light cones
+    (quantum.depolarizing); the other simulators are noiseless."""
+    if not 0 <= config.depolarizing < 1:
+        raise ConfigError(f"--depolarizing is a probability in [0, 1), got {config.depolarizing}")
+    if not config.depolarizing:
+        return
+    if not config.quantum:
+        raise ConfigError("--depolarizing is gate noise of the quantum actor's circuit; add --quantum")
+    if config.quantum_critic:
+        raise ConfigError("--depolarizing acts on the actor only: the quantum critics would run noiseless; "
+                          "drop --quantum-critic")
+
+
+def _validate_depolarizing_circuit(config: Config) -> None:
+    from qdrl_jax.quantum import depolarizing
+
+    if config.circuit_method not in ("auto", "lightcone"):
+        raise ConfigError(f"--depolarizing runs on the density-matrix light cone and --circuit-method "
+                          f"{config.circuit_method} is noiseless; use --circuit-method lightcone (or auto)")
+    n = dict(named_circuit_qubits(config))["actor"]
+    m = depolarizing.state_qubits(n, config.n_layers, config.readout, config.entangler)
+    if m > depolarizing.MAX_STATE_QUBITS:
+        raise ConfigError(f"--depolarizing with {config.n_layers} layers simulates density matrices of {m} qubits, "
+                          f"more than the {depolarizing.MAX_STATE_QUBITS} it supports; lower --n-layers")
+
+
 def circuit_qubits(config: Config) -> list[int]:
     """Qubit counts of the circuits the config builds (actor and/or critic)."""
     return [n for _, n in named_circuit_qubits(config)]
@@ -98,7 +144,8 @@ def circuit_method(config: Config, n: int) -> str:
     from qdrl_jax import quantum
 
     if config.circuit_method == "auto":
-        return quantum.select_method(n, config.n_layers, config.entangler, readout=config.readout)
+        return quantum.select_method(n, config.n_layers, config.entangler, readout=config.readout,
+                                     depolarizing=config.depolarizing)
     return config.circuit_method
 
 
@@ -108,6 +155,9 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
     for n in circuit_qubits(config):
         if not 1 <= n <= quantum.MAX_QUBITS:
             raise ConfigError(f"a circuit of {n} qubits is outside what the simulator supports (1..{quantum.MAX_QUBITS})")
+    if config.depolarizing:
+        _validate_depolarizing_circuit(config)
+    for n in circuit_qubits(config):
         method = circuit_method(config, n)
         if method.startswith("heisenberg"):
             from qdrl_jax.quantum.heisenberg import MAX_LAYERS, supports

@@ -17,6 +17,9 @@ entangler: "cz", "cnot" (CNOT(i, i+1 mod n) ring in order i = 0..n-1; n=2: one C
 "none" (no ring: n independent qubits, the no-entanglement control; statevector and lightcone).
 readout: "z" (<Z_i>) or "zz" (<Z_i>, then <Z_a Z_b> for the ring's pairs (a, b) = (i, i+1 mod n):
 readout_size(n, "zz") values; statevector and lightcone).
+depolarizing: p > 0 puts depolarizing noise of probability p on every gate (depolarizing.py
+defines the model); it runs as the light cone of the density matrix, in the Pauli basis ("lightcone"
+or "auto"; entangler "cz" or "none").
 """
 
 import functools
@@ -25,6 +28,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from . import depolarizing as depolarizing_noise
 from . import heisenberg, heisenberg_fused, lightcone, statevector
 from .statevector import MAX_STATEVECTOR_QUBITS, statevector_bytes
 
@@ -55,16 +59,16 @@ def readout_size(n, readout="z"):
     return n + (len(ring_edges(n)) if readout == "zz" else 0)
 
 
-def select_method(n, L, entangler="cz", backend=None, readout="z"):
+def select_method(n, L, entangler="cz", backend=None, readout="z", depolarizing=0.0):
     """What method "auto" resolves to on `backend` (default: jax's): with a CZ ring and 2L+1 < n
     (every cone a strict sub-window of the ring) the backend's closed form where it has one and
     L <= 2, else "lightcone"; without a ring "lightcone" (each cone one qubit); otherwise
     "statevector". The closed forms read <Z_i> only: readout "zz" gets the light cone where they
-    would run. It does not check size limits (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals
-    raises on those."""
+    would run. With depolarizing noise, "lightcone": the noisy circuit's only simulator. It does
+    not check size limits (MAX_QUBITS, MAX_STATEVECTOR_QUBITS); expvals raises on those."""
     if entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
-    if entangler == "none":
+    if entangler == "none" or depolarizing:
         return "lightcone"
     if entangler != "cz" or 2 * L + 1 >= n:
         return "statevector"
@@ -88,8 +92,8 @@ def init_params(rng, n, L):
 
 # jitted so that direct (eager) calls run as one compiled program instead of ~100 dispatches;
 # under an outer jit/vmap/grad it is simply inlined.
-@functools.partial(jax.jit, static_argnames=("method", "entangler", "readout"))
-def expvals(x, theta, lam, *, method="auto", entangler="cz", readout="z"):
+@functools.partial(jax.jit, static_argnames=("method", "entangler", "readout", "depolarizing"))
+def expvals(x, theta, lam, *, method="auto", entangler="cz", readout="z", depolarizing=0.0):
     """<Z_i> [..., n] of the re-uploading circuit; see the module docstring."""
     x, theta, lam = jnp.asarray(x), jnp.asarray(theta), jnp.asarray(lam)
     if theta.ndim != 3 or theta.shape[-1] != 3 or lam.ndim != 2:
@@ -105,10 +109,18 @@ def expvals(x, theta, lam, *, method="auto", entangler="cz", readout="z"):
     if readout not in READOUTS:
         raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
     if method == "auto":
-        method = select_method(n, L, entangler, readout=readout)
+        method = select_method(n, L, entangler, readout=readout, depolarizing=depolarizing)
     elif entangler not in ENTANGLERS:
         raise ValueError(f"entangler must be one of {ENTANGLERS}, got {entangler!r}")
-    if readout == "z":
+    if not 0 <= depolarizing < 1:
+        raise ValueError(f"depolarizing is a probability in [0, 1), got {depolarizing}")
+    if depolarizing:
+        if method != "lightcone":
+            raise ValueError(f"depolarizing noise runs on the density-matrix light cone (method 'lightcone' or "
+                             f"'auto'), not {method!r}")
+        out = depolarizing_noise.expvals(x.reshape(-1, n), theta, lam, depolarizing, entangler=entangler,
+                                         readout=readout)
+    elif readout == "z":
         out = _IMPLS[method](x.reshape(-1, n), theta, lam, entangler=entangler)
     elif method in ("statevector", "lightcone"):
         out = _IMPLS[method](x.reshape(-1, n), theta, lam, entangler=entangler, readout=readout)

@@ -11,7 +11,8 @@ simulator:
   strings. Sampling each qubit's marginal is exact for the <Z_i> but not for correlators such
   as <Z_i Z_i+1>, whose estimates from one set of bit strings are correlated with the <Z_i>.
 
-The sampled estimate carries the gradient of the exact (readout-scaled) expectation.
+The sampled estimate carries the gradient of the exact (readout-scaled) expectation; a QPU's
+gradient, from shifted circuits each measured with N shots, is parameter_shift.py's.
 """
 
 from __future__ import annotations
@@ -30,9 +31,14 @@ def with_readout_error(z, p: float, singles: int | None = None):
     return scale.astype(z.dtype) * z
 
 
-def sampled(key, z, shots: int):
-    """N-shot estimates of the expectations z [..., n], each 2 Binomial(N, (1 + z) / 2) / N - 1;
-    unbiased, with the gradient of z itself (the estimate's noise has none)."""
+def estimate(key, z, shots: int):
+    """N-shot estimates of the expectations z [..., n], each 2 Binomial(N, (1 + z) / 2) / N - 1,
+    drawn independently; unbiased. No gradient: the draw is not differentiable in z."""
     p = jnp.clip((1.0 + jax.lax.stop_gradient(z)) / 2.0, 0.0, 1.0)
-    estimate = 2.0 * jax.random.binomial(key, shots, p).astype(z.dtype) / shots - 1.0
-    return z + jax.lax.stop_gradient(estimate - z)
+    return 2.0 * jax.random.binomial(key, shots, p).astype(z.dtype) / shots - 1.0
+
+
+def sampled(key, z, shots: int):
+    """estimate(key, z, shots) with the gradient of z itself (the estimate's noise has none):
+    the straight-through control of parameter_shift.py's hardware gradient."""
+    return z + jax.lax.stop_gradient(estimate(key, z, shots) - z)
