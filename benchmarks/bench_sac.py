@@ -4,6 +4,7 @@
   python benchmarks/bench_sac.py quantum   # quantum walker2d for --steps (or --seconds), eval return curve
   python benchmarks/bench_sac.py profile   # per-part time of the training step, classical and quantum
   python benchmarks/bench_sac.py profile --overrides '{"buffer_size": 20000, "learning_starts": 1024}'  # CPU
+  python benchmarks/bench_sac.py profile --kinds quantum,shots,depolarizing,parameter-shift   # a QPU's costs
 
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
 also the product's walker2d defaults, and compiles as `qdrl-train` does (concurrent CUDA
@@ -205,9 +206,16 @@ def profile_config(quantum: bool, overrides: dict) -> Config:
                                         "total_steps": 10**6, **overrides})
 
 
-def profile_kind(quantum: bool, overrides: dict) -> dict:
+# profile's kinds: the actor, and what a QPU would do to it (the quantum actor's hardware options).
+KINDS = {"classical": {"quantum": False}, "quantum": {"quantum": True},
+         "shots": {"quantum": True, "shots": 1000}, "depolarizing": {"quantum": True, "depolarizing": 1e-3},
+         "parameter-shift": {"quantum": True, "shots": 1000, "shots_gradient": "parameter-shift"}}
+
+
+def profile_kind(kind: str, overrides: dict) -> dict:
     """Seconds per vectorised env step spent in each part of the training step, and kernels."""
-    config = profile_config(quantum, overrides)
+    options = {k: v for k, v in KINDS[kind].items() if k != "quantum"}
+    config = profile_config(KINDS[kind]["quantum"], {**options, **overrides})
     validate(config)
     # Every part compiles as the CLI compiles the step, so that the parts add up to what users run.
     trainer = make_train(config)
@@ -219,7 +227,7 @@ def profile_kind(quantum: bool, overrides: dict) -> dict:
 
     def actor_grad(s, batch):
         def loss(p):
-            mean, log_std = sac.actor.apply(p, batch.obs)
+            mean, log_std = sac.actor.apply(p, batch.obs, rngs={"shots": key})  # used by --shots only
             return jnp.sum(mean) + jnp.sum(log_std)
         return tree_sum(jax.grad(loss)(s.actor_params))  # every leaf: XLA may drop unused ones
 
@@ -244,7 +252,7 @@ def profile_kind(quantum: bool, overrides: dict) -> dict:
     env_steps = jit(lambda es, a: trainer.env_loop(lambda e, _: (v_step(e, a), None), es, steps)[0])
     updates = jit(lambda s: sac.update_many(s, batches, key)[0])
     return {
-        "kind": config.kind,
+        "kind": kind,
         "full_step_s": time_fn(jit(trainer.chunk), state, repeats=3) / steps,
         "env_step_s": time_fn(env_steps, state.env_state, actions) / steps,
         "sac_updates_per_env_step_s": time_fn(updates, state.sac),
@@ -259,11 +267,11 @@ def profile_kind(quantum: bool, overrides: dict) -> dict:
 def mode_profile(args) -> dict:
     overrides = json.loads(args.overrides)
     kinds = [k for k in args.kinds.split(",") if k]
-    if not kinds or set(kinds) - {"classical", "quantum"}:
-        raise SystemExit("--kinds takes classical and/or quantum")
+    if not kinds or set(kinds) - set(KINDS):
+        raise SystemExit(f"--kinds takes {', '.join(KINDS)}")
     rows = []
     for kind in kinds:  # printed and saved per kind, so a time limit keeps the first
-        rows.append(profile_kind(kind == "quantum", overrides))
+        rows.append(profile_kind(kind, overrides))
         print_profile(rows, overrides)
         write_json(args, {"profile": rows, "overrides": overrides})
     return {"profile": rows, "overrides": overrides}
@@ -274,10 +282,10 @@ def print_profile(rows: list, overrides: dict) -> None:
     graphs = "concurrent CUDA graphs" if cuda_graphs.compiler_options() else "XLA's defaults"
     print(f"\nper-part time per env step, walker2d, brax config {json.dumps(overrides) if overrides else ''} "
           f"({device_name()}, {graphs}), ms; kernels: work-launching ops of XLA's default compile")
-    print(f"{'part':<30}" + "".join(f"{r['kind']:>12}" for r in rows))
+    print(f"{'part':<30}" + "".join(f"{r['kind']:>16}" for r in rows))
     for k in keys:
-        scale, fmt = (1, ">12d") if "kernels" in k else (1e3, ">12.3f")
-        print(f"{k:<30}" + "".join(format(scale * r[k], fmt) if k in r else f"{'-':>12}" for r in rows), flush=True)
+        scale, fmt = (1, ">16d") if "kernels" in k else (1e3, ">16.3f")
+        print(f"{k:<30}" + "".join(format(scale * r[k], fmt) if k in r else f"{'-':>16}" for r in rows), flush=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -290,7 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--baseline", action="store_true",
                         help="brax mode: also train ours at the product's defaults first (no --overrides), "
                              "for both ratios from one command")
-    parser.add_argument("--kinds", default="classical,quantum", help="profile: actor kinds, in this order")
+    parser.add_argument("--kinds", default="classical,quantum",
+                        help=f"profile: comma list of {', '.join(KINDS)} (shots: 1000; depolarizing: 1e-3 per gate; "
+                             "parameter-shift: 1000 shots, gradients by the shift rule)")
     parser.add_argument("--out", default="bench_out/sac.json", help="JSON path")
     return parser
 

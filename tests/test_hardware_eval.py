@@ -1,0 +1,68 @@
+"""experiments/hardware_eval.py: a quantum policy's evaluation over shots x depolarizing noise."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from qdrl_jax.checkpoint import save_policy
+from qdrl_jax.config import Config
+from qdrl_jax.train import make_train, with_env_defaults
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("hardware_eval", os.path.join(ROOT, "experiments", "hardware_eval.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_run(run_dir, **kw):
+    """A run directory with its config and an (untrained) policy, as hardware_eval reads it."""
+    config = with_env_defaults(Config(), {"env": "point", "quantum": True, "eval_episodes": 4, "out": str(run_dir), **kw})
+    os.makedirs(run_dir)
+    (run_dir / "config.json").write_text(config.to_json())
+    state = make_train(config).sac.init(jax.random.PRNGKey(1))
+    save_policy(str(run_dir), state, env_steps=0, chunk=0, which="best", eval_return=0.0)
+    return config, state
+
+
+def test_grid_of_shots_and_noise_with_the_exact_corner_as_the_runs_own_evaluation(tmp_path, capsys):
+    config, state = write_run(tmp_path / "run")
+    script = load_script()
+    assert script.main([str(tmp_path / "run"), "--shots", "0,50", "--depolarizing", "0,0.2", "--episodes", "4"]) == 0
+    result = json.loads((tmp_path / "run" / "hardware_eval.json").read_text())
+    cells = {(c["shots"], c["depolarizing"]): c for c in result["cells"]}
+    assert sorted(cells) == [(0, 0.0), (0, 0.2), (50, 0.0), (50, 0.2)]
+    for shots in (0, 50):  # each cell is the run's own evaluation with that readout
+        want = jax.device_get(jax.jit(make_train(dataclasses.replace(config, shots=shots)).evaluate_policy)(
+            state, jax.random.PRNGKey(0)))
+        np.testing.assert_allclose(cells[shots, 0.0]["returns"], want["return"], rtol=1e-6)
+    assert not np.allclose(cells[50, 0.0]["returns"], cells[0, 0.0]["returns"])
+    # Gate noise changes what the actor does; the returns stay finite, one per episode.
+    assert not np.allclose(cells[0, 0.2]["returns"], cells[0, 0.0]["returns"])
+    assert all(len(c["returns"]) == 4 and np.isfinite(c["returns"]).all() for c in cells.values())
+    assert (tmp_path / "run" / "hardware_eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    out = capsys.readouterr().out
+    assert "| shots | p = 0 | p = 0.2 |" in out and "| exact |" in out and "| 50 |" in out
+
+
+@pytest.mark.parametrize("args,overrides,message", [
+    (["--depolarizing", "1.5"], {}, "--depolarizing is a probability"),
+    (["--shots", "-3"], {}, "--shots must be"),
+    ([], {"quantum": False}, "trained a classical actor"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, overrides, message):
+    write_run(tmp_path / "run", **overrides)
+    assert load_script().main([str(tmp_path / "run"), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and "\n" not in err
+    assert not (tmp_path / "run" / "hardware_eval.json").exists()
