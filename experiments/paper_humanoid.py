@@ -1,7 +1,8 @@
 """The paper's comparison on Humanoid: classical vs quantum SAC, seeds vmapped, equal env steps.
 
   python experiments/paper_humanoid.py                      # 1M steps, 5 seeds per method
-  python experiments/paper_humanoid.py --steps 3000000 --name humanoid-3m
+  python experiments/paper_humanoid.py --steps 2000000 --name humanoid-2m
+  python experiments/paper_humanoid.py --report-only --name humanoid-1m     # the committed study's report
 
 Same flags as paper_walker2d.py. Humanoid's 244-dim observation is more than the paper's 17
 qubits, so `quantum` gets a linear encoder to 17 qubits and `quantum-244` one qubit per
@@ -19,5 +20,5 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from paper_walker2d import METHODS, run_paper  # noqa: E402
 
 if __name__ == "__main__":
-    raise SystemExit(run_paper("humanoid", script="paper_humanoid.py", name="humanoid-1m",
+    raise SystemExit(run_paper("humanoid", script="paper_humanoid.py",
                                methods={**METHODS, "quantum-244": ["--quantum", "--qubits-per-obs"]}))

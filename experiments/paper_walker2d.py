@@ -47,7 +47,7 @@ def sweep_argv(env: str, flags: list[str], args, extra: list[str], out: str) -> 
 
 def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_steps: int = 1_000_000,
               methods: dict[str, list[str]] = METHODS, name: str | None = None,
-              title: str = "classical vs quantum SAC") -> int:
+              title: str = "classical vs quantum SAC", report_args: tuple = ()) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     argv = argv[:argv.index("--")] if "--" in argv else argv
@@ -92,7 +92,7 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
             render_best_seed(rel, method)
     import report
 
-    return report.main([rel, "--title", f"{args.name}: {title}"])
+    return report.main([rel, "--title", f"{args.name}: {title}", *report_args])
 
 
 def render_best_seed(rel: str, method: str) -> None:

@@ -2,12 +2,17 @@
 
   python experiments/report.py experiments/results/walker2d            # a paper_walker2d.py results dir
   python experiments/report.py runs/walker2d-*-* --out reports/mine     # plain train run directories
+  python experiments/report.py experiments/results/walker2d-design --baseline quantum   # a design study
 
 Every directory under the given paths that holds config.json and metrics.jsonl is a run (so sweep
 members and `python -m qdrl_jax.train` runs both count). Runs are grouped by their config minus
-seed and out; groups are labelled by actor kind plus whatever else differs between configs of that
-kind, and each quantum group gets its own quantum-minus-classical table. Writes into the output
-directory (default: the first path): the figures as PNG, report.json and REPORT.md.
+seed and out. A group that is one sweep of its own (a study's raw/<method>/) is labelled by the
+sweep's name; otherwise by actor kind plus whatever else differs between configs of that kind.
+Each quantum group gets its own quantum-minus-classical table; with --baseline, each quantum
+variant is read against that group and classical in one table instead. Humanoid reports say which
+runs walk. A hand-written notes.md in the output directory is embedded as the report's reading.
+Writes into the output directory (default: the first path): the figures as PNG, report.json and
+REPORT.md.
 
 The paper's metrics are those of training episodes (stochastic policy, one run per method):
 total episodes, average return, max return, steps per second, cumulative steps, running speed.
@@ -22,6 +27,7 @@ import csv
 import json
 import math
 import os
+import shlex
 import sys
 
 import numpy as np
@@ -50,7 +56,7 @@ COLUMNS = (  # (key in run summary, header, format)
     ("forward_velocity", "running speed (m/s)", "{:.2f}"),
     ("final_eval_forward_velocity", "final eval forward velocity (m/s)", "{:.2f}"),
 )
-BASELINE = "quantum"  # a design study's default circuit, against which its variants are read
+DEFAULT = "quantum"  # the sweep name of the default circuit (listed first among quantum groups)
 WALKING = 1.0  # m/s of eval forward velocity: "walks" in the Humanoid study (issue 46)
 
 
@@ -101,6 +107,7 @@ def summarize_run(rows: list[dict], episodes: dict) -> dict:
     returns = episodes["return"]
     evals = [r for r in rows if r.get("eval_return") is not None]
     sps = [_num(r.get("sps")) for r in rows]
+    velocities = np.array([_num(r.get("eval_forward_velocity")) for r in evals] or [math.nan])
     return {
         "episodes": float(returns.size),
         "avg_return": float(returns.mean()) if returns.size else math.nan,
@@ -109,7 +116,7 @@ def summarize_run(rows: list[dict], episodes: dict) -> dict:
         "sps": float(np.nanmean(sps)) if sps and np.isfinite(sps).any() else math.nan,
         "forward_velocity": float(episodes["forward_velocity"].mean()) if returns.size else math.nan,
         "final_eval_forward_velocity": _num(evals[-1].get("eval_forward_velocity")) if evals else math.nan,
-        "max_eval_forward_velocity": max((_num(r.get("eval_forward_velocity")) for r in evals), default=math.nan),
+        "max_eval_forward_velocity": float(np.nanmax(velocities)) if np.isfinite(velocities).any() else math.nan,
         "env_steps": int(rows[-1]["env_steps"]) if rows else 0,
         "wall_s": _num(rows[-1].get("wall_s")) if rows else math.nan,
     }
@@ -145,7 +152,7 @@ def group_runs(runs: list[dict]) -> dict[str, list[dict]]:
     if all(len(n) == 1 and None not in n for n in sweeps) and len(set().union(*sweeps)) == len(sweeps):
         groups = {sweep_name(members[0]): sorted(members, key=lambda r: r["config"].get("seed", 0))
                   for members in keyed.values()}
-        return dict(sorted(groups.items(), key=lambda kv: (is_quantum(kv[1]), kv[0] != "quantum", kv[0])))
+        return dict(sorted(groups.items(), key=lambda kv: (is_quantum(kv[1]), kv[0] != DEFAULT, kv[0])))
     groups = {}
     for (key, members), cfg in zip(keyed.items(), configs):
         quantum = bool(cfg.get("quantum"))
@@ -276,7 +283,7 @@ def _params(runs: list[dict]) -> tuple[str, str]:
     return fmt(p["actor"]), fmt(p["critic"])
 
 
-def build_tables(groups: dict) -> tuple[list[str], dict]:
+def build_tables(groups: dict, baseline: str | None = None) -> tuple[list[str], dict]:
     data = {}
     for label, runs in groups.items():
         data[label] = {key: stats.summarize([r["summary"][key] for r in runs]) for key, _, _ in COLUMNS}
@@ -301,7 +308,7 @@ def build_tables(groups: dict) -> tuple[list[str], dict]:
             s = r["summary"]
             cells = " | ".join("n/a" if not math.isfinite(s[k]) else f.format(s[k]) for k, _, f in COLUMNS)
             lines.append(f"| {label} | {r['config'].get('seed')} | {s['env_steps']:,} | {cells} | `{r['name']}` |")
-    lines += design_table(groups) + walking(groups) + comparison(groups)
+    lines += design_table(groups, baseline) + walking(groups) + comparison(groups, baseline)
     sweeps = sweep_throughput(groups)
     if sweeps:
         lines += ["", "### Sweep programs (all seeds of a method vmapped into one program)", "",
@@ -325,14 +332,14 @@ def build_tables(groups: dict) -> tuple[list[str], dict]:
     return lines, data
 
 
-def comparison(groups: dict) -> list[str]:
+def comparison(groups: dict, baseline: str | None = None) -> list[str]:
     """Quantum minus classical, per metric, with a two-sample bootstrap interval, said in words:
     one table per (classical, quantum) pair of groups."""
     classical = [label for label, runs in groups.items() if not is_quantum(runs)]
     quantum = [label for label, runs in groups.items() if is_quantum(runs)]
-    design = is_design(groups)
+    design = is_design(groups, baseline)
     if design:  # its own table holds the variants
-        quantum = [BASELINE]
+        quantum = [baseline]
     pairs = [(c, q) for c in classical for q in quantum]
     if not pairs:
         return []
@@ -362,37 +369,38 @@ def comparison(groups: dict) -> list[str]:
     return lines
 
 
-def is_design(groups: dict) -> bool:
-    """One classical group, the default circuit as BASELINE, and at least two variants of it."""
+def is_design(groups: dict, baseline: str | None) -> bool:
+    """A design study (report.py --baseline): one classical group, the baseline quantum group and
+    at least one variant of it."""
     kinds = [is_quantum(runs) for runs in groups.values()]
-    return BASELINE in groups and kinds.count(False) == 1 and kinds.count(True) >= 3
+    return baseline in groups and kinds.count(False) == 1 and kinds.count(True) >= 2
 
 
-def design_table(groups: dict) -> list[str]:
+def design_table(groups: dict, baseline: str | None) -> list[str]:
     """A design study (one classical group, the default quantum config named "quantum", and
     variants of it): each variant's final evaluation against the quantum baseline and against
     classical, and the share of the quantum-classical gap it closes (point estimate)."""
-    if not is_design(groups):
+    if not is_design(groups, baseline):
         return []
     classical = [label for label, runs in groups.items() if not is_quantum(runs)]
-    variants = [label for label, runs in groups.items() if is_quantum(runs) and label != BASELINE]
+    variants = [label for label, runs in groups.items() if is_quantum(runs) and label != baseline]
     key = "final_eval_return"
     final = {label: np.array([_num(r["summary"][key]) for r in runs]) for label, runs in groups.items()}
-    base, cls = final[BASELINE], final[classical[0]]
+    base, cls = final[baseline], final[classical[0]]
     gap = cls.mean() - base.mean()
-    lines = ["", f"### Each quantum variant against `{BASELINE}` (the default circuit) and `{classical[0]}`", "",
+    lines = ["", f"### Each quantum variant against `{baseline}` (the default circuit) and `{classical[0]}`", "",
              "Final eval return, mean across seeds [95% bootstrap CI]; differences of seed means with 95% "
              "two-sample bootstrap CIs; *gap closed*: (variant − quantum) / (classical − quantum), "
              "of the means.", "",
-             f"| config | seeds | actor params | final eval | − {BASELINE} | − {classical[0]} | gap closed |",
+             f"| config | seeds | actor params | final eval | − {baseline} | − {classical[0]} | gap closed |",
              "| --- | ---: | --- | --- | --- | --- | ---: |"]
-    for label in [classical[0], BASELINE, *variants]:
+    for label in [classical[0], baseline, *variants]:
         v = final[label]
         s = stats.summarize(v)
         cells = [f"{label}", str(v.size), _params(groups[label])[0], _cell(s, "{:,.0f}")]
         if label == classical[0]:
             cells += ["", "", ""]
-        elif label == BASELINE:
+        elif label == baseline:
             lo, hi = stats.bootstrap_diff_ci(cls, base)
             cells += ["", f"{base.mean() - cls.mean():,.0f} [{lo:,.0f}, {hi:,.0f}]", "0%"]
         else:
@@ -455,13 +463,13 @@ def commands_text(paths, out_dir: str, argv) -> list[str]:
             if "sweep.json" in files:
                 cmd = (_read_json(os.path.join(root, "sweep.json")) or {}).get("command")
                 if cmd:
-                    cmds.append(" ".join(cmd))
+                    cmds.append(shlex.join(cmd))
     cmds = list(dict.fromkeys(cmds))
-    cmds.append("python experiments/report.py " + " ".join(argv))
+    cmds.append("python experiments/report.py " + shlex.join(argv))
     return cmds
 
 
-def write_report(paths, out_dir: str, window: int, argv, title: str | None = None) -> str:
+def write_report(paths, out_dir: str, window: int, argv, title: str | None = None, baseline: str | None = None) -> str:
     runs = [load_run(d) for d in find_runs(paths)]
     if not runs:
         raise SystemExit(f"no runs (directories with config.json and metrics.jsonl) under {', '.join(paths)}")
@@ -470,7 +478,7 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
         r["name"] = os.path.relpath(r["dir"], out_dir)
     groups = group_runs(runs)
     figures = plot_all(groups, out_dir, window)
-    table, data = build_tables(groups)
+    table, data = build_tables(groups, baseline)
     env = runs[0]["config"].get("env", "?")
     rel = lambda p: os.path.relpath(p, out_dir)  # noqa: E731
     lines = [f"# {title or 'Classical vs quantum SAC'} on {env}", "",
@@ -533,8 +541,10 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="where to write REPORT.md and figures (default: first path)")
     parser.add_argument("--window", type=int, default=100, help="episodes in the moving average (default: 100)")
     parser.add_argument("--title", default=None, help="report title")
+    parser.add_argument("--baseline", default=None,
+                        help="a design study: the quantum group its variants are read against (e.g. quantum)")
     args = parser.parse_args(argv)
-    path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title)
+    path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title, args.baseline)
     print(f"wrote {path}")
     return 0
 

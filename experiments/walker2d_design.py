@@ -1,8 +1,8 @@
 """The quantum gap on walker2d as a design study: what the circuit can change while the actor stays quantum.
 
   python experiments/walker2d_design.py                           # every row, 300k steps, 5 seeds
-  python experiments/walker2d_design.py --methods quantum,quantum-q34 --first-seed 100   # confirm a pick
-  python experiments/walker2d_design.py --report-only
+  python experiments/walker2d_design.py --methods classical,quantum,quantum-q34 --first-seed 100 --name confirm
+  python experiments/walker2d_design.py --report-only --name walker2d-design   # the committed study's report
 
 Each row is one sweep (its seeds vmapped) that changes one thing from the default circuit (17
 qubits, L = 2 re-uploading layers, CZ ring, <Z_i> readout, linear head), beside the classical
@@ -33,4 +33,4 @@ ROWS = {
 
 if __name__ == "__main__":
     raise SystemExit(run_paper("walker2d", script="walker2d_design.py", default_steps=300_000, methods=ROWS,
-                               name="walker2d-design", title="the quantum actor's circuit"))
+                               name="design", title="the quantum actor's circuit", report_args=("--baseline", "quantum")))

@@ -208,7 +208,7 @@ def test_design_study_rows_against_the_default_circuit(tmp_path):
                     for seed in range(3)] for name, (q, kw) in rows.items()}
     (results / "notes.md").write_text("**The reading.** Written by hand.\n")
     report = load_report()
-    assert report.main([str(results), "--window", "5"]) == 0
+    assert report.main([str(results), "--window", "5", "--baseline", "quantum"]) == 0
     text = (results / "REPORT.md").read_text()
     assert list(json.loads((results / "report.json").read_text())) == list(rows)
     assert text.index("## Reading\n\n**The reading.** Written by hand.") < text.index("## Commands")

@@ -142,9 +142,9 @@ def _view(c, m, q):
 def _rotate(c, m, q, R):
     """R [3, 3, *batch] on qubit q's X, Y, Z components (I is left as it is).
 
-    One dot_general, at HIGHEST precision (a GPU's default matmuls are not float32-exact): as a
-    broadcast-multiply-sum the XLA:CPU program ran many times slower, and in float32 under jit
-    it has returned garbage; written out as nine products, its many small ops compiled slowly.
+    One dot_general, at HIGHEST precision (a GPU's default matmuls are not float32-exact). Not a
+    broadcast-multiply-sum: XLA:CPU miscompiles that form in float32 under jit when the leading
+    axis has size 1 (a test guards the float32 gradients).
     """
     v = _view(c, m, q)
     out = jnp.einsum("ik...,akc...->aic...", R, v[:, 1:], precision=jax.lax.Precision.HIGHEST)
