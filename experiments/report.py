@@ -377,9 +377,9 @@ def is_design(groups: dict, baseline: str | None) -> bool:
 
 
 def design_table(groups: dict, baseline: str | None) -> list[str]:
-    """A design study (one classical group, the default quantum config named "quantum", and
-    variants of it): each variant's final evaluation against the quantum baseline and against
-    classical, and the share of the quantum-classical gap it closes (point estimate)."""
+    """A design study's table (is_design): each variant's final evaluation against the baseline
+    quantum group and against classical, and the share of the gap between them it closes (a
+    point estimate)."""
     if not is_design(groups, baseline):
         return []
     classical = [label for label, runs in groups.items() if not is_quantum(runs)]
@@ -390,7 +390,7 @@ def design_table(groups: dict, baseline: str | None) -> list[str]:
     gap = cls.mean() - base.mean()
     lines = ["", f"### Each quantum variant against `{baseline}` (the default circuit) and `{classical[0]}`", "",
              "Final eval return, mean across seeds [95% bootstrap CI]; differences of seed means with 95% "
-             "two-sample bootstrap CIs; *gap closed*: (variant − quantum) / (classical − quantum), "
+             f"two-sample bootstrap CIs; *gap closed*: (variant − {baseline}) / ({classical[0]} − {baseline}), "
              "of the means.", "",
              f"| config | seeds | actor params | final eval | − {baseline} | − {classical[0]} | gap closed |",
              "| --- | ---: | --- | --- | --- | --- | ---: |"]
