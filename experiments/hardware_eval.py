@@ -91,13 +91,22 @@ def evaluate_grid(run_dir: str, shots: list[int], ps: list[float], episodes: int
             "episodes": episodes, "seed": seed, "cells": cells}
 
 
-def table(result: dict) -> str:
+def grid_of(result: dict) -> tuple[list, list, dict]:
+    """The grid's shots (rows) and probabilities (columns) in their order, and its cells by (shots, p)."""
     shots = list(dict.fromkeys(c["shots"] for c in result["cells"]))
     ps = list(dict.fromkeys(c["depolarizing"] for c in result["cells"]))
-    cell = {(c["shots"], c["depolarizing"]): c for c in result["cells"]}
+    return shots, ps, {(c["shots"], c["depolarizing"]): c for c in result["cells"]}
+
+
+def shots_label(n: int) -> str:
+    return "exact" if not n else f"{n:,}"
+
+
+def table(result: dict) -> str:
+    shots, ps, cell = grid_of(result)
     lines = ["| shots | " + " | ".join(f"p = {p:g}" for p in ps) + " |", "| --- |" + " ---: |" * len(ps)]
     for n in shots:
-        lines.append(f"| {'exact' if not n else f'{n:,}'} | "
+        lines.append(f"| {shots_label(n)} | "
                      + " | ".join(f"{cell[n, p]['return_mean']:,.1f} ± {cell[n, p]['return_std']:,.1f}" for p in ps) + " |")
     return "\n".join(lines)
 
@@ -108,17 +117,15 @@ def heat_map(result: dict, path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    shots = list(dict.fromkeys(c["shots"] for c in result["cells"]))
-    ps = list(dict.fromkeys(c["depolarizing"] for c in result["cells"]))
-    grid = np.array([[next(c["return_mean"] for c in result["cells"] if c["shots"] == n and c["depolarizing"] == p)
-                      for p in ps] for n in shots])
+    shots, ps, cell = grid_of(result)
+    grid = np.array([[cell[n, p]["return_mean"] for p in ps] for n in shots])
     fig, ax = plt.subplots(figsize=(1.6 * len(ps) + 2.5, 0.8 * len(shots) + 1.8))
     image = ax.imshow(grid, cmap="viridis", aspect="auto")
     for i in range(len(shots)):
         for j in range(len(ps)):
             ax.text(j, i, f"{grid[i, j]:,.0f}", ha="center", va="center", color="w" if grid[i, j] < grid.mean() else "k")
     ax.set_xticks(range(len(ps)), [f"{p:g}" for p in ps])
-    ax.set_yticks(range(len(shots)), ["exact" if not n else f"{n:,}" for n in shots])
+    ax.set_yticks(range(len(shots)), [shots_label(n) for n in shots])
     ax.set_xlabel("depolarizing probability per gate")
     ax.set_ylabel("shots per expectation")
     ax.set_title(f"Deterministic eval return, {result['episodes']} episodes")

@@ -8,14 +8,12 @@ where the pair cones (2L+2 = 6 qubits), and so the single cones too, are strict 
 
 from __future__ import annotations
 
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qdrl_jax import cli, networks, sac
+from qdrl_jax import networks, sac
 from qdrl_jax import quantum as Q
 from qdrl_jax.config import Config
 from qdrl_jax.quantum import depolarizing as dp
@@ -138,19 +136,3 @@ def test_actor_circuit_composes_gate_noise_with_readout_error():
     assert shapes(params) == shapes(jax.eval_shape(networks.Circuit(n, L).init, jax.random.PRNGKey(0), x))
     actor, _ = sac.build_networks(Config(env="point", quantum=True, depolarizing=P), 4, 2)
     assert actor.depolarizing == P
-
-
-@pytest.mark.parametrize("flags, message", [
-    (["--quantum", "--depolarizing", "1.0"], "--depolarizing is a probability in [0, 1)"),
-    (["--quantum", "--depolarizing", "-0.1"], "--depolarizing is a probability in [0, 1)"),
-    (["--depolarizing", "0.01"], "add --quantum"),
-    (["--quantum", "--quantum-critic", "--depolarizing", "0.01"], "drop --quantum-critic"),
-    (["--quantum", "--depolarizing", "0.01", "--circuit-method", "statevector"], "use --circuit-method lightcone"),
-    (["--quantum", "--depolarizing", "0.01", "--circuit-method", "heisenberg"], "use --circuit-method lightcone"),
-    (["--quantum", "--n-qubits", "17", "--n-layers", "6", "--depolarizing", "0.01"], "lower --n-layers"),
-])
-def test_bad_depolarizing_is_one_line_and_exit_2(flags, message, capsys):
-    assert cli.main(["--env", "point"] + flags + ["--out", "/nonexistent/never-written"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error:") and message in err[0], err
-    assert not os.path.exists("/nonexistent/never-written")

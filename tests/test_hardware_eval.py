@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import os
 
@@ -15,14 +14,7 @@ from qdrl_jax.checkpoint import save_policy
 from qdrl_jax.config import Config
 from qdrl_jax.train import make_train, with_env_defaults
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("hardware_eval", os.path.join(ROOT, "experiments", "hardware_eval.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+import experiment_scripts
 
 
 def write_run(run_dir, **kw):
@@ -37,7 +29,7 @@ def write_run(run_dir, **kw):
 
 def test_grid_of_shots_and_noise_with_the_exact_corner_as_the_runs_own_evaluation(tmp_path, capsys):
     config, state = write_run(tmp_path / "run")
-    script = load_script()
+    script = experiment_scripts.load("hardware_eval")
     assert script.main([str(tmp_path / "run"), "--shots", "0,50", "--depolarizing", "0,0.2", "--episodes", "4"]) == 0
     result = json.loads((tmp_path / "run" / "hardware_eval.json").read_text())
     cells = {(c["shots"], c["depolarizing"]): c for c in result["cells"]}
@@ -62,7 +54,7 @@ def test_grid_of_shots_and_noise_with_the_exact_corner_as_the_runs_own_evaluatio
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, overrides, message):
     write_run(tmp_path / "run", **overrides)
-    assert load_script().main([str(tmp_path / "run"), *args]) == 2
+    assert experiment_scripts.load("hardware_eval").main([str(tmp_path / "run"), *args]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
     assert not (tmp_path / "run" / "hardware_eval.json").exists()

@@ -1,17 +1,17 @@
 """--shots-gradient parameter-shift (quantum.parameter_shift): the shift rule against autodiff of
-the same simulator (float64), its shot estimate's bias, the SAC actor's update, and the CLI."""
+the same simulator (float64), its shot estimate's bias, the SAC actor's update, and the options
+it composes with (its bad input: test_reliability.py)."""
 
 from __future__ import annotations
 
 import dataclasses
-import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qdrl_jax import cli, networks, replay
+from qdrl_jax import networks, replay
 from qdrl_jax import quantum as Q
 from qdrl_jax.config import Config
 from qdrl_jax.quantum import parameter_shift as ps
@@ -108,20 +108,6 @@ def test_the_sac_actor_trains_on_the_shift_rule_gradient():
         np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path))
     for g, w in zip(jax.tree_util.tree_leaves(shift), jax.tree_util.tree_leaves(exact)):
         np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-6)
-
-
-@pytest.mark.parametrize("flags, message", [
-    (["--quantum", "--shots-gradient", "finite-difference"], "--shots-gradient must be exact or parameter-shift"),
-    (["--shots", "100", "--quantum", "--shots-gradient", "parameter_shift"], "--shots-gradient must be"),
-    (["--shots-gradient", "parameter-shift"], "add --quantum"),
-    (["--quantum", "--quantum-critic", "--shots-gradient", "parameter-shift"], "drop --quantum-critic"),
-    (["--quantum", "--shots", "100", "--readout", "zz", "--shots-gradient", "parameter-shift"], "not for <Z_i Z_i+1>"),
-])
-def test_bad_shots_gradient_is_one_line_and_exit_2(flags, message, capsys):
-    assert cli.main(["--env", "point"] + flags + ["--out", "/nonexistent/never-written"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error:") and message in err[0], err
-    assert not os.path.exists("/nonexistent/never-written")
 
 
 @pytest.mark.parametrize("overrides", [

@@ -66,6 +66,18 @@ def assert_same_state(a, b):
     (["--env", "point", "--quantum", "--entangler", "none", "--circuit-method", "heisenberg"], "closed form of the CZ ring"),
     (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be positive"),  # a negative value, not a flag
     (["--env", "point", "--critic-lr", "nan"], "--critic-lr must be positive"),
+    (["--env", "point", "--quantum", "--depolarizing", "1.0"], "--depolarizing is a probability in [0, 1)"),
+    (["--env", "point", "--quantum", "--depolarizing", "-0.1"], "--depolarizing is a probability in [0, 1)"),
+    (["--env", "point", "--depolarizing", "0.01"], "add --quantum"),
+    (["--env", "point", "--quantum", "--quantum-critic", "--depolarizing", "0.01"], "drop --quantum-critic"),
+    (["--env", "point", "--quantum", "--depolarizing", "0.01", "--circuit-method", "statevector"], "use --circuit-method lightcone"),
+    (["--env", "point", "--quantum", "--depolarizing", "0.01", "--circuit-method", "heisenberg"], "use --circuit-method lightcone"),
+    (["--env", "point", "--quantum", "--n-qubits", "17", "--n-layers", "6", "--depolarizing", "0.01"], "lower --n-layers"),
+    (["--env", "point", "--quantum", "--shots-gradient", "finite-difference"], "--shots-gradient must be exact or parameter-shift"),
+    (["--env", "point", "--shots", "100", "--quantum", "--shots-gradient", "parameter_shift"], "--shots-gradient must be"),
+    (["--env", "point", "--shots-gradient", "parameter-shift"], "add --quantum"),
+    (["--env", "point", "--quantum", "--quantum-critic", "--shots-gradient", "parameter-shift"], "drop --quantum-critic"),
+    (["--env", "point", "--quantum", "--shots", "100", "--readout", "zz", "--shots-gradient", "parameter-shift"], "not for <Z_i Z_i+1>"),
 ])
 def test_bad_config_is_one_line_and_exit_2(flags, message, capsys):
     assert cli.main(flags + ["--out", "/nonexistent/never-written"]) == 2

@@ -3,7 +3,6 @@ the committed study's report regenerated from its committed files."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -15,14 +14,9 @@ import scipy.stats
 from qdrl_jax import stats
 from qdrl_jax.config import Config
 
+import experiment_scripts
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def load_report():
-    spec = importlib.util.spec_from_file_location("report", os.path.join(ROOT, "experiments", "report.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.mark.parametrize("n", range(1, 14))
@@ -134,7 +128,7 @@ def test_report_regenerates_table_and_figures(tmp_path):
                    "episodes": [{"episode": 0, "return": 123.45, "length": 1000, "forward_velocity": 0.5}]}
     (results / "quantum.json").write_text(json.dumps(render_info))
 
-    report = load_report()
+    report = experiment_scripts.load("report")
     assert report.main([str(results), "--window", "5"]) == 0
     text = (results / "REPORT.md").read_text()
     import matplotlib.image
@@ -183,7 +177,7 @@ def test_report_of_a_quantum_tuning_sweep_beside_a_classical_baseline(tmp_path):
     for i, lr in enumerate((1e-3, 1e-2)):
         truth[f"quantum (circuit_lr={lr})"] = [write_run(results / "q" / f"c{i}-s{seed}", True, seed, rng, circuit_lr=lr)
                                                for seed in range(3)]
-    report = load_report()
+    report = experiment_scripts.load("report")
     assert report.main([str(results), "--window", "5"]) == 0
     assert list(json.loads((results / "report.json").read_text())) == list(truth)
     text = (results / "REPORT.md").read_text()
@@ -207,7 +201,7 @@ def test_design_study_rows_against_the_default_circuit(tmp_path):
     truth = {name: [write_run(results / "raw" / name / "members" / f"c0-s{seed}", q, seed, rng, **kw)
                     for seed in range(3)] for name, (q, kw) in rows.items()}
     (results / "notes.md").write_text("**The reading.** Written by hand.\n")
-    report = load_report()
+    report = experiment_scripts.load("report")
     assert report.main([str(results), "--window", "5", "--baseline", "quantum"]) == 0
     text = (results / "REPORT.md").read_text()
     assert list(json.loads((results / "report.json").read_text())) == list(rows)
@@ -230,7 +224,7 @@ def test_humanoid_report_says_which_runs_walk(tmp_path):
     results = tmp_path / "results"
     truth = {name: [write_run(results / name / "members" / f"c0-s{seed}", q, seed, rng, env="humanoid")
                     for seed in range(4)] for name, q in (("classical", False), ("quantum", True))}
-    report = load_report()
+    report = experiment_scripts.load("report")
     assert report.main([str(results), "--window", "5"]) == 0
     text = (results / "REPORT.md").read_text()
     for name, runs in truth.items():
@@ -249,7 +243,7 @@ def test_the_committed_study_report_regenerates_from_its_committed_files(tmp_pat
     for name in ("REPORT.md", "report.json"):
         (tmp_path / study / name).unlink()
     monkeypatch.chdir(tmp_path)  # the report names its paths relative to the repository root
-    report = load_report()
+    report = experiment_scripts.load("report")
     assert report.main([study, "--title", "walker2d-1m: classical vs quantum SAC"]) == 0
     for name in ("REPORT.md", "report.json"):
         with open(os.path.join(ROOT, study, name)) as committed:

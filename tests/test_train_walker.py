@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import shutil
@@ -18,6 +17,8 @@ from qdrl_jax.cli import run
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
 from qdrl_jax.train import make_train, with_env_defaults
+
+import experiment_scripts
 
 POISON_AT_STEP = 6  # of each env's first episode: after the 4-step random prefill, inside chunk 2
 
@@ -74,10 +75,7 @@ def test_walker_run_writes_its_files(tmp_path, monkeypatch):
     assert any(name.startswith("events.out.tfevents") for name in os.listdir(run_dir / "tb"))
     counts = json.loads((run_dir / "params.json").read_text())
     # The run's checkpoint, evaluated in Gymnasium's Walker2d-v4 (CPU MuJoCo) beside MJX.
-    spec = importlib.util.spec_from_file_location(
-        "eval_gymnasium", os.path.join(os.path.dirname(__file__), "..", "experiments", "eval_gymnasium.py"))
-    eval_gymnasium = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(eval_gymnasium)
+    eval_gymnasium = experiment_scripts.load("eval_gymnasium")
     result = eval_gymnasium.evaluate_run(str(run_dir), episodes=2, mjx_episodes=2, seed=0)
     assert json.loads((run_dir / "gymnasium_eval.json").read_text()) == result
     assert result["chunk"] == trainer.num_chunks and result["policy"] == "best"  # one evaluation, at the end
