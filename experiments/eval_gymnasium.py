@@ -26,32 +26,27 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from qdrl_jax.checkpoint import restore_sac  # noqa: E402
-from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.flags import add_policy_flag  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
+from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
 
 def restore(run_dir: str, which: str = "best"):
-    """(config, trainer, SACState, info) of the run's `which` policy: checkpoint.restore_sac's."""
-    with open(os.path.join(run_dir, "config.json")) as f:
-        config = Config.from_dict(json.load(f))
+    """The run's `which` policy (trained.load_run's TrainedRun), for a walker2d run."""
+    config = load_config(run_dir)
     if config.env != "walker2d":
         raise SystemExit(f"{run_dir}: env {config.env!r}; Gymnasium evaluation is for walker2d runs only")
-    trainer = make_train(config)
     try:
-        like = jax.eval_shape(trainer.sac.init, jax.random.PRNGKey(config.seed))
-        sac_state, info = restore_sac(run_dir, like, which, log=print)
+        return load_run(run_dir, config, which, log=print)
     except FileNotFoundError as err:
         raise SystemExit(f"{err}: nothing to evaluate") from None
-    return config, trainer, sac_state, info
 
 
-def gymnasium_returns(config, trainer, sac_state, episodes: int, seed: int) -> list[dict]:
+def gymnasium_returns(run, episodes: int, seed: int) -> list[dict]:
     import gymnasium as gym
 
-    policy = jax.jit(lambda obs: trainer.sac.deterministic_policy(sac_state, obs[None])[0])
-    env = gym.make("Walker2d-v4", max_episode_steps=config.episode_length)
+    policy = jax.jit(lambda obs: run.sac.deterministic_policy(run.state, obs[None])[0])
+    env = gym.make("Walker2d-v4", max_episode_steps=run.config.episode_length)
     out = []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
@@ -69,16 +64,16 @@ def gymnasium_returns(config, trainer, sac_state, episodes: int, seed: int) -> l
     return out
 
 
-def mjx_returns(config, trainer, sac_state, episodes: int, seed: int) -> dict:
-    # eval_episodes only sizes the evaluation, not the state, so the restored state fits either trainer.
-    evaluator = trainer if episodes == config.eval_episodes else make_train(dataclasses.replace(config, eval_episodes=episodes))
-    return jax.device_get(jax.jit(evaluator.evaluate_policy)(sac_state, jax.random.PRNGKey(seed)))
+def mjx_returns(run, episodes: int, seed: int) -> dict:
+    # eval_episodes only sizes the evaluation, not the state, so the restored state fits this trainer.
+    evaluator = make_train(dataclasses.replace(run.config, eval_episodes=episodes))
+    return jax.device_get(jax.jit(evaluator.evaluate_policy)(run.state, jax.random.PRNGKey(seed)))
 
 
 def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int, which: str = "best") -> dict:
-    config, trainer, sac_state, info = restore(run_dir, which)
-    step, env_steps = info["chunk"], info["env_steps"]
-    gym_eps = gymnasium_returns(config, trainer, sac_state, episodes, seed)
+    run = restore(run_dir, which)
+    step, env_steps = run.info["chunk"], run.info["env_steps"]
+    gym_eps = gymnasium_returns(run, episodes, seed)
     rets = np.array([e["return"] for e in gym_eps])
     logged = None
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
@@ -87,12 +82,12 @@ def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int, whic
             if row.get("eval_return") is not None and row["chunk"] == step:  # the policy's own evaluation
                 logged = row["eval_return"]
     result = {
-        "run_dir": run_dir, "policy": info["policy"], "chunk": step, "env_steps": env_steps, "episodes": episodes,
+        "run_dir": run_dir, "policy": run.info["policy"], "chunk": step, "env_steps": env_steps, "episodes": episodes,
         "gymnasium_return_mean": float(rets.mean()), "gymnasium_return_std": float(rets.std()),
         "gymnasium_episodes": gym_eps, "logged_eval_return": logged,
     }
     if mjx_episodes:
-        mjx = mjx_returns(config, trainer, sac_state, mjx_episodes, seed)
+        mjx = mjx_returns(run, mjx_episodes, seed)
         result.update(mjx_episodes=mjx_episodes, mjx_return_mean=float(mjx["return"].mean()),
                       mjx_return_std=float(mjx["return"].std()), mjx_returns=[float(r) for r in mjx["return"]],
                       mjx_lengths=[int(n) for n in mjx["length"]])

@@ -25,12 +25,12 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import compile_cache  # noqa: E402
-from qdrl_jax.checkpoint import restore_sac  # noqa: E402
 from qdrl_jax.cli import UsageError, writable_dir  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.flags import add_policy_flag  # noqa: E402
 from qdrl_jax.runlog import json_safe  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
+from qdrl_jax.trained import load_config, load_run  # noqa: E402
 from qdrl_jax.validate import ConfigError, validate  # noqa: E402
 
 
@@ -64,14 +64,12 @@ def grid_configs(config: Config, shots: list[int], ps: list[float], episodes: in
 
 
 def evaluate_grid(run_dir: str, shots: list[int], ps: list[float], episodes: int, seed: int, which: str) -> dict:
-    with open(os.path.join(run_dir, "config.json")) as f:
-        config = Config.from_dict(json.load(f))
+    config = load_config(run_dir)
     if not config.quantum:
         raise ConfigError(f"{run_dir} trained a classical actor: hardware conditions act on a quantum one")
     configs = grid_configs(config, shots, ps, episodes)
-    trainer = make_train(config)
-    sac_like = jax.eval_shape(trainer.sac.init, jax.random.PRNGKey(0))
-    sac_state, info = restore_sac(run_dir, sac_like, which, log=print)
+    run = load_run(run_dir, config, which, log=print)
+    sac_state, info = run.state, run.info
     key = jax.random.PRNGKey(seed)
     print(f"compiling {len(configs)} evaluations", flush=True)
     lowered = {point: jax.jit(make_train(cfg).evaluate_policy).lower(sac_state, key) for point, cfg in configs.items()}

@@ -52,6 +52,7 @@ COLUMNS = (  # (key in run summary, header, format)
     ("final_eval_return", "final eval return", "{:.1f}"),
     ("best_eval_return", "best eval return", "{:.1f}"),
     ("last3_eval_return", "mean of the last 3 evals", "{:.1f}"),
+    ("largest_eval_fall", "largest fall between consecutive evals", "{:.1f}"),
     ("sps", "steps/s", "{:,.0f}"),
     ("forward_velocity", "running speed (m/s)", "{:.2f}"),
     ("final_eval_forward_velocity", "final eval forward velocity (m/s)", "{:.2f}"),
@@ -103,6 +104,12 @@ def _num(value) -> float:
     return float("nan") if value is None else float(value)
 
 
+def largest_fall(returns) -> float:
+    """How far the return fell at worst from one evaluation to the next (0 if it never fell)."""
+    r = np.asarray(returns, dtype=np.float64)
+    return float(max(0.0, np.nanmax(r[:-1] - r[1:]))) if r.size > 1 else math.nan
+
+
 def summarize_run(rows: list[dict], episodes: dict) -> dict:
     returns = episodes["return"]
     evals = [r for r in rows if r.get("eval_return") is not None]
@@ -113,6 +120,7 @@ def summarize_run(rows: list[dict], episodes: dict) -> dict:
         "avg_return": float(returns.mean()) if returns.size else math.nan,
         "max_return": float(returns.max()) if returns.size else math.nan,
         **stats.eval_figures([r["eval_return"] for r in evals]),
+        "largest_eval_fall": largest_fall([r["eval_return"] for r in evals]),
         "sps": float(np.nanmean(sps)) if sps and np.isfinite(sps).any() else math.nan,
         "forward_velocity": float(episodes["forward_velocity"].mean()) if returns.size else math.nan,
         "final_eval_forward_velocity": _num(evals[-1].get("eval_forward_velocity")) if evals else math.nan,

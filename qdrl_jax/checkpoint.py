@@ -14,6 +14,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from qdrl_jax.networks import upgrade_circuit_params
+from qdrl_jax.sac import evaluated_actor_params
 
 
 def _placeholders(tree):
@@ -83,9 +84,28 @@ class Checkpointer:
         """Restore into the structure of `like` (arrays or ShapeDtypeStructs)."""
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _placeholders(like))
         _quiet_abandoned_reads(self.directory)
-        stored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        try:
+            stored = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        except Exception:  # noqa: BLE001 - orbax's types
+            # A checkpoint written before a field that is None here existed (the state of an option
+            # that is off, as SACState.ema_actor_params) lacks that field: read the fields it has.
+            if not any(x is None for x in jax.tree_util.tree_leaves(like, is_leaf=lambda x: x is None)):
+                raise
+            stored = self._read_present(step, abstract)
         return jax.tree_util.tree_map(
             lambda x, target: jnp.zeros(target.shape, target.dtype) if np.prod(target.shape) == 0 else x, stored, like)
+
+    def _read_present(self, step: int, abstract):
+        # The PyTree handler (what StandardSave writes through), by a manager of its own.
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        abstract = jax.tree_util.tree_map(
+            lambda x: x if x.sharding is not None else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
+        manager = ocp.CheckpointManager(self.directory, item_handlers=ocp.PyTreeCheckpointHandler())
+        try:
+            return manager.restore(step, args=ocp.args.PyTreeRestore(
+                item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract), partial_restore=True))
+        finally:
+            manager.close()
 
     def wait(self) -> None:
         try:
@@ -141,8 +161,8 @@ POLICY_FILES = {"latest": POLICY_FILE, "best": BEST_POLICY_FILE}
 
 
 def policy_of(sac_state) -> dict:
-    """The policy alone, on the host: actor params and observation statistics."""
-    return jax.device_get({"actor_params": sac_state.actor_params, "obs_stats": sac_state.obs_stats})
+    """The policy alone, on the host: the evaluated actor's params and observation statistics."""
+    return jax.device_get({"actor_params": evaluated_actor_params(sac_state), "obs_stats": sac_state.obs_stats})
 
 
 def save_policy(run_dir: str, policy, env_steps: int, chunk: int, which: str = "latest",
@@ -204,7 +224,8 @@ def policy_info(run_dir: str, which: str = "latest") -> dict | None:
 
 def load_policy(run_dir: str, sac_like, which: str = "latest") -> tuple:
     """(SACState, policy_info's dict): `sac_like` (e.g. a fresh init) with save_policy's actor
-    params and observation statistics put in; its critics, optimisers and alpha are not in the file."""
+    params (also as its averaged actor, where it keeps one) and observation statistics put in;
+    its critics, optimisers and alpha are not in the file."""
     import flax.serialization
 
     with open(os.path.join(run_dir, POLICY_FILES[which]), "rb") as f:
@@ -214,6 +235,8 @@ def load_policy(run_dir: str, sac_like, which: str = "latest") -> tuple:
     policy = flax.serialization.from_state_dict(like, stored["policy"])
     info = {"env_steps": int(stored["env_steps"]), "chunk": int(stored["chunk"]),
             "eval_return": float(stored.get("eval_return", np.nan))}
+    if sac_like.ema_actor_params is not None:  # the file's actor is the one evaluation runs
+        policy["ema_actor_params"] = policy["actor_params"]
     return sac_like.replace(**policy), info
 
 
@@ -223,7 +246,9 @@ def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
     checkpoint (a partial restore of the TrainState's `sac` and `env_steps` fields, skipping the
     replay buffer and the env states), else its policy.msgpack (e.g. a run copied without its
     checkpoints from the machine that trained it). A run with no best file yet (no evaluation
-    written) gives its latest, saying so through `log`. `sac_like` may be abstract (jax.eval_shape)."""
+    written) gives its latest, saying so through `log`. `sac_like` may be abstract (jax.eval_shape).
+    The state's actor_params are the evaluated actor (the average, under --actor-ema): a state to
+    evaluate, not to train on."""
     zeros = lambda: jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), sac_like)  # noqa: E731
     if which not in POLICY_FILES:
         raise ValueError(f"policy {which!r}: choose best or latest")
@@ -263,5 +288,7 @@ def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
         manager.close()
     info = policy_info(run_dir, "latest")
     evaluated = info is not None and info["chunk"] == step
-    return restored["sac"], {"policy": "latest", "chunk": step, "env_steps": int(restored["env_steps"]),
+    sac_state = restored["sac"]  # its actor, as in the policy files: the one evaluation runs
+    sac_state = sac_state.replace(actor_params=evaluated_actor_params(sac_state))
+    return sac_state, {"policy": "latest", "chunk": step, "env_steps": int(restored["env_steps"]),
                              "eval_return": info["eval_return"] if evaluated else float("nan")}

@@ -10,10 +10,8 @@ against an independent implementation: PennyLane's default.qubit.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -240,9 +238,9 @@ def _gate_applier(n: int, L: int, entangler: str):
 
 def _run_params(run_dir: str):
     """(n, L, entangler, readout, {"theta", "lam"} or None) of a run: from its latest checkpoint if any."""
-    from qdrl_jax.config import Config
+    from qdrl_jax.trained import load_config
 
-    config = Config.from_dict(json.loads(Path(run_dir, "config.json").read_text()))
+    config = load_config(run_dir)
     if not config.quantum:
         raise ValueError(f"{run_dir} trained a classical actor (no circuit)")
     params = _checkpoint_circuit(os.path.join(run_dir, "checkpoints"))
@@ -257,8 +255,9 @@ def _run_params(run_dir: str):
 
 
 def _checkpoint_circuit(directory: str):
-    """find_circuit_params of the latest checkpoint's actor circuit, read alone (the checkpoint's
-    metadata gives its shapes, so neither the env nor the replay buffer is needed)."""
+    """find_circuit_params of the latest checkpoint's evaluated actor circuit (the averaged one
+    under --actor-ema), read alone: the checkpoint's metadata gives its shapes, so neither the
+    env nor the replay buffer is needed."""
     if not os.path.isdir(directory):
         return None
     import jax
@@ -272,14 +271,15 @@ def _checkpoint_circuit(directory: str):
             return None
         meta = manager.item_metadata(step)
         meta = getattr(meta, "tree", meta)
-        circuit = meta["sac"]["actor_params"]["params"]["circuit"]
+        actor = "ema_actor_params" if meta["sac"].get("ema_actor_params") else "actor_params"
+        circuit = meta["sac"][actor]["params"]["circuit"]
         cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])  # not the trainer's device
-        item = {"sac": {"actor_params": {"params": {"circuit": {
+        item = {"sac": {actor: {"params": {"circuit": {
             k: jax.ShapeDtypeStruct(tuple(circuit[k].shape), circuit[k].dtype, sharding=cpu)
             for k in circuit}}}}}  # theta, lam and (since the final RZ went) theta_final
         restored = manager.restore(step, args=ocp.args.PyTreeRestore(
             item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
-        return find_circuit_params({k: np.asarray(v) for k, v in restored["sac"]["actor_params"]["params"]["circuit"].items()})
+        return find_circuit_params({k: np.asarray(v) for k, v in restored["sac"][actor]["params"]["circuit"].items()})
     finally:
         manager.close()
 

@@ -149,26 +149,29 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
         raise UsageError(f"{run_dir}/checkpoints cannot hold checkpoints ({type(err).__name__}: {err})") from None
     runlog = progress = stop = None
     try:  # every exit, refused or not, closes the checkpointer: no orbax thread outlives the run
-        like = jax.eval_shape(trainer.init, k_train)
-        if resume:  # before minutes of compiling, which a refused resume would waste
-            state = restore_newest(checkpoints, like, log)
-            log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
         # Every program compiles before the first env step, so that what follows is training alone
         # and the progress bar's ETA holds from its first line. Tracing holds the GIL; XLA's
-        # compiles do not, and run side by side (or load from the persistent cache).
+        # compiles do not, and run side by side (or load from the persistent cache). The state's
+        # shapes come from tracing init, whose env step the other programs then reuse.
         programs = {"init": (f"{trainer.prefill_steps} random-action steps x {config.num_envs} envs",
-                             trainer.init, (k_train,), {}),
+                             trainer.init, {}),
                     "chunk": (f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
-                              f"{config.updates_per_step} updates per step", trainer.chunk, (like,), {"donate_argnums": 0}),
+                              f"{config.updates_per_step} updates per step", trainer.chunk, {"donate_argnums": 0}),
                     # The policy's evaluation, as eval_gymnasium.py and render compile it (one cache entry).
-                    "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, (like.sac, k_eval), {})}
+                    "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, {})}
         if resume:
             del programs["init"]
         lowered = {}
         with phases(f"tracing ({', '.join(programs)})"):
-            for name, (_, fn, args, jit_args) in programs.items():
+            with phases.time("tracing shapes"):
+                like = jax.eval_shape(trainer.init, k_train)
+            arguments = {"init": (k_train,), "chunk": (like,), "evaluation": (like.sac, k_eval)}
+            for name, (_, fn, jit_args) in programs.items():
                 with phases.time(f"tracing {name}"):
-                    lowered[name] = jax.jit(fn, compiler_options=options, **jit_args).lower(*args)
+                    lowered[name] = jax.jit(fn, compiler_options=options, **jit_args).lower(*arguments[name])
+        if resume:  # before minutes of compiling, which a refused resume would waste
+            state = restore_newest(checkpoints, like, log)
+            log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
         with phases("compiling (" + "; ".join(f"{name}: {p[0]}" for name, p in programs.items()) + ")"):
             compiled = compile_cache.compile_all(lowered, phases)
         init_fn, chunk_fn, eval_fn = compiled.get("init"), compiled["chunk"], compiled["evaluation"]

@@ -16,7 +16,7 @@ def _f(default, help_text: str):
 # Hyper-parameters that a sweep may vmap over (they enter the compiled program as arrays).
 VMAPPABLE = (
     "actor_lr", "critic_lr", "alpha_lr", "circuit_lr", "input_scale_lr", "head_lr",
-    "tau", "gamma", "reward_scale", "init_alpha",
+    "tau", "gamma", "reward_scale", "init_alpha", "actor_ema",
 )
 
 
@@ -55,6 +55,9 @@ class Config:
     learning_starts: int = _f(8192, "random-action transitions collected before the first update")
     gamma: float = _f(0.997, "discount")
     tau: float = _f(0.005, "Polyak rate of the target critics")
+    actor_ema: float = _f(0.0, "Polyak rate, per vectorised env step, of an averaged copy of the actor that "
+                               "evaluation, the saved policies and rendering use; training acts with the latest "
+                               "actor (0: no copy; 1: a copy of the latest, the control of a sweep)")
     reward_scale: float = _f(5.0, "reward multiplier in the critic target")
     init_alpha: float = _f(1.0, "initial entropy temperature (auto-tuned to target entropy -|A|)")
     actor_lr: float = _f(6e-4, "classical actor learning rate")

@@ -24,8 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from qdrl_jax import circuit_diagram, normalization, quantum
-from qdrl_jax.config import Config
 from qdrl_jax.networks import full_theta
+from qdrl_jax.trained import load_config, load_run
 
 FORMATS = ("qasm3", "qasm2")
 
@@ -68,22 +68,15 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
                log=print) -> list[str]:
     """Writes <out>.qasm and <out>.json (default RUN_DIR/export/circuit-<policy>-<chunk>); returns both paths.
     `obs`: the observation (default: the env's first, reset with `seed`)."""
-    from qdrl_jax.checkpoint import restore_sac
-    from qdrl_jax.sac import make_sac
-    from qdrl_jax.train import make_env
-
-    with open(os.path.join(run_dir, "config.json")) as f:
-        config = Config.from_dict(json.load(f))
+    config = load_config(run_dir)
     if not config.quantum:
         raise ValueError(f"{run_dir} trained a classical actor: there is no circuit to export")
-    env = make_env(config)
+    _, env, _, sac_state, info = load_run(run_dir, config, policy, log)
     if obs is None:
         obs = np.asarray(env.reset(jax.random.PRNGKey(seed)).obs, np.float64)
     obs = np.asarray(obs, np.float64)
     if obs.shape != (env.observation_size,):
         raise ValueError(f"--obs has {obs.size} values; {config.env} observations have {env.observation_size}")
-    sac = make_sac(config, env.observation_size, env.action_size)
-    sac_state, info = restore_sac(run_dir, jax.eval_shape(sac.init, jax.random.PRNGKey(config.seed)), policy, log)
     circuit = circuit_of(sac_state.actor_params, sac_state.obs_stats, obs)
     with _x64():  # the exact <Z_i> a QPU's estimates converge to
         expvals = np.asarray(quantum.expvals(jnp.asarray(circuit["x"]), jnp.asarray(circuit["theta"]),

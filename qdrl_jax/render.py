@@ -23,7 +23,6 @@ import os
 import shlex
 import sys
 import warnings
-from pathlib import Path
 
 INSTALL_HINT = ("apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
                 " (EGL), or libosmesa6 with MUJOCO_GL=osmesa")
@@ -50,8 +49,8 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.runlog import json_safe  # noqa: E402
+from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
 
 class GLUnavailable(RuntimeError):
@@ -124,16 +123,6 @@ class Offscreen:
     def close(self):
         self.con.free()
         self.ctx.free()
-
-
-def load_policy(run_dir: str, config: Config, env, which: str = "best", log=print):
-    """(SAC functions, SACState, info): checkpoint.restore_sac's `which` policy and its record."""
-    from qdrl_jax.checkpoint import restore_sac
-    from qdrl_jax.sac import make_sac
-
-    sac = make_sac(config, env.observation_size, env.action_size)
-    sac_state, info = restore_sac(run_dir, jax.eval_shape(sac.init, jax.random.PRNGKey(config.seed)), which, log)
-    return sac, sac_state, info
 
 
 def _forward_x(env, ps):
@@ -220,14 +209,11 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
     simulated time, played back in real time). Returns the written paths: the videos, then a
     .json of per-episode return, length and mean forward velocity.
     """
-    from qdrl_jax.train import make_env
-
-    config = Config.from_dict(json.loads(Path(run_dir, "config.json").read_text()))
+    config = load_config(run_dir)
     if config.env == "point":
         raise ValueError("the point task has no MuJoCo model to render")
     max_steps = max_steps or config.episode_length
-    env = make_env(dataclasses.replace(config, episode_length=max_steps))
-    sac, sac_state, info = load_policy(run_dir, config, env, policy, log)
+    _, env, sac, sac_state, info = load_run(run_dir, dataclasses.replace(config, episode_length=max_steps), policy, log)
     step, env_steps = info["chunk"], info["env_steps"]
     traj = rollout(env, sac, sac_state, episodes, max_steps, seed)
     lengths = [episode_length(traj, k) for k in range(episodes)]

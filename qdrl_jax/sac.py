@@ -1,6 +1,6 @@
 """Functional Soft Actor-Critic: twin Q with min target, entropy-regularised targets, auto-tuned alpha.
 
-All vmappable hyper-parameters live in ``SACState.hparams`` so that a sweep can vmap one
+All vmappable hyper-parameters (the averaged actor's rate where it is kept) live in ``SACState.hparams`` so that a sweep can vmap one
 compiled program over seeds and configurations (learning rates enter optax as arrays).
 """
 
@@ -29,6 +29,12 @@ class SACState:
     alpha_opt: Any
     obs_stats: normalization.RunningStats
     hparams: dict[str, jax.Array]
+    ema_actor_params: Any = None  # with config.actor_ema: the averaged actor that evaluation uses
+
+
+def evaluated_actor_params(state: SACState):
+    """The actor that evaluation runs and the policy files hold: the averaged one where kept."""
+    return state.actor_params if state.ema_actor_params is None else state.ema_actor_params
 
 
 class SAC(NamedTuple):
@@ -48,7 +54,9 @@ def weighted_mean(weight, x):
 
 
 def default_hparams(config: Config) -> dict[str, jax.Array]:
-    return {name: jnp.float32(getattr(config, name)) for name in VMAPPABLE}
+    # Without an averaged actor its rate is no array at all: hparams stay those of earlier versions.
+    return {name: jnp.float32(getattr(config, name)) for name in VMAPPABLE
+            if name != "actor_ema" or config.actor_ema}
 
 
 def resolve_qubits(config: Config, obs_dim: int) -> tuple[int, bool]:
@@ -127,6 +135,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
             alpha_opt=alpha_tx(hp).init(log_alpha),
             obs_stats=normalization.init(obs_dim),
             hparams=hp,
+            ema_actor_params=actor_params if config.actor_ema else None,
         )
 
     def normalize(state, obs):
@@ -138,7 +147,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         return networks.tanh_gaussian_sample(mean, log_std, key)[0]
 
     def deterministic_policy(state, obs, shot_key=None):
-        return jnp.tanh(distribution(state.actor_params, normalize(state, obs), shot_key)[0])
+        return jnp.tanh(distribution(evaluated_actor_params(state), normalize(state, obs), shot_key)[0])
 
     def normalize_batch(state, batch: Transition) -> Transition:
         return batch.replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
@@ -242,6 +251,9 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         zeros = {name: jnp.float32(0) for name in METRICS}
         xs = (batches, noise[0], noise[1]) + (() if k_shots is None else (k_shots,))
         (state, total), _ = jax.lax.scan(body, (state, zeros), xs)
+        if config.actor_ema:  # once per env step, not per update: the average spans many env steps
+            state = state.replace(ema_actor_params=optax.incremental_update(
+                state.actor_params, state.ema_actor_params, state.hparams["actor_ema"]))
         return state, jax.tree_util.tree_map(lambda x: x / num, total)
 
     return SAC(init=init, policy=policy, deterministic_policy=deterministic_policy,

@@ -2,7 +2,7 @@
 
 Static fields of Config (env, actor kind, qubits, layers, envs, batch, ...) select the program;
 the vmappable ones (``config.VMAPPABLE``: learning rates, tau, gamma, reward scale, initial
-alpha) live in the training state, so every member of the grid shares a single ``jax.vmap``
+alpha, the averaged actor's rate) live in the training state, so every member of the grid shares a single ``jax.vmap``
 of the trainer. ``make_sweep`` builds the jitted init, segment (``segment_chunks`` chunks per
 call) and evaluation; qdrl_jax/sweep_cli.py drives them from the host.
 
@@ -74,6 +74,10 @@ def plan(config: Config, grid: dict[str, list[float]], seeds: list[int]) -> list
                          "compiled program; run one sweep per value of a static field")
     if len(set(seeds)) != len(seeds) or not seeds:
         raise SweepError(f"seeds must be distinct and non-empty, got {seeds}")
+    if "actor_ema" in grid and 0 in grid["actor_ema"] and any(grid["actor_ema"]):
+        # Whether the averaged actor exists at all is static; rate 1 keeps it equal to the latest actor.
+        raise SweepError("--actor-ema 0 (no averaged actor) cannot share a program with other rates: "
+                         "use 1 as the control")
     names = [n for n in VMAPPABLE if n in grid]
     members = []
     for h, values in enumerate(itertools.product(*(grid[n] for n in names))):
@@ -117,7 +121,8 @@ def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chu
     graph options."""
     compiler_options = {**cuda_graphs.compiler_options(), **(compiler_options or {})}
     members = plan(config, dict(grid or {}), list(seeds))
-    trainer = make_train(config)
+    # The trainer of grid point 0: where the grid turns an averaged actor on, its state holds one.
+    trainer = make_train(dataclasses.replace(config, **members[0].swept))
     n = trainer.num_chunks
     if segment_chunks is None:
         segment_chunks = config.eval_every if config.eval_every else math.ceil(n / 20)

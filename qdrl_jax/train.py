@@ -83,12 +83,14 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
     """The trainer of `config`. ``hide_env_loops`` (default: on a GPU where the env step records
     whole) runs the loops over env steps with their length hidden from XLA (cuda_graphs.py)."""
     env = make_env(config)
-    eval_env = make_env(config)
     obs_dim, act_dim = env.observation_size, env.action_size
     sac = make_sac(config, obs_dim, act_dim)
     prefill_steps, num_chunks = schedule(config)
     n = config.num_envs
-    v_reset, v_step = jax.vmap(env.reset), jax.vmap(env.step)
+    # Jitted once per env, so init, the chunk and the evaluation trace the env step's Python once
+    # (the evaluation only re-batches it for its own envs); XLA inlines the calls.
+    env_reset, env_step = jax.jit(env.reset), jax.jit(env.step)
+    v_reset, v_step = jax.vmap(env_reset), jax.vmap(env_step)
     if hide_env_loops is None:
         hide_env_loops = bool(cuda_graphs.compiler_options()) and getattr(env, "records_whole", False)
 
@@ -161,11 +163,10 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
         return evaluate_policy(state.sac, rng)
 
     def evaluate_policy(sac_state: SACState, rng):
-        eval_reset, eval_step = jax.vmap(eval_env.reset), jax.vmap(eval_env.step)
         k_shots = None
         if config.shots:  # the readout's shots: keys of their own, sampled anew each step
             rng, k_shots = jax.random.split(rng)
-        env_state = eval_reset(jax.random.split(rng, config.eval_episodes))
+        env_state = v_reset(jax.random.split(rng, config.eval_episodes))
         zeros = jnp.zeros(config.eval_episodes)
 
         def step(carry, _):
@@ -174,7 +175,7 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
             if k_shots is not None:
                 k_shots, shot_key = jax.random.split(k_shots)
             action = sac.deterministic_policy(sac_state, env_state.obs, shot_key)
-            env_state = eval_step(env_state, action)
+            env_state = v_step(env_state, action)
             live = alive * env_state.valid
             ret = ret + live * env_state.reward
             # Only forward velocity is tracked per step by the env as a completed-episode mean.

@@ -40,6 +40,8 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
     if not 0 < config.gamma <= 1 or not 0 < config.tau <= 1:
         raise ConfigError(f"--gamma and --tau must lie in (0, 1], got {config.gamma} and {config.tau}")
+    if not 0 <= config.actor_ema <= 1:
+        raise ConfigError(f"--actor-ema must lie in [0, 1], got {config.actor_ema}")
     if any(w <= 0 for w in config.hidden):
         raise ConfigError(f"--hidden widths must be positive, got {config.hidden}")
     from qdrl_jax.quantum import METHODS, READOUTS

@@ -53,17 +53,23 @@ def test_drawing_lists_every_gate(tmp_path):
     assert f"{theta[1, 1, 2]:+.3f}" in text and f"{theta[2, 1, 1]:+.3f}" in text and f"{lam[1, 2]:+.3f}" in text
 
 
-@pytest.mark.parametrize("layout", ["today", "with-final-rz"])
+@pytest.mark.parametrize("layout", ["today", "with-final-rz", "averaged"])
 def test_cli_reads_trained_circuit_from_checkpoint(tmp_path, capsys, layout):
     # The actor-params path of a real run's checkpoint; other TrainState fields are not read.
-    # Runs save theta [L, n, 3] and theta_final [n, 2]; older ones theta [L+1, n, 3].
+    # Runs save theta [L, n, 3] and theta_final [n, 2]; older ones theta [L+1, n, 3]. Under
+    # --actor-ema the evaluated circuit is the averaged actor's.
     theta, lam = random_params(5, 2)
-    circuit = {"theta": theta, "lam": lam} if layout != "today" else \
+    circuit = {"theta": theta, "lam": lam} if layout == "with-final-rz" else \
         {"theta": theta[:2], "theta_final": np.ascontiguousarray(theta[2, :, :2]), "lam": lam}
     (tmp_path / "config.json").write_text(Config(quantum=True, n_layers=2).to_json())
+    head = {"kernel": np.zeros((5, 4), np.float32)}
+    sac = {"actor_params": {"params": {"circuit": circuit, "head": head}}}
+    if layout == "averaged":
+        latest = {k: np.zeros_like(v) for k, v in circuit.items()}
+        sac = {"actor_params": {"params": {"circuit": latest, "head": head}},
+               "ema_actor_params": {"params": {"circuit": circuit, "head": head}}}
     ckpt = Checkpointer(str(tmp_path / "checkpoints"))
-    ckpt.save(3, {"sac": {"actor_params": {"params": {"circuit": circuit,
-                                                      "head": {"kernel": np.zeros((5, 4), np.float32)}}}}})
+    ckpt.save(3, {"sac": sac})
     ckpt.close()
     assert cd.main(["--run", str(tmp_path)]) == 0
     out = capsys.readouterr().out

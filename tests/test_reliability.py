@@ -66,6 +66,7 @@ def assert_same_state(a, b):
     (["--env", "point", "--quantum", "--entangler", "none", "--circuit-method", "heisenberg"], "closed form of the CZ ring"),
     (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be positive"),  # a negative value, not a flag
     (["--env", "point", "--critic-lr", "nan"], "--critic-lr must be positive"),
+    (["--env", "point", "--actor-ema", "1.5"], "--actor-ema must lie in [0, 1]"),
     (["--env", "point", "--quantum", "--depolarizing", "1.0"], "--depolarizing is a probability in [0, 1)"),
     (["--env", "point", "--quantum", "--depolarizing", "-0.1"], "--depolarizing is a probability in [0, 1)"),
     (["--env", "point", "--depolarizing", "0.01"], "add --quantum"),

@@ -85,6 +85,48 @@ def test_update_matches_direct_equations():
     assert moved > 1e-4  # the comparison is not vacuous
 
 
+def test_averaged_actor_leaves_training_alone_and_is_what_evaluation_runs():
+    """--actor-ema r: after each env step's updates the average moves by r towards the latest
+    actor; the updates themselves are those of a run without it, and r = 1 is that run exactly."""
+    base = dataclasses.replace(with_env_defaults(Config(), {"env": "point"}), hidden=(32, 32))
+    keys = jax.random.split(jax.random.PRNGKey(3), 6)
+    batch = replay.Transition(
+        obs=jax.random.normal(keys[0], (3, B, OBS)), action=jax.random.uniform(keys[1], (3, B, ACT), minval=-1),
+        reward=jax.random.normal(keys[2], (3, B)), next_obs=jax.random.normal(keys[3], (3, B, OBS)),
+        terminated=jnp.zeros((3, B)), valid=jnp.ones((3, B)))
+    obs = jax.random.normal(keys[4], (7, OBS))
+
+    def two_steps(rate):
+        sac = make_sac(dataclasses.replace(base, actor_ema=rate), OBS, ACT)
+        states = [sac.init(jax.random.PRNGKey(0))]
+        for k in jax.random.split(keys[5]):
+            states.append(sac.update_many(states[-1], batch, k)[0])
+        return sac, states
+
+    leaves = jax.tree_util.tree_leaves
+    _, plain = two_steps(0.0)
+    assert plain[-1].ema_actor_params is None and "actor_ema" not in plain[-1].hparams
+    for rate in (0.25, 1.0):
+        sac, states = two_steps(rate)
+        for got, want in zip(leaves((states[-1].actor_params, states[-1].critic_params)),
+                             leaves((plain[-1].actor_params, plain[-1].critic_params))):
+            np.testing.assert_array_equal(got, want)
+        ema = states[0].actor_params
+        for s in states[1:]:
+            ema = jax.tree_util.tree_map(lambda a, e: rate * a + (1 - rate) * e, s.actor_params, ema)
+        for got, want in zip(leaves(states[-1].ema_actor_params), leaves(ema)):
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
+        evaluated = sac.deterministic_policy(states[-1], obs)
+        latest = sac.deterministic_policy(states[-1].replace(ema_actor_params=None), obs)
+        if rate == 1.0:
+            for got, want in zip(leaves(states[-1].ema_actor_params), leaves(states[-1].actor_params)):
+                np.testing.assert_array_equal(got, want)
+        else:
+            assert float(jnp.max(jnp.abs(evaluated - latest))) > 1e-4  # evaluation runs the average
+            np.testing.assert_array_equal(evaluated, sac.deterministic_policy(
+                states[-1].replace(actor_params=states[-1].ema_actor_params, ema_actor_params=None), obs))
+
+
 @pytest.mark.parametrize("obs_dim,n_qubits,n_layers,encoder,readout", [
     (6, 6, 2, False, "z"), (9, 5, 1, True, "z"), (7, 7, 3, False, "z"), (6, 6, 2, False, "zz")],
     ids=["qubit-per-obs", "encoder", "three-layers", "pair-readout"])

@@ -139,6 +139,32 @@ def test_members_equal_their_runs_alone(tmp_path):
     assert meta["grid"] == {"actor_lr": list(LRS)} and meta["seeds"] == list(SEEDS)
 
 
+def test_averaged_actor_rates_share_one_training(tmp_path):
+    """--actor-ema 1,r in one program: the members train alike (the rate only moves the average),
+    and each member's policy files hold its own average, as its checkpoint does."""
+    config = point(out=str(tmp_path / "sweep"))  # the grid turns the average on
+    sw = sweep.make_sweep(config, {"actor_ema": [1.0, 0.05]}, [0], compiler_options=FAST_COMPILE)
+    sweep_cli.run_sweep(config, sweep=sw, log=lambda *_: None, progress=lambda *_: None)
+    drop = {"eval_return", "eval_forward_velocity", "sps", "wall_s"}
+    rows, evals, finals = {}, {}, {}
+    for name in ("c0-s0", "c1-s0"):
+        run_dir = tmp_path / "sweep" / "members" / name
+        logged = read_jsonl(str(run_dir / "metrics.jsonl"))
+        rows[name] = [{k: v for k, v in r.items() if k not in drop} for r in logged]
+        evals[name] = [r["eval_return"] for r in logged if "eval_return" in r]
+        ckpt = Checkpointer(str(run_dir / "checkpoints"))
+        like = jax.eval_shape(sw.trainer.init, jax.random.PRNGKey(0))
+        restored = ckpt.restore(ckpt.latest_step(), like).sac
+        ckpt.close()
+        policy, _ = load_policy(str(run_dir), jax.tree_util.tree_map(np.zeros_like, restored), "latest")
+        for got, want in zip(leaves(policy.actor_params), leaves(restored.ema_actor_params)):
+            np.testing.assert_array_equal(got, want)
+        finals[name] = restored
+    assert rows["c0-s0"] == rows["c1-s0"] and evals["c0-s0"] != evals["c1-s0"]
+    for got, want in zip(leaves(finals["c0-s0"].ema_actor_params), leaves(finals["c0-s0"].actor_params)):
+        np.testing.assert_array_equal(got, want)  # rate 1: the average is the latest actor
+
+
 def test_cli_parses_grids_and_rejects_static_sweeps(capsys):
     config, grid, seeds, _ = sweep_cli.parse_args(
         ["--env", "point", "--seeds", "3", "--seed", "4", "--actor-lr", "3e-4,1e-3", "--tau", "0.01,0.02",
@@ -156,6 +182,8 @@ def test_cli_parses_grids_and_rejects_static_sweeps(capsys):
         sweep.plan(config, {"batch_size": [32, 64]}, [0])
     with pytest.raises(sweep.SweepError, match="distinct"):
         sweep.plan(config, {}, [1, 1])
+    with pytest.raises(sweep.SweepError, match="use 1 as the control"):
+        sweep.plan(config, {"actor_ema": [0.0, 0.01]}, [0])
 
 
 def test_segments_must_line_up_with_evaluations():

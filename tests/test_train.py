@@ -5,13 +5,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
+from typing import Any
 
 import jax
 import numpy as np
 import pytest
+from flax import struct
 
 from qdrl_jax import cli, precision, train
-from qdrl_jax.checkpoint import BEST_POLICY_FILE, Checkpointer, load_policy
+from qdrl_jax.checkpoint import BEST_POLICY_FILE, POLICY_FILE, Checkpointer, load_policy, restore_sac
 from qdrl_jax.cli import build_parser, explicit_flags, run
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
@@ -47,11 +50,41 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     assert deterministic_rows(str(tmp_path / "a")) != deterministic_rows(str(tmp_path / "c"))
 
 
+@struct.dataclass
+class SACStateBeforeTheAveragedActor:  # SACState as versions before --actor-ema saved it
+    actor_params: Any
+    critic_params: Any
+    target_critic_params: Any
+    log_alpha: Any
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    obs_stats: Any
+    hparams: Any
+
+
+def rewrite_as_before_the_averaged_actor(run_dir: str, config: Config) -> None:
+    """The run's newest checkpoint, written again without SACState.ema_actor_params."""
+    state = final_state(run_dir, config)
+    old = SACStateBeforeTheAveragedActor(**{f.name: getattr(state.sac, f.name)
+                                            for f in dataclasses.fields(SACStateBeforeTheAveragedActor)})
+    directory = os.path.join(run_dir, "checkpoints")
+    ckpt = Checkpointer(directory)
+    step = ckpt.latest_step()
+    ckpt.close()
+    shutil.rmtree(os.path.join(directory, str(step)))
+    ckpt = Checkpointer(directory)
+    ckpt.save(step, state.replace(sac=old))
+    ckpt.close()
+
+
 def test_resume_is_bit_identical(tmp_path):
+    """Also from a checkpoint of a version before the averaged actor existed."""
     full = point(total_steps=4000, checkpoint_every=3, out=str(tmp_path / "full"))
     run(full, log=lambda *_: None)
     half = dataclasses.replace(full, total_steps=2000, out=str(tmp_path / "split"))
     run(half, log=lambda *_: None)
+    rewrite_as_before_the_averaged_actor(str(tmp_path / "split"), half)
     assert cli.main(["--resume", "--out", str(tmp_path / "split"), "--total-steps", "4000"]) == 0
     a, b = final_state(str(tmp_path / "full"), full), final_state(str(tmp_path / "split"), full)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
@@ -92,6 +125,39 @@ def test_best_policy_is_the_best_evaluation_and_survives_resume(tmp_path):
     assert cli.main(["--resume", "--out", str(tmp_path / "split"), "--total-steps", "8000"]) == 0
     for name in (BEST_POLICY_FILE, "summary.json"):
         assert (tmp_path / "split" / name).read_bytes() == (tmp_path / "full" / name).read_bytes(), name
+
+
+def test_averaged_actor_is_what_a_run_evaluates_saves_and_restores(tmp_path):
+    """--actor-ema: training logs as without it, rate 1 evaluates as without it, and the
+    policy files and a checkpoint's restore hold the average, which scores the logged return."""
+    base = point(total_steps=3000, eval_every=1, eval_episodes=2)
+    for name, rate in (("plain", 0.0), ("copy", 1.0), ("ema", 0.05)):
+        run(dataclasses.replace(base, actor_ema=rate, out=str(tmp_path / name)), log=lambda *_: None)
+    rows = lambda d, drop=(): deterministic_rows(str(tmp_path / d), drop)  # noqa: E731
+    assert rows("copy") == rows("plain") and rows("ema", EVAL_KEYS) == rows("plain", EVAL_KEYS)
+    assert rows("ema") != rows("plain")  # the average is evaluated, and it is not the latest actor
+    config = dataclasses.replace(base, actor_ema=0.05)
+    final = final_state(str(tmp_path / "ema"), config).sac
+    trainer = make_train(config)
+    zeros = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype),
+                                   jax.eval_shape(trainer.sac.init, jax.random.PRNGKey(0)))
+    from_file, _ = load_policy(str(tmp_path / "ema"), zeros, "latest")
+    from_checkpoint, _ = restore_sac(str(tmp_path / "ema"), zeros, "latest")
+    leaves = jax.tree_util.tree_leaves
+    for state in (from_file, from_checkpoint):
+        for got, want in zip(leaves(state.actor_params), leaves(final.ema_actor_params)):
+            np.testing.assert_array_equal(got, want)
+    k_eval = jax.random.split(jax.random.PRNGKey(config.seed))[1]
+    last = read_jsonl(str(tmp_path / "ema" / "metrics.jsonl"))[-1]
+    again = jax.jit(trainer.evaluate_policy)(from_file, jax.random.fold_in(k_eval, last["chunk"]))
+    assert float(np.mean(again["return"])) == pytest.approx(last["eval_return"], rel=1e-6)
+    # Stopped and resumed, the average and both policy files are those of the run that never stopped.
+    run(dataclasses.replace(config, total_steps=1500, out=str(tmp_path / "split")), log=lambda *_: None)
+    assert cli.main(["--resume", "--out", str(tmp_path / "split"), "--total-steps", "3000"]) == 0
+    for got, want in zip(leaves(final_state(str(tmp_path / "split"), config)), leaves(final_state(str(tmp_path / "ema"), config))):
+        np.testing.assert_array_equal(got, want)
+    for name in (POLICY_FILE, BEST_POLICY_FILE):
+        assert (tmp_path / "split" / name).read_bytes() == (tmp_path / "ema" / name).read_bytes(), name
 
 
 @pytest.mark.parametrize("kind", [{}, {"quantum": True}, {"quantum": True, "shots": 100, "readout_error": 0.02}],
