@@ -33,6 +33,19 @@ def error_reason(err: BaseException, width: int = 200) -> str:
     return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
+def fields_manager(directory: str):
+    """A manager that reads checkpoints field by field: the PyTree handler (what StandardSave
+    writes through) is named, so that their metadata loads."""
+    return ocp.CheckpointManager(directory, item_handlers=ocp.PyTreeCheckpointHandler())
+
+
+def read_fields(manager, step: int, item):
+    """The fields of checkpoint `step` that `item` names (ShapeDtypeStructs with shardings);
+    the rest is not read."""
+    return manager.restore(step, args=ocp.args.PyTreeRestore(
+        item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
+
+
 class Checkpointer:
     """The newest `max_to_keep` checkpoints of a run, each written to a temporary directory that
     orbax renames only once complete, so a failed or killed write leaves the previous ones valid."""
@@ -96,14 +109,13 @@ class Checkpointer:
             lambda x, target: jnp.zeros(target.shape, target.dtype) if np.prod(target.shape) == 0 else x, stored, like)
 
     def _read_present(self, step: int, abstract):
-        # The PyTree handler (what StandardSave writes through), by a manager of its own.
         device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         abstract = jax.tree_util.tree_map(
-            lambda x: x if x.sharding is not None else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), abstract)
-        manager = ocp.CheckpointManager(self.directory, item_handlers=ocp.PyTreeCheckpointHandler())
+            lambda x: x if x.sharding is not None else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+            abstract)
+        manager = fields_manager(self.directory)
         try:
-            return manager.restore(step, args=ocp.args.PyTreeRestore(
-                item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract), partial_restore=True))
+            return read_fields(manager, step, abstract)
         finally:
             manager.close()
 
@@ -259,9 +271,7 @@ def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
         if log is not None:
             log(f"{run_dir} has no {BEST_POLICY_FILE}: using its latest policy")
     directory = os.path.abspath(os.path.join(run_dir, "checkpoints"))
-    # The PyTree handler (what StandardSave writes through) is named so that metadata loads.
-    manager = ocp.CheckpointManager(directory, item_handlers=ocp.PyTreeCheckpointHandler()) \
-        if os.path.isdir(directory) else None
+    manager = fields_manager(directory) if os.path.isdir(directory) else None
     step = manager.latest_step() if manager else None
     stale = step is not None and not _actor_fits(manager, step, sac_like)
     if step is None or stale:
@@ -282,8 +292,7 @@ def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
                                       {"sac": sac_like, "env_steps": jax.ShapeDtypeStruct((), jnp.int32)})
     _quiet_abandoned_reads(directory)
     try:
-        restored = manager.restore(step, args=ocp.args.PyTreeRestore(
-            item=abstract, restore_args=ocp.checkpoint_utils.construct_restore_args(abstract), partial_restore=True))
+        restored = read_fields(manager, step, abstract)
     finally:
         manager.close()
     info = policy_info(run_dir, "latest")

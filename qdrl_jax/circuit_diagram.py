@@ -261,10 +261,10 @@ def _checkpoint_circuit(directory: str):
     if not os.path.isdir(directory):
         return None
     import jax
-    import orbax.checkpoint as ocp
 
-    # The PyTree handler (what StandardSave writes through) is named so that metadata loads.
-    manager = ocp.CheckpointManager(os.path.abspath(directory), item_handlers=ocp.PyTreeCheckpointHandler())
+    from qdrl_jax.checkpoint import fields_manager, read_fields
+
+    manager = fields_manager(os.path.abspath(directory))
     try:
         step = manager.latest_step()
         if step is None:
@@ -277,8 +277,7 @@ def _checkpoint_circuit(directory: str):
         item = {"sac": {actor: {"params": {"circuit": {
             k: jax.ShapeDtypeStruct(tuple(circuit[k].shape), circuit[k].dtype, sharding=cpu)
             for k in circuit}}}}}  # theta, lam and (since the final RZ went) theta_final
-        restored = manager.restore(step, args=ocp.args.PyTreeRestore(
-            item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
+        restored = read_fields(manager, step, item)
         return find_circuit_params({k: np.asarray(v) for k, v in restored["sac"][actor]["params"]["circuit"].items()})
     finally:
         manager.close()

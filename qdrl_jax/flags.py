@@ -94,7 +94,8 @@ def add_runtime_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def add_policy_flag(parser: argparse.ArgumentParser) -> None:
-    """--policy of the commands that read a trained policy (render, export, eval_gymnasium.py, hardware_eval.py)."""
+    """--policy of the commands that read a trained policy (render, export, eval_gymnasium.py,
+    hardware_eval.py)."""
     parser.add_argument("--policy", choices=("best", "latest"), default="best",
                         help="best: the best-evaluated policy (policy_best.msgpack); latest: the latest checkpoint")
 

@@ -1,7 +1,8 @@
 """Functional Soft Actor-Critic: twin Q with min target, entropy-regularised targets, auto-tuned alpha.
 
-All vmappable hyper-parameters (the averaged actor's rate where it is kept) live in ``SACState.hparams`` so that a sweep can vmap one
-compiled program over seeds and configurations (learning rates enter optax as arrays).
+All vmappable hyper-parameters (the averaged actor's rate where it is kept) live in
+``SACState.hparams`` so that a sweep can vmap one compiled program over seeds and
+configurations (learning rates enter optax as arrays).
 """
 
 from __future__ import annotations

@@ -206,9 +206,9 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
 
 def save_members(state, logs, step: int, checkpoints: bool, log) -> None:
     """Into each member's run dir, after the logs so that a failed save loses no results: its
-    policy.msgpack and policy_best.msgpack (the evaluated actor's params, observation statistics; written even
-    without checkpoints, and enough to render or evaluate the member on another machine) and,
-    with `checkpoints`, its final TrainState, restorable like a train run's."""
+    policy.msgpack and policy_best.msgpack (the evaluated actor's params, observation statistics;
+    written even without checkpoints, and enough to render or evaluate the member on another
+    machine) and, with `checkpoints`, its final TrainState, restorable like a train run's."""
     from qdrl_jax.checkpoint import Checkpointer, save_policy
 
     for i, ml in enumerate(logs):

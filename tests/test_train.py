@@ -154,7 +154,8 @@ def test_averaged_actor_is_what_a_run_evaluates_saves_and_restores(tmp_path):
     # Stopped and resumed, the average and both policy files are those of the run that never stopped.
     run(dataclasses.replace(config, total_steps=1500, out=str(tmp_path / "split")), log=lambda *_: None)
     assert cli.main(["--resume", "--out", str(tmp_path / "split"), "--total-steps", "3000"]) == 0
-    for got, want in zip(leaves(final_state(str(tmp_path / "split"), config)), leaves(final_state(str(tmp_path / "ema"), config))):
+    split, whole = (final_state(str(tmp_path / d), config) for d in ("split", "ema"))
+    for got, want in zip(leaves(split), leaves(whole)):
         np.testing.assert_array_equal(got, want)
     for name in (POLICY_FILE, BEST_POLICY_FILE):
         assert (tmp_path / "split" / name).read_bytes() == (tmp_path / "ema" / name).read_bytes(), name
