@@ -9,10 +9,10 @@ members and `python -m qdrl_jax.train` runs both count). Runs are grouped by the
 seed and out. A group that is one sweep of its own (a study's raw/<method>/) is labelled by the
 sweep's name; otherwise by actor kind plus whatever else differs between configs of that kind.
 Each quantum group gets its own quantum-minus-classical table; with --baseline, each quantum
-variant is read against that group and classical in one table instead. Humanoid reports say which
-runs walk. A hand-written notes.md in the output directory is embedded as the report's reading.
-Writes into the output directory (default: the first path): the figures as PNG, report.json and
-REPORT.md.
+variant is read against that group and classical in one table instead, or, where no group is
+classical, each group minus the baseline. Humanoid reports say which runs walk. A hand-written
+notes.md in the output directory is embedded as the report's reading. Writes into the output
+directory (default: the first path): the figures as PNG, report.json and REPORT.md.
 
 The paper's metrics are those of training episodes (stochastic policy, one run per method):
 total episodes, average return, max return, steps per second, cumulative steps, running speed.
@@ -345,6 +345,8 @@ def comparison(groups: dict, baseline: str | None = None) -> list[str]:
     one table per (classical, quantum) pair of groups."""
     classical = [label for label, runs in groups.items() if not is_quantum(runs)]
     quantum = [label for label, runs in groups.items() if is_quantum(runs)]
+    if not classical and baseline in groups:
+        return against_baseline(groups, baseline)
     design = is_design(groups, baseline)
     if design:  # its own table holds the variants
         quantum = [baseline]
@@ -361,20 +363,38 @@ def comparison(groups: dict, baseline: str | None = None) -> list[str]:
         if len(pairs) > 1:
             lines += ["", f"#### {q_label} − {c_label}"]
         lines += ["", "| metric | classical | quantum | quantum - classical | reading |", "| --- | --- | --- | --- | --- |"]
-        c, q = groups[c_label], groups[q_label]
-        for key, header, fmt in COLUMNS:
-            if key not in ("final_eval_return", "best_eval_return", "last3_eval_return", "avg_return", "max_return"):
-                continue
-            a = np.array([_num(r["summary"][key]) for r in c])
-            b = np.array([_num(r["summary"][key]) for r in q])
-            a, b = a[np.isfinite(a)], b[np.isfinite(b)]
-            if not (a.size and b.size):
-                continue
-            lo, hi = stats.bootstrap_diff_ci(a, b)
-            reading = "quantum higher" if lo > 0 else "classical higher" if hi < 0 else "no clear difference (CI holds 0)"
-            lines.append(f"| {header} | {fmt.format(a.mean())} | {fmt.format(b.mean())} | "
-                         f"{fmt.format(b.mean() - a.mean())} [{fmt.format(lo)}, {fmt.format(hi)}] | {reading} |")
+        lines += difference_rows(groups[c_label], groups[q_label], "quantum", "classical")
     return lines
+
+
+def against_baseline(groups: dict, baseline: str) -> list[str]:
+    """Without a classical group (report.py --baseline): each other group minus the baseline."""
+    lines = ["", f"### Each configuration minus `{baseline}` (difference of seed means, 95% two-sample bootstrap CI)"]
+    for label in groups:
+        if label != baseline:
+            lines += ["", f"#### {label} − {baseline}", "",
+                      f"| metric | {baseline} | {label} | {label} − {baseline} | reading |", "| --- | --- | --- | --- | --- |"]
+            lines += difference_rows(groups[baseline], groups[label], label, baseline)
+    return lines
+
+
+def difference_rows(reference: list, other: list, other_name: str, reference_name: str) -> list[str]:
+    """Rows of other minus reference for the return metrics, each read in words."""
+    rows = []
+    for key, header, fmt in COLUMNS:
+        if key not in ("final_eval_return", "best_eval_return", "last3_eval_return", "avg_return", "max_return"):
+            continue
+        a = np.array([_num(r["summary"][key]) for r in reference])
+        b = np.array([_num(r["summary"][key]) for r in other])
+        a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+        if not (a.size and b.size):
+            continue
+        lo, hi = stats.bootstrap_diff_ci(a, b)
+        reading = (f"{other_name} higher" if lo > 0 else f"{reference_name} higher" if hi < 0
+                   else "no clear difference (CI holds 0)")
+        rows.append(f"| {header} | {fmt.format(a.mean())} | {fmt.format(b.mean())} | "
+                    f"{fmt.format(b.mean() - a.mean())} [{fmt.format(lo)}, {fmt.format(hi)}] | {reading} |")
+    return rows
 
 
 def is_design(groups: dict, baseline: str | None) -> bool:
@@ -550,7 +570,8 @@ def main(argv=None) -> int:
     parser.add_argument("--window", type=int, default=100, help="episodes in the moving average (default: 100)")
     parser.add_argument("--title", default=None, help="report title")
     parser.add_argument("--baseline", default=None,
-                        help="a design study: the quantum group its variants are read against (e.g. quantum)")
+                        help="the quantum group the others are read against (e.g. quantum): a design study, or, "
+                             "without a classical group, a study of one circuit under shots or noise")
     args = parser.parse_args(argv)
     path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title, args.baseline)
     print(f"wrote {path}")

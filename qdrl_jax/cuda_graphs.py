@@ -17,7 +17,8 @@ prefill, a chunk's steps, an evaluation's episode, a run's chunks) would be unro
 of 64 to 1000 env steps and their updates, hundreds of thousands of nodes, while a loop of
 unknown length recorded inside an unrolled one is refused by XLA. `scan` with `hide_length`
 runs those loops as while loops whose length XLA cannot see, so that each records once, as a
-loop on the device.
+loop on the device. The same holds for the updates' loop under `--shots`, whose binomial draws
+are loops of unknown length (sac.py).
 """
 
 from __future__ import annotations

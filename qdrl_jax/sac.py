@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from qdrl_jax import networks, normalization
+from qdrl_jax import cuda_graphs, networks, normalization
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.replay import Transition
 
@@ -232,6 +232,11 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
         }
         return new_state, metrics
 
+    # A shot's binomial draw is a while loop of unknown length, which XLA:GPU cannot record inside
+    # the updates' loop once it unrolls that loop into a CUDA graph (cuda_graphs.py): with shots,
+    # on a GPU, the updates run as a loop of hidden length instead.
+    hide_updates = bool(config.shots) and bool(cuda_graphs.compiler_options())
+
     def update_many(state: SACState, batches: Transition, key):
         """len(batches) sequential updates (leaves [G, B, ...]); metrics are their means.
 
@@ -251,7 +256,7 @@ def make_sac(config: Config, obs_dim: int, act_dim: int) -> SAC:
 
         zeros = {name: jnp.float32(0) for name in METRICS}
         xs = (batches, noise[0], noise[1]) + (() if k_shots is None else (k_shots,))
-        (state, total), _ = jax.lax.scan(body, (state, zeros), xs)
+        (state, total), _ = cuda_graphs.scan(body, (state, zeros), num, hide_updates, xs)
         if config.actor_ema:  # once per env step, not per update: the average spans many env steps
             state = state.replace(ema_actor_params=optax.incremental_update(
                 state.actor_params, state.ema_actor_params, state.hparams["actor_ema"]))

@@ -1,5 +1,6 @@
 """The GPU graph options: chosen only on a GPU, and the very settings the benchmarks set as flags."""
 
+import dataclasses
 import glob
 import os
 import subprocess
@@ -133,3 +134,34 @@ def test_hidden_env_loops_train_as_the_scans_do():
         results.append(jax.tree_util.tree_leaves((state, outs, final)))
     for a, b in zip(*results):
         assert a.shape == b.shape and jnp.array_equal(a, b, equal_nan=True)
+
+
+def test_updates_under_shots_run_as_a_hidden_loop_on_a_gpu_with_the_same_result(monkeypatch):
+    """A shot's binomial draw is a while loop that XLA:GPU refuses inside the updates' unrolled
+    loop, so on a GPU with shots the updates hide their length; on the CPU that is the same
+    computation, bit for bit, as the scan that runs without shots or off a GPU."""
+    from qdrl_jax.config import Config
+    from qdrl_jax.replay import Transition
+    from qdrl_jax.sac import make_sac
+    from qdrl_jax.train import with_env_defaults
+
+    config = with_env_defaults(Config(), {"env": "point", "quantum": True, "shots": 100, "n_qubits": 3,
+                                          "hidden": (8,), "batch_size": 4})
+    obs_dim, act_dim, updates = 3, 2, 3
+    k_obs, k_next, k_act, k_rew = jax.random.split(jax.random.PRNGKey(1), 4)
+    shape = (updates, config.batch_size)
+    batches = Transition(obs=jax.random.normal(k_obs, shape + (obs_dim,)),
+                         action=jax.random.uniform(k_act, shape + (act_dim,), minval=-1, maxval=1),
+                         reward=jax.random.normal(k_rew, shape), next_obs=jax.random.normal(k_next, shape + (obs_dim,)),
+                         terminated=jnp.zeros(shape), valid=jnp.ones(shape))
+    real_scan, hidden, results = cuda_graphs.scan, [], []
+    monkeypatch.setattr(cuda_graphs, "scan", lambda body, init, length, hide, xs=None:
+                        hidden.append(hide) or real_scan(body, init, length, hide, xs))
+    for backend, shots, want in (("cpu", 100, False), ("gpu", 100, True), ("gpu", 0, False)):
+        monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None, b=backend: {"gpu": {"x": 1}}.get(b, {}))
+        sac = make_sac(dataclasses.replace(config, shots=shots), obs_dim, act_dim)
+        state = sac.init(jax.random.PRNGKey(0))
+        results.append(jax.tree_util.tree_leaves(jax.jit(sac.update_many)(state, batches, jax.random.PRNGKey(2))))
+        assert hidden.pop() is want, (backend, shots)
+    for a, b in zip(results[0], results[1]):
+        assert a.shape == b.shape and jnp.array_equal(a, b)

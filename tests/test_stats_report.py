@@ -219,6 +219,28 @@ def test_design_study_rows_against_the_default_circuit(tmp_path):
     assert "Walking" not in text  # walker2d: no walking table
 
 
+def test_without_a_classical_group_each_configuration_is_read_against_the_baseline(tmp_path):
+    """A study of one circuit under shots (report.py --baseline quantum, no classical runs): each
+    other group gets its difference table against the exact circuit."""
+    rng = np.random.default_rng(5)
+    results = tmp_path / "results"
+    rows = {"quantum": {}, "shots-100": {"shots": 100}, "shots-1000": {"shots": 1000}}
+    truth = {name: [write_run(results / "raw" / name / "members" / f"c0-s{seed}", True, seed, rng, **kw)
+                    for seed in range(3)] for name, kw in rows.items()}
+    report = experiment_scripts.load("report")
+    assert report.main([str(results), "--window", "5", "--baseline", "quantum"]) == 0
+    text = (results / "REPORT.md").read_text()
+    assert "quantum - classical" not in text and "### Each quantum variant" not in text
+    final = {name: np.array([r["eval"] for r in runs]) for name, runs in truth.items()}
+    for name in ("shots-100", "shots-1000"):
+        section = text.split(f"#### {name} − quantum\n", 1)[1]
+        row = next(line for line in section.splitlines() if line.startswith("| final eval return |"))
+        lo, hi = stats.bootstrap_diff_ci(final["quantum"], final[name])
+        reading = f"{name} higher" if lo > 0 else "quantum higher" if hi < 0 else "no clear difference (CI holds 0)"
+        assert row == (f"| final eval return | {final['quantum'].mean():.1f} | {final[name].mean():.1f} | "
+                       f"{final[name].mean() - final['quantum'].mean():.1f} [{lo:.1f}, {hi:.1f}] | {reading} |")
+
+
 def test_humanoid_report_says_which_runs_walk(tmp_path):
     rng = np.random.default_rng(4)
     results = tmp_path / "results"
