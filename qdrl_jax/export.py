@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from qdrl_jax import circuit_diagram, normalization, quantum
+from qdrl_jax.config import ENVS
 from qdrl_jax.networks import full_theta
 from qdrl_jax.trained import load_config, load_run
 
@@ -71,12 +72,13 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
     config = load_config(run_dir)
     if not config.quantum:
         raise ValueError(f"{run_dir} trained a classical actor: there is no circuit to export")
+    obs_dim = ENVS[config.env].obs_dim
+    if obs is not None and np.shape(obs) != (obs_dim,):  # before the policy's restore, not after it
+        raise ValueError(f"--obs has {np.size(obs)} values; {config.env} observations have {obs_dim}")
     _, env, _, sac_state, info = load_run(run_dir, config, policy, log)
     if obs is None:
         obs = np.asarray(env.reset(jax.random.PRNGKey(seed)).obs, np.float64)
     obs = np.asarray(obs, np.float64)
-    if obs.shape != (env.observation_size,):
-        raise ValueError(f"--obs has {obs.size} values; {config.env} observations have {env.observation_size}")
     circuit = circuit_of(sac_state.actor_params, sac_state.obs_stats, obs)
     with _x64():  # the exact <Z_i> a QPU's estimates converge to
         expvals = np.asarray(quantum.expvals(jnp.asarray(circuit["x"]), jnp.asarray(circuit["theta"]),

@@ -71,8 +71,10 @@ def test_qasm_read_back_by_pennylane_gives_our_expvals(tmp_path, overrides):
     assert qasm2.startswith("OPENQASM 2.0;") and "qreg q[" in qasm2 and gates(qasm2) == gates(qasm)
 
 
-def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys):
+def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys, monkeypatch):
     quantum_run(tmp_path / "run")
+    # Refused before the policy is restored: none of what follows needs it.
+    monkeypatch.setattr(export, "load_run", lambda *args, **kwargs: pytest.fail("restored before refusing"))
     assert export.main([str(tmp_path / "run"), "--obs", "1,2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--obs has 2 values" in err[0], err
