@@ -3,7 +3,7 @@
   python experiments/qpu_cost.py RUN_DIR                  # the run's --shots, 10^4 shots per second
   python experiments/qpu_cost.py RUN_DIR --shots 1000 --shot-rate 2e3
 
-Counted from the run's config.json alone (the actor's circuits; the critics are classical):
+Counted from the run's config.json alone, for a quantum actor beside classical critics:
 - acting: one circuit per env step of training (the prefill acts at random, with none);
 - the updates' forward: two per batch row (its obs and its next_obs);
 - the updates' gradient on a QPU: the parameter-shift rule's 2K circuits per batch row, K the
@@ -82,6 +82,8 @@ def main(argv=None) -> int:
             config = load_config(run)
         except (OSError, ValueError) as e:
             parser.exit(2, f"qpu_cost.py: error: {run}: no readable config.json ({e})\n")
+        if config.quantum_critic:
+            parser.exit(2, f"qpu_cost.py: error: {run} trains quantum critics: this counts an actor's circuits only\n")
         if not config.quantum:
             parser.exit(2, f"qpu_cost.py: error: {run} trains a classical actor: no circuits to count\n")
         c = cost(config, args.shots)

@@ -42,6 +42,7 @@ def test_counts_of_the_walker2d_shots_study(tmp_path, capsys):
 @pytest.mark.parametrize("overrides, args, message", [
     ({"shots": 0}, [], "trained on exact expectations: give --shots N"),
     ({"quantum": False}, [], "trains a classical actor"),
+    ({"shots": 100, "quantum_critic": True}, [], "trains quantum critics"),
     ({"shots": 100}, ["--shot-rate", "0"], "must be positive"),
     ({"shots": 100}, ["--shots", "-5"], "must be positive"),
 ])
