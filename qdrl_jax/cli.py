@@ -128,8 +128,10 @@ def restore_newest(checkpoints: Checkpointer, like, log=print):
                      "to start over, train into a new --out")
 
 
-def run(config: Config, resume: bool = False, log=print) -> dict:
-    """Train (or resume) into config.out; returns the last metrics row."""
+def run(config: Config, resume: bool = False, log=print, program_cache: bool = False) -> dict:
+    """Train (or resume) into config.out; returns the last metrics row. `program_cache` (the CLI's
+    default): load the compiled programs stored under their key, or store them (compile_cache.py);
+    off for callers that may have patched what the programs trace, which the key cannot see."""
     run_dir = config.out or default_run_dir(config)
     config = dataclasses.replace(config, out=run_dir)
     config_path = os.path.join(run_dir, "config.json")
@@ -161,19 +163,32 @@ def run(config: Config, resume: bool = False, log=print) -> dict:
                     "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, {})}
         if resume:
             del programs["init"]
-        lowered = {}
-        with phases(f"tracing ({', '.join(programs)})"):
-            with phases.time("tracing shapes"):
-                like = jax.eval_shape(trainer.init, k_train)
-            arguments = {"init": (k_train,), "chunk": (like,), "evaluation": (like.sac, k_eval)}
-            for name, (_, fn, jit_args) in programs.items():
-                with phases.time(f"tracing {name}"):
-                    lowered[name] = jax.jit(fn, compiler_options=options, **jit_args).lower(*arguments[name])
+        key = compile_cache.programs_key(config, programs, options) if program_cache else None
+        stored = None
+        if key and compile_cache.has_programs(key):
+            with phases(f"loading compiled programs ({', '.join(programs)})"):
+                stored = compile_cache.load_programs(key)
+        if stored:
+            compiled, like = stored
+        else:
+            lowered = {}
+            with phases(f"tracing ({', '.join(programs)})"):
+                with phases.time("tracing shapes"):
+                    like = jax.eval_shape(trainer.init, k_train)
+                arguments = {"init": (k_train,), "chunk": (like,), "evaluation": (like.sac, k_eval)}
+                for name, (_, fn, jit_args) in programs.items():
+                    with phases.time(f"tracing {name}"):
+                        lowered[name] = jax.jit(fn, compiler_options=options, **jit_args).lower(*arguments[name])
         if resume:  # before minutes of compiling, which a refused resume would waste
             state = restore_newest(checkpoints, like, log)
             log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
-        with phases("compiling (" + "; ".join(f"{name}: {p[0]}" for name, p in programs.items()) + ")"):
-            compiled = compile_cache.compile_all(lowered, phases)
+        if not stored:
+            with phases("compiling (" + "; ".join(f"{name}: {p[0]}" for name, p in programs.items()) + ")"):
+                with compile_cache.CacheHits() as hits:
+                    compiled = compile_cache.compile_all(lowered, phases)
+            if key and not hits.count:  # only programs compiled here (CacheHits)
+                with phases.time("storing compiled programs"):
+                    compile_cache.save_programs(key, compiled, like)
         init_fn, chunk_fn, eval_fn = compiled.get("init"), compiled["chunk"], compiled["evaluation"]
         if not resume:
             with phases("prefill"):
@@ -350,7 +365,7 @@ def main(argv=None) -> int:
         validate(config)
         prepare_runtime(args)
         print(f"float32 matmul precision: {use_training_precision()}")
-        summary = run(config, resume=args.resume)
+        summary = run(config, resume=args.resume, program_cache=not args.no_compile_cache)
     except (UsageError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

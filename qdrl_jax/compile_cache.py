@@ -3,7 +3,10 @@ so that a second identical run loads its programs.
 
 jax keys each entry by the program's HLO, its compile options, the backend and device kind, and
 the jax and XLA versions: an entry is reused only for the same program (hence the same config's
-shapes and constants) on the same kind of device and software, never for another.
+shapes and constants) on the same kind of device and software, never for another. Finding it
+takes the program's trace, which for an MJX env is most of a warm start. So qdrl-train also
+stores its compiled programs whole, keyed by what they are built from (programs_key), and a run
+whose key is stored loads them without tracing.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+import zlib
 
 import jax
 
@@ -63,3 +67,139 @@ def compile_all(lowered: dict, phases=None) -> dict:
         if name in errors:
             raise errors[name]
     return {name: compiled[name] for name in lowered}
+
+
+# Whole compiled programs, kept beside jax's entries so that a run whose programs are already
+# stored skips tracing them too (jax's cache is keyed by the traced program, so it still traces).
+PROGRAMS_DIR = "programs"
+# Config fields that only the host loop reads (the run's length, how often it evaluates and
+# checkpoints, where it writes, and the seed, whose keys are the programs' arguments): runs that
+# differ in them alone run the same programs (tests/test_train.py checks their lowered text).
+HOST_FIELDS = ("out", "seed", "total_steps", "eval_every", "checkpoint_every")
+_PACKAGES = ("jax", "jaxlib", "jax-cuda12-plugin", "jax-cuda12-pjrt", "mujoco", "mujoco-mjx", "brax", "flax",
+             "optax", "numpy")
+_JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable")
+
+
+def programs_key(config, names, compiler_options: dict) -> str:
+    """The stored programs' key: everything that decides what they compute and where they run --
+    the config but its HOST_FIELDS, which programs, their compile options, this package's source,
+    the versions of jax and of the libraries it traces, the backend and its devices, jax's numeric
+    options and the JAX_/XLA_ environment variables (XLA_FLAGS among them)."""
+    import dataclasses
+    import hashlib
+    import importlib.metadata
+    import json
+
+    import jax.extend
+
+    def version(name):
+        try:
+            return importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            return None
+
+    source = hashlib.sha256()
+    package = os.path.dirname(os.path.abspath(__file__))
+    for root, dirs, files in os.walk(package):
+        dirs.sort()
+        for name in sorted(f for f in files if f.endswith(".py")):
+            path = os.path.join(root, name)
+            source.update(os.path.relpath(path, package).encode() + b"\0")
+            with open(path, "rb") as f:
+                source.update(f.read() + b"\0")
+    parts = {
+        "config": {k: v for k, v in dataclasses.asdict(config).items() if k not in HOST_FIELDS},
+        "programs": sorted(names), "compiler_options": compiler_options, "source": source.hexdigest(),
+        "versions": {name: version(name) for name in _PACKAGES},
+        "backend": [jax.default_backend(), jax.extend.backend.get_backend().platform_version,
+                    [d.device_kind for d in jax.local_devices()]],
+        "jax": {name: getattr(jax.config, name) for name in _JAX_OPTIONS},
+        "environment": {k: v for k, v in os.environ.items() if k.startswith(("JAX_", "XLA_")) and "CACHE" not in k},
+    }
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
+
+
+# Where a loaded program has run. A program that crashes on load cannot fall back, and tracing
+# does more than trace: lowering a LAPACK call is what points jaxlib's CPU kernels at scipy's
+# LAPACK (hence _prepare_kernels). On a GPU, stored programs stay off until they have run there.
+LOADING_BACKENDS = ("cpu",)
+
+
+class CacheHits:
+    """Counts jax's persistent-cache hits while entered. A program jax loaded from its cache
+    serializes incompletely (on a CPU without its kernels' code: loading it fails with "Function
+    ... not found"), so only programs compiled afresh may be stored."""
+
+    def __enter__(self):
+        self.count = 0
+        jax.monitoring.register_event_listener(self._on_event)
+        return self
+
+    def _on_event(self, event: str, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            self.count += 1
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_listener(self._on_event)
+
+
+def _programs_path(key: str) -> str | None:
+    folder = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
+    if not folder or jax.default_backend() not in LOADING_BACKENDS:
+        return None
+    return os.path.join(folder, PROGRAMS_DIR, key + ".pkl.z")
+
+
+def _prepare_kernels() -> None:
+    """What tracing would have set up for the stored programs' kernels: the CPU's LAPACK, which
+    jaxlib binds on the first lowering of a linear-algebra call (all routines at once)."""
+    import jax.numpy as jnp
+
+    jax.jit(jnp.linalg.cholesky).lower(jnp.eye(2, dtype=jnp.float32))
+
+
+def has_programs(key: str) -> bool:
+    path = _programs_path(key)
+    return bool(path) and os.path.exists(path)
+
+
+def load_programs(key: str):
+    """(name -> compiled program, extra) as save_programs stored them, or None where none are
+    stored or they cannot be loaded (then the caller compiles, and stores them anew)."""
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    path = _programs_path(key)
+    try:
+        with open(path, "rb") as f:
+            stored = pickle.loads(zlib.decompress(f.read()))
+        _prepare_kernels()
+        return ({name: serialize_executable.deserialize_and_load(*program)
+                 for name, program in stored["programs"].items()}, stored["extra"])
+    except Exception:  # noqa: BLE001 - absent, truncated, or from software that cannot load it
+        return None
+
+
+def save_programs(key: str, compiled: dict, extra=None) -> bool:
+    """Store the compiled programs (and `extra`, a picklable value such as the state's shapes)
+    under `key`; False where the cache is off or the backend cannot serialize them."""
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    path = _programs_path(key)
+    if not path:
+        return False
+    try:
+        blob = zlib.compress(pickle.dumps({"programs": {name: serialize_executable.serialize(program)
+                                                        for name, program in compiled.items()}, "extra": extra}), 3)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "wb") as f:
+            f.write(blob)
+        os.replace(tmp, path)  # readers see the whole file or none
+        return True
+    except Exception:  # noqa: BLE001 - the run goes on; the next one compiles again
+        return False

@@ -225,8 +225,9 @@ def _cli(args, cwd, cache) -> str:
 
 
 def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
-    """A new cache folder: the first run compiles, the second loads its programs (timings.json,
-    the run's record of its phases)."""
+    """A new cache folder: the first run traces and compiles, and stores its programs whole; the
+    second, and one that differs in the host loop's fields alone (seed, length, where it writes),
+    load them without tracing (timings.json, the run's record of its phases) and train the same."""
     args = ["--env", "point", "--total-steps", "1000", "--eval-episodes", "2"]
     cache = tmp_path / "cache"
     first = _cli(args + ["--out", "first"], tmp_path, cache)
@@ -234,14 +235,55 @@ def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
     assert "compiling (init: 32 random-action steps x 16 envs; chunk: 50 steps x 16 envs, 4 updates per step; " \
            "evaluation: 2 episodes) ..." in first
     assert "Failed to import" not in first
-    entries = len(os.listdir(cache))
-    _cli(args + ["--out", "second"], tmp_path, cache)
+    def programs():  # jax's entries of the three programs, and the stored programs
+        return ({e for e in os.listdir(cache) if e.startswith(("jit_init-", "jit_chunk-", "jit_evaluate_policy-"))},
+                os.listdir(cache / "programs"))
+
+    entries = programs()
+    assert len(entries[0]) == 3 and len(entries[1]) == 1
+    second = _cli(args + ["--out", "second"], tmp_path, cache)
+    assert "loading compiled programs (init, chunk, evaluation) ..." in second and "tracing" not in second
     timings = {d: json.loads((tmp_path / d / "timings.json").read_text()) for d in ("first", "second")}
-    # XLA's compile (or the cache's load) of each program, tracing apart (it runs either way).
-    compile_s = {d: sum(t[f"compiling_{p}_s"] for p in ("init", "chunk", "evaluation")) for d, t in timings.items()}
+    compile_s = {"first": timings["first"]["tracing_s"] + timings["first"]["compiling_s"],
+                 "second": timings["second"]["loading_compiled_programs_s"]}
     assert compile_s["first"] >= 3 * compile_s["second"], timings
     assert deterministic_rows(str(tmp_path / "first")) == deterministic_rows(str(tmp_path / "second"))
-    assert len(os.listdir(cache)) == entries  # nothing new: every program came from the cache
+    third = _cli(["--env", "point", "--total-steps", "1500", "--eval-episodes", "2", "--seed", "4",
+                  "--eval-every", "1", "--out", "third"], tmp_path, cache)
+    assert "loading compiled programs" in third and "tracing" not in third
+    assert programs() == entries  # nothing new
+    # Without the stored programs (--no-compile-cache), the same seed trains the same.
+    _cli(["--env", "point", "--total-steps", "1500", "--eval-episodes", "2", "--seed", "4", "--eval-every", "1",
+          "--out", "fourth", "--no-compile-cache"], tmp_path, cache)
+    assert deterministic_rows(str(tmp_path / "third")) == deterministic_rows(str(tmp_path / "fourth"))
+    # Programs that jax loads from its own cache are not stored (compile_cache.CacheHits): the run
+    # traces, loads them from jax's cache and trains as before.
+    shutil.rmtree(cache / "programs")
+    fifth = _cli(args + ["--out", "fifth"], tmp_path, cache)
+    assert "tracing" in fifth and not ((cache / "programs").exists() and os.listdir(cache / "programs"))
+    assert deterministic_rows(str(tmp_path / "first")) == deterministic_rows(str(tmp_path / "fifth"))
+
+
+def test_fields_the_programs_key_leaves_out_do_not_change_the_programs():
+    """compile_cache.HOST_FIELDS: configs that differ in all of them lower the CLI's three
+    programs to the same text, so stored programs may serve them all; any other field is keyed."""
+    from qdrl_jax import compile_cache
+    from qdrl_jax.train import make_train
+
+    texts, keys = [], set()
+    for overrides in ({"seed": 0, "total_steps": 1000, "eval_every": 0, "checkpoint_every": 20, "out": "a"},
+                      {"seed": 7, "total_steps": 9000, "eval_every": 3, "checkpoint_every": 2, "out": "b"}):
+        config = point(**overrides)
+        assert set(overrides) == set(compile_cache.HOST_FIELDS)
+        trainer = make_train(config)
+        k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
+        like = jax.eval_shape(trainer.init, k_train)
+        texts.append([jax.jit(trainer.init).lower(k_train).as_text(), jax.jit(trainer.chunk).lower(like).as_text(),
+                      jax.jit(trainer.evaluate_policy).lower(like.sac, k_eval).as_text()])
+        keys.add(compile_cache.programs_key(config, ("init", "chunk", "evaluation"), {}))
+    assert texts[0] == texts[1] and len(keys) == 1
+    assert compile_cache.programs_key(point(batch_size=8), ("init", "chunk", "evaluation"), {}) not in keys
+    assert compile_cache.programs_key(point(), ("chunk", "evaluation"), {}) not in keys  # a resume's
 
 
 def test_compile_cache_folder_and_switch(monkeypatch, tmp_path):
