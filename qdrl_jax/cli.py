@@ -163,11 +163,11 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                     "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, {})}
         if resume:
             del programs["init"]
-        key = compile_cache.programs_key(config, programs, options) if program_cache else None
+        key = compile_cache.programs_key(config, options) if program_cache else None
         stored = None
-        if key and compile_cache.has_programs(key):
+        if key and compile_cache.has_programs(key, programs):
             with phases(f"loading compiled programs ({', '.join(programs)})"):
-                stored = compile_cache.load_programs(key)
+                stored = compile_cache.load_programs(key, programs)
         if stored:
             compiled, like = stored
         else:
@@ -186,9 +186,9 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             with phases("compiling (" + "; ".join(f"{name}: {p[0]}" for name, p in programs.items()) + ")"):
                 with compile_cache.CacheHits() as hits:
                     compiled = compile_cache.compile_all(lowered, phases)
-            if key and not hits.count:  # only programs compiled here (CacheHits)
+            if key:  # those compiled here, not loaded from jax's cache (CacheHits)
                 with phases.time("storing compiled programs"):
-                    compile_cache.save_programs(key, compiled, like)
+                    compile_cache.save_programs(key, {n: c for n, c in compiled.items() if n not in hits.names}, like)
         init_fn, chunk_fn, eval_fn = compiled.get("init"), compiled["chunk"], compiled["evaluation"]
         if not resume:
             with phases("prefill"):

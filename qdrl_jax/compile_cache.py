@@ -72,6 +72,7 @@ def compile_all(lowered: dict, phases=None) -> dict:
 # Whole compiled programs, kept beside jax's entries so that a run whose programs are already
 # stored skips tracing them too (jax's cache is keyed by the traced program, so it still traces).
 PROGRAMS_DIR = "programs"
+MAX_STORED = 64  # stored programs kept, the most recently written (jax's size limit skips them)
 # Config fields that only the host loop reads (the run's length, how often it evaluates and
 # checkpoints, where it writes, and the seed, whose keys are the programs' arguments): runs that
 # differ in them alone run the same programs (tests/test_train.py checks their lowered text).
@@ -79,17 +80,22 @@ HOST_FIELDS = ("out", "seed", "total_steps", "eval_every", "checkpoint_every")
 _PACKAGES = ("jax", "jaxlib", "jax-cuda12-plugin", "jax-cuda12-pjrt", "mujoco", "mujoco-mjx", "brax", "flax",
              "optax", "numpy")
 _JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable")
+# Where a loaded program has run. A program that crashes on load cannot fall back, and tracing
+# does more than trace: lowering a LAPACK call is what points jaxlib's CPU kernels at scipy's
+# LAPACK (hence _prepare_kernels). On a GPU, stored programs stay off until they have run there.
+LOADING_BACKENDS = ("cpu",)
 
 
-def programs_key(config, names, compiler_options: dict) -> str:
+def programs_key(config, compiler_options: dict) -> str:
     """The stored programs' key: everything that decides what they compute and where they run --
-    the config but its HOST_FIELDS, which programs, their compile options, this package's source,
-    the versions of jax and of the libraries it traces, the backend and its devices, jax's numeric
+    the config but its HOST_FIELDS, their compile options, this package's source, the versions of
+    jax and of the libraries it traces, the backend, its devices and the host's CPU, jax's numeric
     options and the JAX_/XLA_ environment variables (XLA_FLAGS among them)."""
     import dataclasses
     import hashlib
     import importlib.metadata
     import json
+    import platform
 
     import jax.extend
 
@@ -99,56 +105,65 @@ def programs_key(config, names, compiler_options: dict) -> str:
         except importlib.metadata.PackageNotFoundError:
             return None
 
-    source = hashlib.sha256()
+    def digest(paths):
+        h = hashlib.sha256()
+        for path in paths:
+            try:
+                with open(path, "rb") as f:
+                    h.update(path.encode() + b"\0" + f.read() + b"\0")
+            except OSError:
+                h.update(path.encode() + b"\0absent\0")
+        return h.hexdigest()
+
     package = os.path.dirname(os.path.abspath(__file__))
-    for root, dirs, files in os.walk(package):
-        dirs.sort()
-        for name in sorted(f for f in files if f.endswith(".py")):
-            path = os.path.join(root, name)
-            source.update(os.path.relpath(path, package).encode() + b"\0")
-            with open(path, "rb") as f:
-                source.update(f.read() + b"\0")
+    sources = sorted(os.path.relpath(os.path.join(root, f), package) for root, _, files in os.walk(package)
+                     for f in files if f.endswith(".py"))
+    # The host CPU's instruction set: a program compiled for it needs it.
+    cpu_flags = next((line for line in _read_lines("/proc/cpuinfo") if line.startswith("flags")), "")
     parts = {
         "config": {k: v for k, v in dataclasses.asdict(config).items() if k not in HOST_FIELDS},
-        "programs": sorted(names), "compiler_options": compiler_options, "source": source.hexdigest(),
+        "compiler_options": compiler_options,
+        "source": digest([os.path.join(package, f) for f in sources]),
         "versions": {name: version(name) for name in _PACKAGES},
         "backend": [jax.default_backend(), jax.extend.backend.get_backend().platform_version,
-                    [d.device_kind for d in jax.local_devices()]],
+                    [d.device_kind for d in jax.local_devices()], platform.machine(), cpu_flags],
         "jax": {name: getattr(jax.config, name) for name in _JAX_OPTIONS},
         "environment": {k: v for k, v in os.environ.items() if k.startswith(("JAX_", "XLA_")) and "CACHE" not in k},
     }
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()
 
 
-# Where a loaded program has run. A program that crashes on load cannot fall back, and tracing
-# does more than trace: lowering a LAPACK call is what points jaxlib's CPU kernels at scipy's
-# LAPACK (hence _prepare_kernels). On a GPU, stored programs stay off until they have run there.
-LOADING_BACKENDS = ("cpu",)
+def _read_lines(path: str) -> list[str]:
+    try:
+        with open(path) as f:
+            return f.read().splitlines()
+    except OSError:
+        return []
 
 
 class CacheHits:
-    """Counts jax's persistent-cache hits while entered. A program jax loaded from its cache
-    serializes incompletely (on a CPU without its kernels' code: loading it fails with "Function
-    ... not found"), so only programs compiled afresh may be stored."""
+    """The programs (by compile_all's thread names) that jax loaded from its persistent cache
+    while entered. Such a program serializes incompletely (on a CPU without its kernels' code:
+    loading it fails with "Function ... not found"), so only those compiled afresh are stored."""
 
     def __enter__(self):
-        self.count = 0
+        self.names: set[str] = set()
         jax.monitoring.register_event_listener(self._on_event)
         return self
 
     def _on_event(self, event: str, **_):
         if event == "/jax/compilation_cache/cache_hits":
-            self.count += 1
+            self.names.add(threading.current_thread().name.removeprefix("compile "))
 
     def __exit__(self, *exc):
         jax.monitoring.unregister_event_listener(self._on_event)
 
 
-def _programs_path(key: str) -> str | None:
+def _programs_path(key: str, name: str) -> str | None:
     folder = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
     if not folder or jax.default_backend() not in LOADING_BACKENDS:
         return None
-    return os.path.join(folder, PROGRAMS_DIR, key + ".pkl.z")
+    return os.path.join(folder, PROGRAMS_DIR, f"{key}-{name}.pkl.z")
 
 
 def _prepare_kernels() -> None:
@@ -159,47 +174,80 @@ def _prepare_kernels() -> None:
     jax.jit(jnp.linalg.cholesky).lower(jnp.eye(2, dtype=jnp.float32))
 
 
-def has_programs(key: str) -> bool:
-    path = _programs_path(key)
-    return bool(path) and os.path.exists(path)
+def has_programs(key: str, names) -> bool:
+    paths = [_programs_path(key, name) for name in names]
+    return all(path and os.path.exists(path) for path in paths)
 
 
-def load_programs(key: str):
-    """(name -> compiled program, extra) as save_programs stored them, or None where none are
-    stored or they cannot be loaded (then the caller compiles, and stores them anew)."""
+def load_programs(key: str, names):
+    """(name -> compiled program, extra) as save_programs stored them, or None where they cannot
+    be loaded; a file that cannot is deleted, so that the run's fresh compile may store it anew."""
     import pickle
 
     from jax.experimental import serialize_executable
 
-    path = _programs_path(key)
-    try:
-        with open(path, "rb") as f:
-            stored = pickle.loads(zlib.decompress(f.read()))
-        _prepare_kernels()
-        return ({name: serialize_executable.deserialize_and_load(*program)
-                 for name, program in stored["programs"].items()}, stored["extra"])
-    except Exception:  # noqa: BLE001 - absent, truncated, or from software that cannot load it
-        return None
+    _prepare_kernels()
+    compiled, extra = {}, None
+    for name in names:
+        path = _programs_path(key, name)
+        try:
+            with open(path, "rb") as f:
+                stored = pickle.loads(zlib.decompress(f.read()))
+            compiled[name] = serialize_executable.deserialize_and_load(*stored["program"])
+            extra = stored["extra"]
+        except Exception:  # noqa: BLE001 - truncated, or from software that cannot load it
+            try:
+                os.remove(path)
+            except OSError:
+                pass
+            return None
+    return compiled, extra
 
 
-def save_programs(key: str, compiled: dict, extra=None) -> bool:
-    """Store the compiled programs (and `extra`, a picklable value such as the state's shapes)
-    under `key`; False where the cache is off or the backend cannot serialize them."""
+def save_programs(key: str, compiled: dict, extra=None) -> list[str]:
+    """Store each compiled program (with `extra`, a picklable value such as the state's shapes)
+    under `key`, then keep the MAX_STORED newest; returns the names stored (none where the cache
+    is off or the backend cannot serialize them)."""
     import pickle
+    import tempfile
 
     from jax.experimental import serialize_executable
 
-    path = _programs_path(key)
-    if not path:
-        return False
-    try:
-        blob = zlib.compress(pickle.dumps({"programs": {name: serialize_executable.serialize(program)
-                                                        for name, program in compiled.items()}, "extra": extra}), 3)
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "wb") as f:
-            f.write(blob)
-        os.replace(tmp, path)  # readers see the whole file or none
-        return True
-    except Exception:  # noqa: BLE001 - the run goes on; the next one compiles again
-        return False
+    stored = []
+    for name, program in compiled.items():
+        path = _programs_path(key, name)
+        if not path:
+            return stored
+        tmp = None
+        try:
+            blob = zlib.compress(pickle.dumps({"program": serialize_executable.serialize(program), "extra": extra}), 3)
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+            with os.fdopen(fd, "wb") as f:
+                f.write(blob)
+            os.replace(tmp, path)  # readers see the whole file or none
+            tmp = None
+            stored.append(name)
+        except Exception:  # noqa: BLE001 - the run goes on; the next one compiles again
+            pass
+        finally:
+            if tmp:
+                try:
+                    os.remove(tmp)
+                except OSError:
+                    pass
+    if stored:
+        folder = os.path.dirname(_programs_path(key, stored[0]))
+        written = {}
+        for entry in os.scandir(folder):
+            try:
+                if entry.name.endswith(".pkl.z"):
+                    written[entry.path] = entry.stat().st_mtime
+            except OSError:  # removed meanwhile by another run's pruning
+                pass
+        for path in sorted(written, key=written.get)[:-MAX_STORED]:
+            try:
+                os.remove(path)
+            except OSError:
+                pass
+    return stored

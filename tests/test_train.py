@@ -240,7 +240,7 @@ def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
                 os.listdir(cache / "programs"))
 
     entries = programs()
-    assert len(entries[0]) == 3 and len(entries[1]) == 1
+    assert len(entries[0]) == 3 and len(entries[1]) == 3
     second = _cli(args + ["--out", "second"], tmp_path, cache)
     assert "loading compiled programs (init, chunk, evaluation) ..." in second and "tracing" not in second
     timings = {d: json.loads((tmp_path / d / "timings.json").read_text()) for d in ("first", "second")}
@@ -252,6 +252,9 @@ def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
                   "--eval-every", "1", "--out", "third"], tmp_path, cache)
     assert "loading compiled programs" in third and "tracing" not in third
     assert programs() == entries  # nothing new
+    resumed = _cli(["--env", "point", "--total-steps", "1500", "--eval-episodes", "2", "--resume", "--out", "first"],
+                   tmp_path, cache)  # the fresh run's chunk and evaluation serve its resume
+    assert "loading compiled programs (chunk, evaluation) ..." in resumed and "tracing" not in resumed
     # Without the stored programs (--no-compile-cache), the same seed trains the same.
     _cli(["--env", "point", "--total-steps", "1500", "--eval-episodes", "2", "--seed", "4", "--eval-every", "1",
           "--out", "fourth", "--no-compile-cache"], tmp_path, cache)
@@ -261,7 +264,7 @@ def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
     shutil.rmtree(cache / "programs")
     fifth = _cli(args + ["--out", "fifth"], tmp_path, cache)
     assert "tracing" in fifth and not ((cache / "programs").exists() and os.listdir(cache / "programs"))
-    assert deterministic_rows(str(tmp_path / "first")) == deterministic_rows(str(tmp_path / "fifth"))
+    assert deterministic_rows(str(tmp_path / "second")) == deterministic_rows(str(tmp_path / "fifth"))
 
 
 def test_fields_the_programs_key_leaves_out_do_not_change_the_programs():
@@ -280,10 +283,9 @@ def test_fields_the_programs_key_leaves_out_do_not_change_the_programs():
         like = jax.eval_shape(trainer.init, k_train)
         texts.append([jax.jit(trainer.init).lower(k_train).as_text(), jax.jit(trainer.chunk).lower(like).as_text(),
                       jax.jit(trainer.evaluate_policy).lower(like.sac, k_eval).as_text()])
-        keys.add(compile_cache.programs_key(config, ("init", "chunk", "evaluation"), {}))
+        keys.add(compile_cache.programs_key(config, {}))
     assert texts[0] == texts[1] and len(keys) == 1
-    assert compile_cache.programs_key(point(batch_size=8), ("init", "chunk", "evaluation"), {}) not in keys
-    assert compile_cache.programs_key(point(), ("chunk", "evaluation"), {}) not in keys  # a resume's
+    assert compile_cache.programs_key(point(batch_size=8), {}) not in keys
 
 
 def test_compile_cache_folder_and_switch(monkeypatch, tmp_path):
@@ -302,6 +304,31 @@ def test_compile_cache_folder_and_switch(monkeypatch, tmp_path):
         monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
         jax.config.update("jax_compilation_cache_dir", None)
         assert compile_cache.enable() == str(tmp_path / "xdg" / "qdrl_jax" / "jax")
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before[0])
+        jax.config.update("jax_compilation_cache_dir", before[1])
+
+
+def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_path, monkeypatch):
+    from qdrl_jax import compile_cache
+
+    before = (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir)
+    try:
+        jax.config.update("jax_enable_compilation_cache", True)
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+        monkeypatch.setattr(compile_cache, "MAX_STORED", 2)
+        program = jax.jit(lambda x: 2.0 * x + 1.0).lower(jax.ShapeDtypeStruct((3,), np.float32)).compile()
+        for i, key in enumerate(("a", "b", "c")):
+            assert compile_cache.save_programs(key, {"chunk": program}, extra={"i": i}) == ["chunk"]
+            os.utime(compile_cache._programs_path(key, "chunk"), (i, i))
+        assert sorted(os.listdir(tmp_path / "programs")) == ["b-chunk.pkl.z", "c-chunk.pkl.z"]  # the newest 2
+        compiled, extra = compile_cache.load_programs("c", ["chunk"])
+        assert extra == {"i": 2} and np.array_equal(compiled["chunk"](np.arange(3, dtype=np.float32)), [1.0, 3.0, 5.0])
+        path = compile_cache._programs_path("b", "chunk")
+        with open(path, "wb") as f:
+            f.write(b"not a program")
+        assert compile_cache.has_programs("b", ["chunk"]) and not compile_cache.has_programs("b", ["chunk", "init"])
+        assert compile_cache.load_programs("b", ["chunk"]) is None and not os.path.exists(path)
     finally:
         jax.config.update("jax_enable_compilation_cache", before[0])
         jax.config.update("jax_compilation_cache_dir", before[1])
