@@ -22,7 +22,7 @@ from qdrl_jax.precision import use_training_precision
 from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_safe, read_jsonl
 from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.stats import eval_figures
-from qdrl_jax.train import make_train, with_env_defaults
+from qdrl_jax.train import evaluates, make_train, with_env_defaults
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
 
 
@@ -226,7 +226,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             progress.update(int(state.env_steps), 0.0, summary.get("avg_return"))
         if stop is not None:
             stop.install()
-        evals_left = sum(1 for c in range(start_chunk + 1, trainer.num_chunks + 1) if _evaluates(config, c, trainer))
+        evals_left = sum(1 for c in range(start_chunk + 1, trainer.num_chunks + 1) if evaluates(config, c, trainer.num_chunks))
         evals_done, eval_s, train_s = 0, 0.0, 0.0
         # The best-evaluated policy is kept on the host and written with each checkpoint, so the
         # policy_best.msgpack on disk never comes from past the run's newest checkpoint.
@@ -245,7 +245,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             row.update(sps=per_chunk / dt, wall_s=time.perf_counter() - t_start)
             episodes_so_far = row["episodes"]
             last = c + 1 == trainer.num_chunks
-            if _evaluates(config, c + 1, trainer):
+            if evaluates(config, c + 1, trainer.num_chunks):
                 t0 = time.perf_counter()
                 ev = jax.device_get(eval_fn(state.sac, jax.random.fold_in(k_eval, c + 1)))
                 eval_s += time.perf_counter() - t0
@@ -291,11 +291,6 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             runlog.close()
         checkpoints.close(raise_errors=False)
     return summary
-
-
-def _evaluates(config: Config, chunk: int, trainer) -> bool:
-    """Whether an evaluation follows `chunk` (every eval_every chunks, and the last)."""
-    return chunk == trainer.num_chunks or bool(config.eval_every and chunk % config.eval_every == 0)
 
 
 class _StopFlag:

@@ -29,7 +29,7 @@ from qdrl_jax.precision import use_training_precision
 from qdrl_jax.runlog import RunLog, json_safe
 from qdrl_jax.sac import METRICS
 from qdrl_jax.sweep import Member, Sweep, SweepError, make_sweep, member_slice, plan, shardable_circuits
-from qdrl_jax.train import with_env_defaults
+from qdrl_jax.train import evaluates, with_env_defaults
 
 SUMMARY_METRICS = ("final_eval_return", "best_eval_return", "last3_eval_return", "avg_return", "max_return",
                    "episodes", "forward_velocity")
@@ -159,7 +159,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
             train_s += dt
             end = start + n_active
             evals = None
-            if end == trainer.num_chunks or (config.eval_every and end % config.eval_every == 0):
+            if evaluates(config, end, trainer.num_chunks):
                 t0 = time.perf_counter()
                 evals = jax.device_get(evaluate(state, eval_keys, jnp.int32(end)))
                 eval_s += time.perf_counter() - t0

@@ -79,6 +79,11 @@ def schedule(config: Config) -> tuple[int, int]:
     return prefill, max(math.ceil(remaining / per_chunk), 1)
 
 
+def evaluates(config: Config, chunk: int, num_chunks: int) -> bool:
+    """Whether an evaluation follows `chunk` (1-based): every eval_every chunks, and the last."""
+    return chunk == num_chunks or bool(config.eval_every and chunk % config.eval_every == 0)
+
+
 def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
     """The trainer of `config`. ``hide_env_loops`` (default: on a GPU where the env step records
     whole) runs the loops over env steps with their length hidden from XLA (cuda_graphs.py)."""
