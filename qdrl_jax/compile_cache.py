@@ -105,25 +105,18 @@ def programs_key(config, compiler_options: dict) -> str:
         except importlib.metadata.PackageNotFoundError:
             return None
 
-    def digest(paths):
-        h = hashlib.sha256()
-        for path in paths:
-            try:
-                with open(path, "rb") as f:
-                    h.update(path.encode() + b"\0" + f.read() + b"\0")
-            except OSError:
-                h.update(path.encode() + b"\0absent\0")
-        return h.hexdigest()
-
     package = os.path.dirname(os.path.abspath(__file__))
-    sources = sorted(os.path.relpath(os.path.join(root, f), package) for root, _, files in os.walk(package)
-                     for f in files if f.endswith(".py"))
+    source = hashlib.sha256()  # each module's path within the package and its text
+    for name in sorted(os.path.relpath(os.path.join(root, f), package) for root, _, files in os.walk(package)
+                       for f in files if f.endswith(".py")):
+        with open(os.path.join(package, name), "rb") as f:
+            source.update(name.encode() + b"\0" + f.read() + b"\0")
     # The host CPU's instruction set: a program compiled for it needs it.
     cpu_flags = next((line for line in _read_lines("/proc/cpuinfo") if line.startswith("flags")), "")
     parts = {
         "config": {k: v for k, v in dataclasses.asdict(config).items() if k not in HOST_FIELDS},
         "compiler_options": compiler_options,
-        "source": digest([os.path.join(package, f) for f in sources]),
+        "source": source.hexdigest(),
         "versions": {name: version(name) for name in _PACKAGES},
         "backend": [jax.default_backend(), jax.extend.backend.get_backend().platform_version,
                     [d.device_kind for d in jax.local_devices()], platform.machine(), cpu_flags],
