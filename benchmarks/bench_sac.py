@@ -5,6 +5,7 @@
   python benchmarks/bench_sac.py profile   # per-part time of the training step, classical and quantum
   python benchmarks/bench_sac.py profile --overrides '{"buffer_size": 20000, "learning_starts": 1024}'  # CPU
   python benchmarks/bench_sac.py profile --kinds quantum,shots,depolarizing,parameter-shift   # a QPU's costs
+  python benchmarks/bench_sac.py eval --kinds classical,quantum,quantum-xla   # where an evaluation's time goes
 
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
 also the product's walker2d defaults, and compiles as `qdrl-train` does (concurrent CUDA
@@ -16,7 +17,9 @@ the ratio at the steps it reached ("complete": false); --baseline first trains o
 product's defaults too ("ours_baseline", "baseline_speedup"). profile times, per vectorised env
 step: the whole training step (a chunk divided by its steps), the env step alone, the step's
 updates_per_step SAC updates, and one actor and one critic forward+backward pass per update,
-with the kernels each launches (work-launching ops of the compiled program).
+with the kernels each launches (work-launching ops of the compiled program). eval times the
+CLI's evaluation program per env step, the same loop under XLA's default compile, and its env
+steps and policy alone.
 
 Each mode prints a table and writes JSON to --out.
 """
@@ -29,6 +32,7 @@ import json
 import os
 import sys
 import time
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -37,8 +41,9 @@ from optax.tree_utils import tree_sum
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from hlo import kernel_count  # noqa: E402  (benchmarks/, the script's own folder)
+from hlo import entry_ops, kernel_count  # noqa: E402  (benchmarks/, the script's own folder)
 from qdrl_jax import cuda_graphs, envs, replay  # noqa: E402
+from qdrl_jax.compile_cache import compile_all  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.precision import use_training_precision  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
@@ -172,6 +177,76 @@ def mode_brax(args) -> dict:
     return {**result, "brax": theirs, **ratios}
 
 
+# eval's kinds: quantum-xla runs the circuit's closed form as XLA ops, not as the Pallas kernel that
+# `auto` picks on a GPU, so that the kernel's share of a quantum evaluation shows.
+EVAL_KINDS = {"classical": {"quantum": False}, "quantum": {"quantum": True},
+              "quantum-xla": {"quantum": True, "circuit_method": "heisenberg"}}
+
+
+def eval_config(kind: str, overrides: dict) -> Config:
+    return profile_config(False, {**EVAL_KINDS[kind], **overrides})
+
+
+def eval_programs(config: Config) -> dict:
+    """name -> (jitted function, arguments): the CLI's evaluation program (one loop of
+    episode_length steps of eval_episodes envs), the same loop under XLA's default compile, and
+    its halves alone: the env steps (zero actions) and the deterministic policy (its actions fed
+    back into its observation, so that no trip can be hoisted out of the loop)."""
+    product, plain = make_train(config), make_train(config, hide_env_loops=False)
+    key, length, n = jax.random.PRNGKey(0), config.episode_length, config.eval_episodes
+    sac_state = jax.jit(product.sac.init)(key)
+    env_state = jax.jit(jax.vmap(product.env.reset))(jax.random.split(key, n))
+    v_step = jax.vmap(product.env.step)
+    zeros = jnp.zeros((n, product.env.action_size))
+    shot_key = jax.random.PRNGKey(1) if config.shots else None
+
+    def policy_trip(obs, _):
+        action = product.sac.deterministic_policy(sac_state, obs, shot_key)
+        return obs.at[:, :action.shape[1]].add(1e-3 * action), None
+
+    return {
+        "evaluation": (jit(product.evaluate_policy), (sac_state, key)),
+        "evaluation_xla_defaults": (jax.jit(plain.evaluate_policy), (sac_state, key)),
+        "env_steps": (jit(lambda es: product.env_loop(lambda e, _: (v_step(e, zeros), None), es, length)[0]),
+                      (env_state,)),
+        "policy": (jit(lambda obs: product.env_loop(policy_trip, obs, length)[0]), (env_state.obs,)),
+    }
+
+
+def eval_parts(kind: str, overrides: dict) -> dict:
+    """Milliseconds per env step of each of eval_programs, their compile seconds, and the entry
+    ops of the CLI's program (on a GPU, a `while` there runs from the host, a trip at a time)."""
+    config = eval_config(kind, overrides)
+    validate(config)
+    programs = eval_programs(config)
+    timed = SimpleNamespace(seconds={})  # compile_all's per-program seconds
+    compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in programs.items()}, timed)
+    row = {"kind": kind, "env": config.env, "episode_length": config.episode_length,
+           "eval_episodes": config.eval_episodes}
+    for name, (_, a) in programs.items():
+        row[f"{name}_ms"] = 1e3 * time_fn(compiled[name], *a, repeats=3) / config.episode_length
+    row.update({f"compile_{name}_s": timed.seconds[f"compiling {name}"] for name in programs})
+    row["evaluation_entry_ops"] = dict(entry_ops(compiled["evaluation"]))
+    return row
+
+
+def mode_eval(args) -> dict:
+    overrides, kinds = json.loads(args.overrides), kind_list(args.kinds)
+    rows = []
+    for kind in kinds:  # saved per kind, so a time limit keeps the first
+        rows.append(eval_parts(kind, overrides))
+        write_json(args, {"eval": rows, "overrides": overrides})
+    parts = ["evaluation_ms", "evaluation_xla_defaults_ms", "env_steps_ms", "policy_ms"]
+    graphs = "concurrent CUDA graphs" if cuda_graphs.compiler_options() else "XLA's defaults"
+    print(f"\nevaluation, ms per env step of {rows[0]['eval_episodes']} envs, {rows[0]['env']} ({device_name()}, {graphs})")
+    print(f"{'part':<30}" + "".join(f"{r['kind']:>14}" for r in rows))
+    for k in parts + ["compile_evaluation_s"]:
+        print(f"{k:<30}" + "".join(f"{r[k]:>14.3f}" for r in rows))
+    print(f"{'entry while loops (GPU: host)':<30}" + "".join(f"{r['evaluation_entry_ops'].get('while', 0):>14d}"
+                                                              for r in rows), flush=True)
+    return {"eval": rows, "overrides": overrides}
+
+
 def mode_quantum(args) -> dict:
     overrides = {"env": "walker2d", "quantum": True, "total_steps": args.steps, "eval_episodes": 16,
                  **json.loads(args.overrides)}
@@ -265,10 +340,7 @@ def profile_kind(kind: str, overrides: dict) -> dict:
 
 
 def mode_profile(args) -> dict:
-    overrides = json.loads(args.overrides)
-    kinds = [k for k in args.kinds.split(",") if k]
-    if not kinds or set(kinds) - set(KINDS):
-        raise SystemExit(f"--kinds takes {', '.join(KINDS)}")
+    overrides, kinds = json.loads(args.overrides), kind_list(args.kinds)
     rows = []
     for kind in kinds:  # printed and saved per kind, so a time limit keeps the first
         rows.append(profile_kind(kind, overrides))
@@ -288,9 +360,13 @@ def print_profile(rows: list, overrides: dict) -> None:
         print(f"{k:<30}" + "".join(format(scale * r[k], fmt) if k in r else f"{'-':>16}" for r in rows), flush=True)
 
 
+def kind_list(kinds: str) -> list[str]:
+    return [k for k in kinds.split(",") if k]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("mode", choices=["brax", "quantum", "profile"])
+    parser.add_argument("mode", choices=["brax", "quantum", "profile", "eval"])
     parser.add_argument("--steps", type=int, default=1_000_000, help="env steps to train (brax, quantum)")
     parser.add_argument("--evals", type=int, default=10, help="evaluations over the run (brax, quantum)")
     parser.add_argument("--seconds", type=float, default=float("inf"), help="training-time budget (quantum)")
@@ -300,7 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "for both ratios from one command")
     parser.add_argument("--kinds", default="classical,quantum",
                         help=f"profile: comma list of {', '.join(KINDS)} (shots: 1000; depolarizing: 1e-3 per gate; "
-                             "parameter-shift: 1000 shots, gradients by the shift rule)")
+                             "parameter-shift: 1000 shots, gradients by the shift rule); eval: of "
+                             f"{', '.join(EVAL_KINDS)} (quantum-xla: the circuit as XLA ops, not the Pallas kernel)")
     parser.add_argument("--out", default="bench_out/sac.json", help="JSON path")
     return parser
 
@@ -310,8 +387,12 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.mode != "brax" and args.baseline:
         parser.error("--baseline applies to brax mode only")
+    known = {"profile": KINDS, "eval": EVAL_KINDS}.get(args.mode)
+    if known is not None and (not kind_list(args.kinds) or set(kind_list(args.kinds)) - set(known)):
+        parser.error(f"{args.mode}: --kinds takes a comma list of {', '.join(known)}")
     use_training_precision()  # the float32 matmul precision qdrl-train runs at
-    write_json(args, {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile}[args.mode](args))
+    modes = {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile, "eval": mode_eval}
+    write_json(args, modes[args.mode](args))
     print(f"wrote {args.out}")
     return 0
 

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from qdrl_jax import envs, train
+from qdrl_jax import cuda_graphs, envs, train
 from qdrl_jax.cli import build_parser
 from qdrl_jax.config import Config
 from qdrl_jax.flags import explicit_flags
@@ -34,6 +34,22 @@ def test_every_mode_trains_what_the_cli_trains_for_walker2d():
     assert bench_sac.profile_config(False, {}) == cli
     assert bench_sac.profile_config(True, {}) == cli_config("--env", "walker2d", "--quantum")
     assert bench_sac.brax_mode_config(1_000_000, {"mjx_step": True}) == cli_config("--env", "walker2d", "--mjx-step")
+    assert bench_sac.eval_config("quantum", {}) == cli_config("--env", "walker2d", "--quantum")
+    assert bench_sac.eval_config("quantum-xla", {}) == cli_config("--env", "walker2d", "--quantum",
+                                                                  "--circuit-method", "heisenberg")
+
+
+def test_eval_mode_times_the_clis_evaluation_program():
+    """The evaluation eval mode times lowers to the program qdrl-train compiles (cli.run lowers
+    it on the state's shapes), and its policy loop carries its actions from trip to trip."""
+    config = bench_sac.eval_config("quantum", {"env": "point", "episode_length": 6, "eval_episodes": 2})
+    programs = bench_sac.eval_programs(config)
+    fn, (sac_state, key) = programs["evaluation"]
+    like = jax.eval_shape(lambda: sac_state)
+    cli_program = jax.jit(train.make_train(config).evaluate_policy, compiler_options=cuda_graphs.compiler_options())
+    assert fn.lower(*programs["evaluation"][1]).as_text() == cli_program.lower(like, key).as_text()
+    policy, (obs,) = programs["policy"]
+    assert not jnp.array_equal(policy(obs), obs)
 
 
 def test_baseline_runs_the_product_defaults_before_the_overrides(tmp_path, monkeypatch):
@@ -77,6 +93,16 @@ def test_baseline_is_refused_outside_brax_mode(capsys):
     assert "--baseline applies to brax mode only" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("mode,kinds", [("profile", "quantum,bogus"), ("eval", "shots"), ("eval", ",")])
+def test_unknown_kinds_are_refused_in_one_line_before_anything_compiles(mode, kinds, capsys, monkeypatch):
+    monkeypatch.setattr(bench_sac, "profile_kind", lambda *a: pytest.fail("profiled"))
+    monkeypatch.setattr(bench_sac, "eval_parts", lambda *a: pytest.fail("timed"))
+    with pytest.raises(SystemExit) as exit_info:
+        bench_sac.main([mode, "--kinds", kinds])
+    assert exit_info.value.code == 2
+    assert f"{mode}: --kinds takes a comma list of" in capsys.readouterr().err.splitlines()[-1]
+
+
 def test_brax_trains_on_our_walker2d_physics():
     """brax's trainer steps its own walker2d (its observation, reward and MJX's own solver), with
     the solver settings and reset noise of ours."""
@@ -118,3 +144,8 @@ def test_kernel_count_counts_the_work_launching_ops_of_the_entry_computation():
     assert bench_sac.kernel_count(_Compiled()) == 3
     x = jnp.ones((64, 8))
     assert bench_sac.kernel_count(jax.jit(lambda a: jnp.sin(a) * 2 + 1).lower(x).compile()) == 1  # one fused kernel
+
+
+def test_entry_ops_counts_the_entry_computations_ops_by_name():
+    assert bench_sac.entry_ops(_Compiled()) == {"parameter": 1, "constant": 1, "fusion": 1, "copy": 1,
+                                                "bitcast": 1, "custom-call": 1, "get-tuple-element": 1, "tuple": 1}
