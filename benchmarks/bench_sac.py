@@ -200,16 +200,18 @@ def eval_programs(config: Config) -> dict:
     zeros = jnp.zeros((n, product.env.action_size))
     shot_key = jax.random.PRNGKey(1) if config.shots else None
 
-    def policy_trip(obs, _):
-        action = product.sac.deterministic_policy(sac_state, obs, shot_key)
-        return obs.at[:, :action.shape[1]].add(1e-3 * action), None
+    def policy_loop(state, obs):  # the state an argument, as in the evaluation: no constant folding
+        def trip(obs, _):
+            action = product.sac.deterministic_policy(state, obs, shot_key)
+            return obs.at[:, :action.shape[1]].add(1e-3 * action), None
+        return product.env_loop(trip, obs, length)[0]
 
     return {
         "evaluation": (jit(product.evaluate_policy), (sac_state, key)),
         "evaluation_xla_defaults": (jax.jit(plain.evaluate_policy), (sac_state, key)),
         "env_steps": (jit(lambda es: product.env_loop(lambda e, _: (v_step(e, zeros), None), es, length)[0]),
                       (env_state,)),
-        "policy": (jit(lambda obs: product.env_loop(policy_trip, obs, length)[0]), (env_state.obs,)),
+        "policy": (jit(policy_loop), (sac_state, env_state.obs)),
     }
 
 

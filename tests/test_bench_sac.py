@@ -48,8 +48,8 @@ def test_eval_mode_times_the_clis_evaluation_program():
     like = jax.eval_shape(lambda: sac_state)
     cli_program = jax.jit(train.make_train(config).evaluate_policy, compiler_options=cuda_graphs.compiler_options())
     assert fn.lower(*programs["evaluation"][1]).as_text() == cli_program.lower(like, key).as_text()
-    policy, (obs,) = programs["policy"]
-    assert not jnp.array_equal(policy(obs), obs)
+    policy, (state, obs) = programs["policy"]
+    assert not jnp.array_equal(policy(state, obs), obs)
 
 
 def test_baseline_runs_the_product_defaults_before_the_overrides(tmp_path, monkeypatch):
