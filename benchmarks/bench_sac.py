@@ -32,7 +32,6 @@ import json
 import os
 import sys
 import time
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -46,6 +45,7 @@ from qdrl_jax import cuda_graphs, envs, replay  # noqa: E402
 from qdrl_jax.compile_cache import compile_all  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.precision import use_training_precision  # noqa: E402
+from qdrl_jax.runlog import Phases  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
 from qdrl_jax.validate import validate  # noqa: E402
 
@@ -177,6 +177,13 @@ def mode_brax(args) -> dict:
     return {**result, "brax": theirs, **ratios}
 
 
+def env_steps_alone(trainer, length: int):
+    """(batched env state, actions) -> the state after `length` env steps of those actions, in the
+    trainer's loop over env steps, compiled as the training programs are."""
+    v_step = jax.vmap(trainer.env.step)
+    return jit(lambda es, a: trainer.env_loop(lambda e, _: (v_step(e, a), None), es, length)[0])
+
+
 # eval's kinds: quantum-xla runs the circuit's closed form as XLA ops, not as the Pallas kernel that
 # `auto` picks on a GPU, so that the kernel's share of a quantum evaluation shows.
 EVAL_KINDS = {"classical": {"quantum": False}, "quantum": {"quantum": True},
@@ -190,13 +197,12 @@ def eval_config(kind: str, overrides: dict) -> Config:
 def eval_programs(config: Config) -> dict:
     """name -> (jitted function, arguments): the CLI's evaluation program (one loop of
     episode_length steps of eval_episodes envs), the same loop under XLA's default compile, and
-    its halves alone: the env steps (zero actions) and the deterministic policy (its actions fed
+    its halves alone: the env steps (zero actions, as profile times them) and the deterministic policy (its actions fed
     back into its observation, so that no trip can be hoisted out of the loop)."""
     product, plain = make_train(config), make_train(config, hide_env_loops=False)
     key, length, n = jax.random.PRNGKey(0), config.episode_length, config.eval_episodes
     sac_state = jax.jit(product.sac.init)(key)
     env_state = jax.jit(jax.vmap(product.env.reset))(jax.random.split(key, n))
-    v_step = jax.vmap(product.env.step)
     zeros = jnp.zeros((n, product.env.action_size))
     shot_key = jax.random.PRNGKey(1) if config.shots else None
 
@@ -209,8 +215,7 @@ def eval_programs(config: Config) -> dict:
     return {
         "evaluation": (jit(product.evaluate_policy), (sac_state, key)),
         "evaluation_xla_defaults": (jax.jit(plain.evaluate_policy), (sac_state, key)),
-        "env_steps": (jit(lambda es: product.env_loop(lambda e, _: (v_step(e, zeros), None), es, length)[0]),
-                      (env_state,)),
+        "env_steps": (env_steps_alone(product, length), (env_state, zeros)),
         "policy": (jit(policy_loop), (sac_state, env_state.obs)),
     }
 
@@ -221,7 +226,7 @@ def eval_parts(kind: str, overrides: dict) -> dict:
     config = eval_config(kind, overrides)
     validate(config)
     programs = eval_programs(config)
-    timed = SimpleNamespace(seconds={})  # compile_all's per-program seconds
+    timed = Phases()  # silent: compile_all's per-program seconds
     compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in programs.items()}, timed)
     row = {"kind": kind, "env": config.env, "episode_length": config.episode_length,
            "eval_episodes": config.eval_episodes}
@@ -324,9 +329,8 @@ def profile_kind(kind: str, overrides: dict) -> dict:
         return kernel_count(jax.jit(fn).lower(*args).compile())
 
     first = jax.tree_util.tree_map(lambda x: x[0], batches)
-    v_step = jax.vmap(trainer.env.step)
     actions = jnp.zeros((config.num_envs, trainer.env.action_size))
-    env_steps = jit(lambda es, a: trainer.env_loop(lambda e, _: (v_step(e, a), None), es, steps)[0])
+    env_steps = env_steps_alone(trainer, steps)
     updates = jit(lambda s: sac.update_many(s, batches, key)[0])
     return {
         "kind": kind,

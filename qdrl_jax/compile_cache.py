@@ -11,6 +11,7 @@ whose key is stored loads them without tracing.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
@@ -159,6 +160,12 @@ def _programs_path(key: str, name: str) -> str | None:
     return os.path.join(folder, PROGRAMS_DIR, f"{key}-{name}.pkl.z")
 
 
+def _discard(path: str) -> None:
+    """Remove a file that may already be gone (another run's pruning, say)."""
+    with contextlib.suppress(OSError):
+        os.remove(path)
+
+
 def _prepare_kernels() -> None:
     """What tracing would have set up for the stored programs' kernels: the CPU's LAPACK, which
     jaxlib binds on the first lowering of a linear-algebra call (all routines at once)."""
@@ -189,10 +196,7 @@ def load_programs(key: str, names):
             compiled[name] = serialize_executable.deserialize_and_load(*stored["program"])
             extra = stored["extra"]
         except Exception:  # noqa: BLE001 - truncated, or from software that cannot load it
-            try:
-                os.remove(path)
-            except OSError:
-                pass
+            _discard(path)
             return None
     return compiled, extra
 
@@ -225,10 +229,7 @@ def save_programs(key: str, compiled: dict, extra=None) -> list[str]:
             pass
         finally:
             if tmp:
-                try:
-                    os.remove(tmp)
-                except OSError:
-                    pass
+                _discard(tmp)
     if stored:
         folder = os.path.dirname(_programs_path(key, stored[0]))
         written = {}
@@ -239,8 +240,5 @@ def save_programs(key: str, compiled: dict, extra=None) -> list[str]:
             except OSError:  # removed meanwhile by another run's pruning
                 pass
         for path in sorted(written, key=written.get)[:-MAX_STORED]:
-            try:
-                os.remove(path)
-            except OSError:
-                pass
+            _discard(path)
     return stored

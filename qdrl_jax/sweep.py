@@ -3,8 +3,9 @@
 Static fields of Config (env, actor kind, qubits, layers, envs, batch, ...) select the program;
 the vmappable ones (``config.VMAPPABLE``: learning rates, tau, gamma, reward scale, initial
 alpha, the averaged actor's rate) live in the training state, so every member of the grid
-shares a single ``jax.vmap`` of the trainer. ``make_sweep`` builds the jitted init, segment (``segment_chunks`` chunks per
-call) and evaluation; qdrl_jax/sweep_cli.py drives them from the host.
+shares a single ``jax.vmap`` of the trainer. ``make_sweep`` builds the jitted init, segment
+(``segment_chunks`` chunks per call) and evaluation; qdrl_jax/sweep_cli.py drives them from
+the host.
 
 Each member is keyed exactly like ``qdrl-train --seed S`` (``PRNGKey(S)`` split into train and
 eval keys, evaluation key folded with the chunk number), so a member equals its run alone.
