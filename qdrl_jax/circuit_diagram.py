@@ -125,8 +125,10 @@ def _render_column(col: list[Gate], n: int) -> list[str]:
     return cells
 
 
-def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None, readout: str = "z") -> str:
-    """Drawing, gate order, parameter counts and (when given) the parameter values."""
+def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None, readout: str = "z",
+             values_of: str = "") -> str:
+    """Drawing, gate order, parameter counts and (when given) the parameter values, with
+    `values_of` saying whose they are."""
     counts = param_counts(n, L)
     ent = entangler.upper()
     pairs = ", ".join(f"{ent}({a},{b})" for a, b in ring(n)) or "none (1 qubit)"
@@ -153,7 +155,7 @@ def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None, 
     ]
     if params is not None:
         theta, lam = (np.asarray(params[k], np.float64) for k in ("theta", "lam"))
-        text += ["", f"Values (radians): per qubit, theta[l, i, :] (RX RY RZ) for l = 0..{L - 1}, the final RX RY, "
+        text += ["", f"Values (radians{', ' + values_of if values_of else ''}): per qubit, theta[l, i, :] (RX RY RZ) for l = 0..{L - 1}, the final RX RY, "
                      "then lam[l, i]:"]
         for i in range(n):
             angles = "  ".join(" ".join(f"{a:+.3f}" for a in theta[l, i, : 3 if l < L else 2]) for l in range(L + 1))
@@ -178,14 +180,14 @@ def find_circuit_params(tree) -> dict | None:
 
 
 def write_circuit_diagram(run_dir: str, n_qubits: int, n_layers: int, params=None,
-                          entangler: str = "cz", readout: str = "z") -> str:
+                          entangler: str = "cz", readout: str = "z", values_of: str = "") -> str:
     """Writes RUN_DIR/circuit.txt; `params` may be {"theta", "lam"} or a whole params tree."""
     if params is not None:
         params = find_circuit_params(params)
     path = os.path.join(run_dir, "circuit.txt")
     os.makedirs(run_dir, exist_ok=True)
     with open(path, "w") as f:
-        f.write(describe(n_qubits, n_layers, entangler, params, readout))
+        f.write(describe(n_qubits, n_layers, entangler, params, readout, values_of))
     return path
 
 
@@ -301,7 +303,7 @@ def main(argv=None) -> int:
             return 2
     else:
         n, L, entangler, readout, params = args.n_qubits, args.n_layers, args.entangler, args.readout, None
-    print(describe(n, L, entangler, params, readout), end="")
+    print(describe(n, L, entangler, params, readout, "the run's latest" if args.run else ""), end="")
     return 0
 
 

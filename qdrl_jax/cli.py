@@ -70,6 +70,8 @@ def param_counts(sac_state) -> dict:
 
 def writable_dir(path: str, flag: str = "--out") -> None:
     """Create `path` and check that files can be written there, before anything compiles."""
+    if os.path.isfile(path):
+        raise UsageError(f"{flag} {path} is a file; give a directory")
     probe = os.path.join(path, f".write-check-{os.getpid()}")
     try:
         os.makedirs(path, exist_ok=True)
@@ -137,6 +139,8 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
     config_path = os.path.join(run_dir, "config.json")
     if not resume and os.path.exists(config_path):
         raise UsageError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+    if any(os.path.exists(os.path.join(run_dir, p)) for p in ("sweep.json", "members")):
+        raise UsageError(f"{run_dir} holds a sweep; choose another --out (its members/<name> resume as runs)")
     writable_dir(run_dir)
 
     phases = Phases(sys.stdout if log is print else None)
@@ -197,9 +201,10 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         runlog = RunLog(run_dir, keep_chunks=start_chunk if resume else None,
                         keep_episodes=episodes_so_far if resume else None)
         counts = param_counts(state.sac)
-        if not resume:
+        if start_chunk < trainer.num_chunks:  # a resume's --total-steps (and --out) as given now
             with open(config_path, "w") as f:
                 f.write(config.to_json())
+        if not resume:
             with open(os.path.join(run_dir, "params.json"), "w") as f:
                 json.dump(counts, f, indent=2)
             if config.quantum:
@@ -207,8 +212,15 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
 
                 n_qubits = resolve_qubits(config, trainer.env.observation_size)[0]
                 write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params,
-                                      entangler=config.entangler, readout=config.readout)
+                                      entangler=config.entangler, readout=config.readout,
+                                      values_of="as initialised; the trained ones: python -m "
+                                                f"qdrl_jax.circuit_diagram --run {run_dir}")
         log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
+        per_chunk = config.steps_per_chunk * config.num_envs
+        planned = trainer.prefill_steps * config.num_envs + trainer.num_chunks * per_chunk
+        if planned != config.total_steps and start_chunk < trainer.num_chunks:
+            log(f"--total-steps {config.total_steps:,} rounded up to whole chunks: {planned:,} env steps "
+                f"({trainer.prefill_steps * config.num_envs:,} random, then {trainer.num_chunks} of {per_chunk:,})")
         if config.quantum or config.quantum_critic:  # "auto" depends on the backend: say what runs
             log("circuit simulator: " + circuit_methods(config))
         log("parameters: " + "; ".join(f"{m} " + ", ".join(f"{k}={v:,}" for k, v in c.items())
@@ -216,12 +228,12 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
 
         # Signal handlers can only be installed from the main thread (tests may call run() elsewhere).
         stop = _StopFlag() if threading.current_thread() is threading.main_thread() else None
-        per_chunk = config.steps_per_chunk * config.num_envs
-        progress = Progress(trainer.num_chunks * per_chunk + trainer.prefill_steps * config.num_envs)
+        progress = Progress(planned)
         logged = read_jsonl(runlog.metrics_path)
         summary = logged[-1] if logged else {}
         if start_chunk >= trainer.num_chunks:
-            log(f"{run_dir} already holds all {trainer.num_chunks} chunks; pass a larger --total-steps to train on")
+            log(f"{run_dir} already holds {start_chunk} chunks ({int(state.env_steps):,} env steps), as many as "
+                f"--total-steps {config.total_steps:,} asks or more; pass a larger --total-steps to train on")
         else:
             progress.update(int(state.env_steps), 0.0, summary.get("avg_return"))
         if stop is not None:
@@ -232,6 +244,13 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         # policy_best.msgpack on disk never comes from past the run's newest checkpoint.
         evals = [r["eval_return"] for r in logged if r.get("eval_return") is not None]
         best = policy_info(run_dir, "best") if resume else None
+        if best and best["chunk"] > max(start_chunk, trainer.num_chunks):
+            # From a checkpoint moved aside, past where this run will end: not its history. (A
+            # chunk it trains again reproduces the evaluation bit for bit, so it keeps that one.)
+            os.remove(os.path.join(run_dir, "policy_best.msgpack"))
+            log(f"warning: the best policy, from chunk {best['chunk']}, is past the checkpoint resumed and the run's "
+                f"end; removed, a new best is kept from the next evaluation")
+            best = None
         # A run from before best files were kept has none: a new one must beat its logged evaluations.
         best_return = best["eval_return"] if best else max(evals, default=-np.inf)
         best_pending = None
@@ -360,7 +379,7 @@ def main(argv=None) -> int:
         validate(config)
         prepare_runtime(args)
         print(f"float32 matmul precision: {use_training_precision()}")
-        summary = run(config, resume=args.resume, program_cache=not args.no_compile_cache)
+        summary = run(config, resume=args.resume, program_cache=not getattr(args, "no_compile_cache", False))
     except (UsageError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -385,4 +404,4 @@ def eval_line(summary: dict) -> str:
     best_at = summary.get("best_eval_env_steps")
     return (f"eval return: final {summary['final_eval_return']:.1f}, best {summary['best_eval_return']:.1f}"
             + (f" (at {best_at:,} env steps)" if best_at is not None else "")
-            + f", mean of the last 3 {summary['last3_eval_return']:.1f}")
+            + f", mean of the last {min(summary['evaluations'], 3)} {summary['last3_eval_return']:.1f}")

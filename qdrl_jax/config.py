@@ -76,7 +76,7 @@ class Config:
                                "instead of its default (a Newton loop of fixed length, inlined factorisations; "
                                "the same physics to float32 rounding); humanoid always runs MJX's own")
     # Output.
-    out: str = _f("", "run directory (default runs/<env>-<kind>-<seed>-<time>)")
+    out: str = _f("", "run directory")
     checkpoint_every: int = _f(20, "chunks between checkpoints (and one at the end)")
 
     @property

@@ -75,6 +75,8 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
     obs_dim = ENVS[config.env].obs_dim
     if obs is not None and np.shape(obs) != (obs_dim,):  # before the policy's restore, not after it
         raise ValueError(f"--obs has {np.size(obs)} values; {config.env} observations have {obs_dim}")
+    if obs is not None and not np.all(np.isfinite(obs)):
+        raise ValueError("--obs holds a non-finite value")
     _, env, _, sac_state, info = load_run(run_dir, config, policy, log)
     if obs is None:
         obs = np.asarray(env.reset(jax.random.PRNGKey(seed)).obs, np.float64)
@@ -87,6 +89,7 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
     action = np.tanh(expvals @ circuit["head_kernel"] + circuit["head_bias"])[: env.action_size]
     L, n = circuit["lam"].shape
     stem = out or os.path.join(run_dir, "export", f"circuit-{info['policy']}-{info['chunk']}")
+    stem = stem[:-len(".qasm")] if stem.endswith(".qasm") else stem  # --out c.qasm: c.qasm and c.json
     os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
     header = (f"qdrl-jax {config.env} quantum actor, seed {config.seed}: {info['policy']} policy, chunk {info['chunk']} "
               f"({info['env_steps']:,} env steps)\n{n} qubits, {L} re-uploading layers, "
@@ -128,7 +131,8 @@ def main(argv=None) -> int:
     parser.add_argument("--obs", default=None, help="the observation, comma separated [the env's first, from --seed]")
     parser.add_argument("--seed", type=int, default=0, help="reset seed of the default observation")
     add_policy_flag(parser)
-    parser.add_argument("--out", default=None, help="path stem of the .qasm and .json [RUN_DIR/export/circuit-<policy>-<chunk>]")
+    parser.add_argument("--out", default=None, help="path stem of the .qasm and .json (a .qasm suffix is dropped) "
+                        "[RUN_DIR/export/circuit-<policy>-<chunk>]")
     add_runtime_flags(parser)
     args = parser.parse_args(argv)
     if not os.path.exists(os.path.join(args.run_dir, "config.json")):
@@ -142,7 +146,7 @@ def main(argv=None) -> int:
     prepare_runtime(args)
     try:
         paths = export_run(args.run_dir, args.format, obs, args.seed, args.policy, args.out)
-    except (FileNotFoundError, ValueError) as err:
+    except (OSError, ValueError) as err:  # OSError: an --out that cannot be written, or no policy file
         print(f"error: {err}", file=sys.stderr)
         return 2
     print("\n".join(paths))

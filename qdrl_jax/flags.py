@@ -44,8 +44,8 @@ def add_config_flags(parser: argparse.ArgumentParser, lists: tuple[str, ...] = (
     for field in dataclasses.fields(Config):
         flag = "--" + field.name.replace("_", "-")
         default = field_default(field)
-        per_env = {env: spec.training[field.name] for env, spec in ENVS.items() if field.name in spec.training}
-        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        per_env = {env: _shown(spec.training[field.name]) for env, spec in ENVS.items() if field.name in spec.training}
+        shown = "runs/<env>-<kind>-<seed>-<time>" if field.name == "out" else _shown(default)  # made per run
         help_text = f"{field.metadata.get('help', '')} (default: {shown}"
         help_text += "; per env: " + ", ".join(f"{e}={v}" for e, v in per_env.items()) + ")" if per_env else ")"
         if isinstance(default, bool):
@@ -59,14 +59,42 @@ def add_config_flags(parser: argparse.ArgumentParser, lists: tuple[str, ...] = (
                                 help=help_text)
 
 
+def _items(text: str, kind, what: str) -> list:
+    """The comma list `text` as `kind`s, with no empty item (a typo such as "3e-3,,1e-3")."""
+    items = [t.strip() for t in text.split(",")]
+    try:
+        if "" in items:
+            raise ValueError
+        return [kind(t) for t in items]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma list of {what}") from None
+
+
+def _shown(value) -> str:
+    """A default as the flag takes it (a tuple as a comma list)."""
+    return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
+
+
+def positive_int(text: str) -> int:
+    """argparse type of a count or a size."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
 def _int_tuple(text: str) -> tuple[int, ...]:
-    return tuple(int(t) for t in text.split(",") if t)
+    return tuple(_items(text, int, "integers"))
 
 
 def _float_list(text: str) -> list[float]:
-    values = [float(t) for t in text.split(",") if t.strip()]
-    if not values:
-        raise argparse.ArgumentTypeError("no value given")
+    """A sweep's values of one field: each a grid point, so none twice."""
+    values = _items(text, float, "numbers")
+    if len(set(values)) < len(values):
+        raise argparse.ArgumentTypeError(f"{text!r} repeats a value: each is a grid point")
     return values
 
 
@@ -88,8 +116,8 @@ def explicit_flags(args) -> dict:
 
 def add_runtime_flags(parser: argparse.ArgumentParser) -> None:
     """Flags of how a CLI runs, not of what it trains."""
-    parser.add_argument("--no-compile-cache", action="store_true",
-                        help="do not keep compiled programs in jax's persistent cache (default: kept in "
+    parser.add_argument("--no-compile-cache", action="store_true", default=argparse.SUPPRESS,
+                        help="do not keep compiled programs in jax's persistent cache (they are kept in "
                              "$QDRL_JAX_CACHE or ~/.cache/qdrl_jax/jax, so an identical run starts faster)")
 
 

@@ -266,20 +266,21 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, prepare_runtime
+    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, positive_int, prepare_runtime
 
     parser = Parser(prog="qdrl-render", description=__doc__.split("\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("run_dir", help="run directory (config.json, checkpoints/)")
-    parser.add_argument("--episodes", type=int, default=1, help="episodes, rendered back to back")
+    parser.add_argument("--episodes", type=positive_int, default=1, help="episodes, rendered back to back")
     parser.add_argument("--out", default=None,
                         help="output path stem (.mp4/.gif: only that format) [RUN_DIR/videos/<policy>-<chunk>]")
     add_policy_flag(parser)
-    parser.add_argument("--max-steps", type=int, default=None, help="steps per episode [config's episode_length]")
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--height", type=int, default=480)
-    parser.add_argument("--stride", type=int, default=None, help="render every N-th step [~30 fps]")
-    parser.add_argument("--gif-downsample", type=int, default=2, help="GIF size divisor (file size)")
+    parser.add_argument("--max-steps", type=positive_int, default=None,
+                        help="steps per episode [config's episode_length]")
+    parser.add_argument("--width", type=positive_int, default=640, help="frame width in pixels")
+    parser.add_argument("--height", type=positive_int, default=480, help="frame height in pixels")
+    parser.add_argument("--stride", type=positive_int, default=None, help="render every N-th step [~30 fps]")
+    parser.add_argument("--gif-downsample", type=positive_int, default=2, help="GIF size divisor (file size)")
     parser.add_argument("--seed", type=int, default=0, help="initial-state noise of the episodes")
     add_runtime_flags(parser)
     args = parser.parse_args(argv)
@@ -290,7 +291,7 @@ def main(argv=None) -> int:
     try:
         paths = render_run(args.run_dir, args.episodes, args.out, args.max_steps, args.width, args.height,
                            args.stride, args.gif_downsample, args.seed, args.policy)
-    except (GLUnavailable, FileNotFoundError, ValueError) as err:
+    except (GLUnavailable, OSError, ValueError) as err:  # OSError: an --out that cannot be written, or no run
         print(f"error: {err}", file=sys.stderr)
         return 2
     print("\n".join(paths))

@@ -58,7 +58,7 @@ class RunLog:
         new_episode_file = not os.path.exists(self.episodes_path)
         self._metrics = open(self.metrics_path, "a")
         self._episodes = open(self.episodes_path, "a", newline="")
-        self._episode_writer = csv.writer(self._episodes)
+        self._episode_writer = csv.writer(self._episodes, lineterminator="\n")  # as _episodes_text writes
         if new_episode_file:
             self._episode_writer.writerow(EPISODE_FIELDS)
         try:

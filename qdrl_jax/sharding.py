@@ -1,16 +1,7 @@
 """Spread independent work over GPUs with jax.sharding: one program, no pmap.
 
 Sweep members are independent, so sharding their leading (member) axis over a 1-D mesh lets
-XLA's SPMD partitioner run each device's members locally with no communication. The envs of
-one run can be sharded the same way along the env axis; the learner then stays replicated
-and XLA inserts the gathers that the replay insert needs.
-
-Several hosts: call ``initialize_distributed()`` (``jax.distributed.initialize``) first in every
-process, with the coordinator's address, the process count and each process's id given as
-arguments or through JAX's environment variables (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
-JAX_PROCESS_ID); ``jax.devices()`` then lists every host's devices and the same mesh code spans
-them. Only initialisation is tested here (two processes on one machine): a multi-host sweep
-also needs its host-side logging restricted to process 0, which is not built.
+XLA's SPMD partitioner run each device's members locally with no communication.
 """
 
 from __future__ import annotations
@@ -43,18 +34,3 @@ def shard_leading(tree, mesh: Mesh):
         return jax.device_put(x, NamedSharding(mesh, spec))
 
     return jax.tree_util.tree_map(put, tree)
-
-
-def replicate(tree, mesh: Mesh):
-    return jax.tree_util.tree_map(lambda x: jax.device_put(x, NamedSharding(mesh, P())), tree)
-
-
-def shard_envs(state, mesh: Mesh):
-    """A TrainState with its env states split along the env axis and everything else replicated."""
-    return replicate(state, mesh).replace(env_state=shard_leading(state.env_state, mesh))
-
-
-def initialize_distributed(coordinator_address: str | None = None, num_processes: int | None = None,
-                           process_id: int | None = None) -> None:
-    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
-                               process_id=process_id)

@@ -3,7 +3,8 @@
 It runs ``segment_chunks`` chunks per call and between calls logs each member, prints a progress
 line and runs the vmapped deterministic evaluation. Each member's directory ``members/<name>/``
 is a regular run directory (config.json, params.json, metrics.jsonl, episodes.csv, tb/,
-checkpoints/, policy.msgpack), so a member can be reported, evaluated or resumed like any run.
+checkpoints/, policy.msgpack, policy_best.msgpack, summary.json), so a member can be reported,
+evaluated or resumed like any run.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 
 from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
-from qdrl_jax.cli import UsageError, chunk_row, writable_dir
+from qdrl_jax.cli import SUMMARY_KEYS, UsageError, chunk_row, circuit_methods, writable_dir
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.precision import use_training_precision
@@ -86,6 +87,8 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
     out_dir = config.out or os.path.join("runs", f"sweep-{config.env}-{config.kind}-{time.strftime('%Y%m%d-%H%M%S')}")
     if any(os.path.exists(os.path.join(out_dir, p)) for p in ("sweep.json", "members")):
         raise SweepError(f"{out_dir} already holds a sweep; choose another --out")
+    if os.path.exists(os.path.join(out_dir, "config.json")):
+        raise SweepError(f"{out_dir} already holds a qdrl-train run; choose another --out")
     if sweep is None:  # plan validates every grid point, before anything is written
         config = shardable_circuits(config, len(plan(config, dict(grid or {}), list(seeds))), devices, log)
     try:
@@ -136,6 +139,8 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         f"({len(members) // len(seeds)} configs x {len(seeds)} seeds), {trainer.num_chunks} chunks in "
         f"{sweep.num_segments} segments of {sweep.segment_chunks} on {mesh.devices.size} device(s); "
         f"init+prefill {init_s:.1f} s")
+    if config.quantum or config.quantum_critic:  # "auto" depends on the backend (and the devices): say what runs
+        log("circuit simulator: " + circuit_methods(config))
 
     t0 = time.perf_counter()
     compiled = compile_cache.compile_all({"segment": sweep.segment.lower(state, jnp.int32(sweep.segment_chunks)),
@@ -186,6 +191,10 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
             ml.log.close()
 
     member_summaries = [ml.summary() for ml in logs]
+    for ml, ms in zip(logs, member_summaries):  # each member's, as qdrl-train writes a run's
+        with open(os.path.join(ml.dir, "summary.json"), "w") as f:
+            json.dump(json_safe({k: len(ms["evals"]) if k == "evaluations" else ms.get(k) for k in SUMMARY_KEYS}),
+                      f, indent=2)
     summary = {
         "members": member_summaries,
         "configs": aggregate(member_summaries),
@@ -326,6 +335,11 @@ def parse_args(argv=None) -> tuple[Config, dict, list[int], argparse.Namespace]:
         seeds = [int(s) for s in args.seeds.split(",")] if "," in args.seeds else list(range(base, base + int(args.seeds)))
     except ValueError:
         raise SweepError(f"--seeds {args.seeds}: give a count or a comma list of integers") from None
+    if not seeds:
+        raise SweepError(f"--seeds {args.seeds}: give a positive count or a comma list of integers")
+    for flag, value in (("--segment-chunks", args.segment_chunks), ("--devices", args.devices)):
+        if value is not None and value < 1:
+            raise SweepError(f"{flag} must be positive, got {value}")
     return with_env_defaults(Config(), overrides), grid, seeds, args
 
 
@@ -335,6 +349,8 @@ def main(argv=None) -> int:
         config, grid, seeds, args = parse_args(argv)
         prepare_runtime(args)
         devices = jax.devices()[:args.devices] if args.devices else None
+        if devices is not None and len(devices) < args.devices:
+            raise SweepError(f"--devices {args.devices}: jax sees {len(devices)} {jax.default_backend()} device(s) here")
         print(f"float32 matmul precision: {use_training_precision()}")
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
                   command=["qdrl-sweep", *argv], devices=devices)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 
 from qdrl_jax.config import ENVS, Config
@@ -28,16 +29,20 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
                  "learning_starts", "episode_length", "n_layers", "eval_episodes", "checkpoint_every"):
         if getattr(config, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
+    if config.eval_every < 0:
+        raise ConfigError(f"--eval-every must be positive (or 0: only at the end), got {config.eval_every}")
     if config.n_qubits < 0:
         raise ConfigError(f"--n-qubits must be positive (or 0 for the default), got {config.n_qubits}")
+    if config.n_qubits and config.qubits_per_obs:
+        raise ConfigError(f"--qubits-per-obs sets the qubits to one per observation; drop --n-qubits {config.n_qubits}")
     for name in ("batch_size", "num_envs", "learning_starts"):
         if getattr(config, name) > config.buffer_size:
             raise ConfigError(f"--{name.replace('_', '-')} {getattr(config, name)} is larger than the replay buffer "
                               f"(--buffer-size {config.buffer_size})")
     for name in ("actor_lr", "critic_lr", "alpha_lr", "circuit_lr", "input_scale_lr", "head_lr", "init_alpha",
                  "reward_scale"):
-        if not getattr(config, name) > 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
+        if not 0 < getattr(config, name) < math.inf:
+            raise ConfigError(f"--{name.replace('_', '-')} must be a positive finite number, got {getattr(config, name)}")
     if not 0 < config.gamma <= 1 or not 0 < config.tau <= 1:
         raise ConfigError(f"--gamma and --tau must lie in (0, 1], got {config.gamma} and {config.tau}")
     if not 0 <= config.actor_ema <= 1:

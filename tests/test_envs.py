@@ -178,10 +178,8 @@ def _contact_states(model, n, seed=0):
 def test_walker_mjx_matches_cpu_mujoco_with_contacts(walker):
     """Tuned MJX (f32) vs converged f64 CPU MuJoCo on the same XML, one env step from a contact state.
 
-    In the solver study (qdrl_jax/envs.py docstring) MJX at both the XML's and
-    the tuned settings was off by at most 1.2e-5 in qpos and 1.4e-3 in qvel
-    for 99% of contact states (qvel changes by O(10) per step); tolerances are
-    ~10x those.
+    The tolerances are about 10x the one-step differences between solver settings that
+    BENCHMARKS.md's "Env step" section lists (qvel changes by O(10) per step).
     """
     ref = copy.deepcopy(walker.env.sys.mj_model)
     ref.opt.iterations, ref.opt.ls_iterations, ref.opt.tolerance = 200, 200, 1e-12

@@ -80,6 +80,8 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys, monkeypatch):
     assert len(err) == 1 and "--obs has 2 values" in err[0], err
     assert export.main([str(tmp_path / "run"), "--obs", "1,x,2,3"]) == 2
     assert "comma-separated numbers" in capsys.readouterr().err
+    assert export.main([str(tmp_path / "run"), "--obs", "nan,0,0,0"]) == 2
+    assert "non-finite" in capsys.readouterr().err
     classical = tmp_path / "classical"
     classical.mkdir()
     (classical / "config.json").write_text(with_env_defaults(Config(), {"env": "point"}).to_json())

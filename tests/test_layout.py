@@ -62,9 +62,12 @@ def test_no_import_cycles():
 
 
 def test_code_holds_no_measurement_diary():
-    """GPU models, dates and commits belong in BENCHMARKS.md beside their figures, not in the code."""
+    """GPU models, dates and commits belong in BENCHMARKS.md beside their figures, not in the code
+    (the package, its benchmarks, experiments and tests; this test's own pattern aside)."""
     pattern = re.compile(r"\b(H100|H200|A100|V100|RTX)\b|\b20\d\d-\d\d-\d\d\b|\bcommit [0-9a-f]{7,}")
-    hits = [f"{p.relative_to(ROOT)}:{i}: {line.strip()}" for p in sorted(PACKAGE.rglob("*.py"))
+    code = [p for d in (PACKAGE, ROOT / "benchmarks", ROOT / "experiments", ROOT / "tests")
+            for p in sorted(d.glob("**/*.py")) if p != Path(__file__).resolve()]
+    hits = [f"{p.relative_to(ROOT)}:{i}: {line.strip()}" for p in code
             for i, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
     assert not hits, "\n".join(hits)
 

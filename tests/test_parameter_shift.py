@@ -115,8 +115,9 @@ def test_the_sac_actor_trains_on_the_shift_rule_gradient():
     {"circuit_method": "heisenberg", "shots": 100},
 ])
 def test_the_rule_composes_with_every_readout_and_noise(overrides):
-    """Exact for all of them (module docstring): shots 0 is the rule on exact expectations, zz the
-    rule on exact pairs (zz with shots stays refused, as without the rule)."""
+    """The rule is accepted with each of them (shots 0: the rule on exact expectations; zz: on
+    exact pairs; zz with shots stays refused, as without the rule) and leaves the simulator the
+    forward would use without it."""
     config = Config(env="walker2d", quantum=True, shots_gradient="parameter-shift", **overrides)
     validate(config, memory_bytes=2**40)
     assert circuit_method(config, 17) == circuit_method(dataclasses.replace(config, shots_gradient="exact"), 17)

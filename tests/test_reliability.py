@@ -64,8 +64,11 @@ def assert_same_state(a, b):
     (["--env", "point", "--quantum", "--shots", "100", "--readout", "zz"], "not for <Z_i Z_i+1>"),
     (["--env", "point", "--quantum", "--readout", "zz", "--circuit-method", "heisenberg"], "reads <Z_i> only"),
     (["--env", "point", "--quantum", "--entangler", "none", "--circuit-method", "heisenberg"], "closed form of the CZ ring"),
-    (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be positive"),  # a negative value, not a flag
-    (["--env", "point", "--critic-lr", "nan"], "--critic-lr must be positive"),
+    (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be a positive finite"),  # a value, not a flag
+    (["--env", "point", "--critic-lr", "nan"], "--critic-lr must be a positive finite"),
+    (["--env", "point", "--circuit-lr", "inf"], "--circuit-lr must be a positive finite"),
+    (["--env", "point", "--eval-every", "-1"], "--eval-every must be positive (or 0"),
+    (["--env", "point", "--quantum", "--n-qubits", "3", "--qubits-per-obs"], "drop --n-qubits 3"),
     (["--env", "point", "--actor-ema", "1.5"], "--actor-ema must lie in [0, 1]"),
     (["--env", "point", "--quantum", "--depolarizing", "1.0"], "--depolarizing is a probability in [0, 1)"),
     (["--env", "point", "--quantum", "--depolarizing", "-0.1"], "--depolarizing is a probability in [0, 1)"),
@@ -94,6 +97,39 @@ def test_abbreviated_and_unknown_flags_stop_the_run(main, capsys):
         main(["--env", "point", "--total-step", "100"])
     err = capsys.readouterr().err.strip().splitlines()
     assert stop.value.code == 2 and len(err) == 1 and "unrecognized arguments: --total-step 100" in err[0], err
+
+
+def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
+    """Training into a sweep's directory, or a sweep into a run's, would replace its summary.json."""
+    (tmp_path / "sweep" / "members").mkdir(parents=True)
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text(point().to_json())
+    before = sorted(str(p) for p in tmp_path.rglob("*"))
+    assert cli.main(["--env", "point", "--out", str(tmp_path / "sweep")]) == 2
+    assert "holds a sweep" in capsys.readouterr().err
+    assert sweep_cli.main(["--env", "point", "--seeds", "2", "--out", str(tmp_path / "run")]) == 2
+    assert "already holds a qdrl-train run" in capsys.readouterr().err
+    assert sorted(str(p) for p in tmp_path.rglob("*")) == before
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--seeds", "0"], "--seeds 0: give a positive count"),
+    (["--segment-chunks", "0"], "--segment-chunks must be positive"),
+    (["--devices", "0"], "--devices must be positive"),
+    (["--devices", "64"], "--devices 64: jax sees"),
+    (["--actor-lr", "3e-3,,1e-3"], "is not a comma list of numbers"),
+    (["--actor-lr", "3e-3,3e-3"], "repeats a value"),
+    (["--hidden", "64,x"], "is not a comma list of integers"),
+])
+def test_bad_sweep_flags_are_one_line_and_exit_2(flags, message, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    try:
+        code = sweep_cli.main(["--env", "point", "--out", str(out)] + flags)
+    except SystemExit as stop:  # argparse's refusals
+        code = stop.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and message in err[0], err
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("main", [cli.main, sweep_cli.main], ids=["train", "sweep"])
@@ -231,6 +267,13 @@ def test_resume_skips_a_damaged_checkpoint_and_equals_an_uninterrupted_run(tmp_p
     assert rows(reference) == rows(run_dir)
     assert open(os.path.join(reference, "episodes.csv")).read() == open(os.path.join(run_dir, "episodes.csv")).read()
     assert tensorboard_steps(run_dir) == tensorboard_steps(reference) == [r["env_steps"] for r in rows(reference)]
+    # Checkpoint 10 damaged, a resume that ends sooner: the best policy, chunk 10's, is no longer the run's.
+    damage(os.path.join(run_dir, "checkpoints"), 10)
+    assert cli.main(["--resume", "--out", run_dir, "--total-steps", "1500"]) == 0
+    assert "the best policy, from chunk 10, is past" in capsys.readouterr().out
+    assert not os.path.exists(os.path.join(run_dir, "policy_best.msgpack"))
+    summary = json.load(open(os.path.join(run_dir, "summary.json")))
+    assert summary["evaluations"] == 0 and summary["best_eval_env_steps"] is None  # none logged up to chunk 9
 
 
 def test_resume_trains_the_directory_given_wherever_it_moved(tmp_path, monkeypatch):
@@ -317,11 +360,24 @@ def _wait_for_chunk(run_dir: str, chunk: int, timeout: float = 120.0) -> None:
     raise TimeoutError(f"chunk {chunk} never logged in {run_dir}")
 
 
-def test_sigkill_at_any_moment_resumes_bit_identical(tmp_path):
-    reference = str(tmp_path / "reference")
-    assert _train(POINT + ["--out", reference], tmp_path).wait() == 0
-    config = cli.load_for_resume(reference, {})
-    expected = restore_latest(reference, config)
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The point run the interrupted ones must equal: its final state and its metrics rows."""
+    tmp_path = tmp_path_factory.mktemp("uninterrupted")
+    run_dir = str(tmp_path / "run")
+    assert _train(POINT + ["--out", run_dir], tmp_path).wait() == 0
+    config = cli.load_for_resume(run_dir, {})
+    return config, restore_latest(run_dir, config), _rows(run_dir)
+
+
+def _rows(run_dir: str) -> list[dict]:
+    """metrics.jsonl less its timings."""
+    drop = {"sps", "wall_s"}
+    return [{k: v for k, v in r.items() if k not in drop} for r in read_jsonl(os.path.join(run_dir, "metrics.jsonl"))]
+
+
+def test_sigkill_at_any_moment_resumes_bit_identical(tmp_path, uninterrupted):
+    config, expected, rows = uninterrupted
     rng = random.Random(0)
     # Kill inside a checkpoint write (fault injection), then at random moments of later runs.
     run_dir = str(tmp_path / "killed")
@@ -335,12 +391,11 @@ def test_sigkill_at_any_moment_resumes_bit_identical(tmp_path):
         proc.wait()
     assert _train(["--resume", "--out", run_dir], tmp_path).wait() == 0
     assert_same_state(expected, restore_latest(run_dir, config))
-    drop = {"sps", "wall_s"}
-    rows = lambda d: [{k: v for k, v in r.items() if k not in drop} for r in read_jsonl(os.path.join(d, "metrics.jsonl"))]  # noqa: E731
-    assert rows(reference) == rows(run_dir)
+    assert _rows(run_dir) == rows
 
 
-def test_ctrl_c_finishes_chunk_checkpoints_and_exits_130(tmp_path):
+def test_ctrl_c_finishes_chunk_checkpoints_and_exits_130(tmp_path, uninterrupted):
+    config, expected, rows = uninterrupted
     run_dir = str(tmp_path / "run")
     proc = _train(POINT + ["--out", run_dir], tmp_path)
     _wait_for_chunk(run_dir, 2)
@@ -352,3 +407,5 @@ def test_ctrl_c_finishes_chunk_checkpoints_and_exits_130(tmp_path):
     assert max(steps) == logged, (steps, logged)
     assert "--resume" in output
     assert _train(["--resume", "--out", run_dir], tmp_path).wait() == 0
+    assert_same_state(expected, restore_latest(run_dir, config))
+    assert _rows(run_dir) == rows

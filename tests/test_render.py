@@ -64,11 +64,7 @@ def test_render_writes_decodable_videos(run_dir):
         "--width": "64", "--height": "48", "--stride": "1", "--gif-downsample": "2", "--seed": "0",
         "--policy": "best"}
     assert (summary["policy"], summary["chunk"], summary["eval_return"]) == ("best", 1, 1.5)
-    try:
-        import imageio_ffmpeg  # noqa: F401
-    except ImportError:
-        assert not any(p.endswith(".mp4") for p in paths)
-        return
+    import imageio_ffmpeg  # noqa: F401  (a test dependency: without it the MP4 half would go unchecked)
     with imageio.get_reader(next(p for p in paths if p.endswith(".mp4"))) as reader:
         mp4 = np.stack([frame for frame in reader])  # not list(): its len() is inf
     assert mp4.shape == (frames, 48, 64, 3)
@@ -79,6 +75,14 @@ def test_render_writes_decodable_videos(run_dir):
 def test_cli_rejects_a_directory_without_a_run(tmp_path, capsys):
     assert render.main([str(tmp_path)]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag", ["--width", "--height", "--episodes", "--max-steps", "--stride", "--gif-downsample"])
+def test_cli_refuses_sizes_below_one_before_rendering(flag, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        render.main([str(tmp_path), flag, "0"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1 and f"argument {flag}: must be a positive integer" in err[0], err
 
 
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")

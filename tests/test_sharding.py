@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import textwrap
@@ -55,29 +54,6 @@ def test_sweep_sharded_over_four_devices_matches_one_device(tmp_path):
         assert abs(a - b) <= tol * abs(b), (four, one)
     gaps = [abs(x - y) / abs(y) for i, x in enumerate(one) for j, y in enumerate(one) if i != j]
     assert min(gaps) > 10 * tol, one
-
-
-DISTRIBUTED = textwrap.dedent("""
-    import sys, jax
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    from qdrl_jax.sharding import initialize_distributed, mesh_for
-    initialize_distributed(f"localhost:{sys.argv[2]}", 2, int(sys.argv[1]))
-    mesh = mesh_for(8)
-    print(jax.process_count(), jax.device_count(), jax.local_device_count(), mesh.devices.size)
-""")
-
-
-def test_two_processes_see_one_global_mesh():
-    with socket.socket() as s:
-        s.bind(("localhost", 0))
-        port = str(s.getsockname()[1])
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "PYTHONPATH": ROOT}
-    procs = [subprocess.Popen([sys.executable, "-c", DISTRIBUTED, str(i), port], stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
-    outs = [p.communicate(timeout=300) for p in procs]
-    for p, (out, err) in zip(procs, outs):
-        assert p.returncode == 0, err[-2000:]
-        assert out.split() == ["2", "4", "2", "4"]
 
 
 def test_sharded_sweeps_keep_pallas_kernels_out_of_auto(monkeypatch):

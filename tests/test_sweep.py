@@ -121,6 +121,11 @@ def test_members_equal_their_runs_alone(tmp_path):
         assert member["best_eval_return"] == pytest.approx(max(logged.values()), rel=1e-6)
         assert member["final_eval_return"] == pytest.approx(logged[CHUNKS], rel=1e-6)
         assert member["last3_eval_return"] == pytest.approx(np.mean(list(logged.values())), rel=1e-6)
+        on_disk = json.loads((run_dir / "summary.json").read_text())  # the member's, as a run's
+        assert on_disk == {"env_steps": int(state.env_steps), "episodes": int(state.episodes), "evaluations": 2,
+                           **{k: pytest.approx(member[k], rel=1e-6) for k in
+                              ("final_eval_return", "best_eval_return", "last3_eval_return")},
+                           "best_eval_env_steps": 512 + 160 * best_chunk}
         finals[m.name] = np.concatenate([x.ravel() for x in leaves(state.sac.actor_params)])
 
     # The tolerance is far below what the swept learning rate changes.
