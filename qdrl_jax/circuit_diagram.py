@@ -155,8 +155,9 @@ def describe(n: int, L: int, entangler: str = "cz", params: dict | None = None, 
     ]
     if params is not None:
         theta, lam = (np.asarray(params[k], np.float64) for k in ("theta", "lam"))
-        text += ["", f"Values (radians{', ' + values_of if values_of else ''}): per qubit, theta[l, i, :] (RX RY RZ) for l = 0..{L - 1}, the final RX RY, "
-                     "then lam[l, i]:"]
+        whose = f", {values_of}" if values_of else ""
+        text += ["", f"Values (radians{whose}): per qubit, theta[l, i, :] (RX RY RZ) for l = 0..{L - 1}, "
+                     "the final RX RY, then lam[l, i]:"]
         for i in range(n):
             angles = "  ".join(" ".join(f"{a:+.3f}" for a in theta[l, i, : 3 if l < L else 2]) for l in range(L + 1))
             scales = " ".join(f"{lam[l, i]:+.3f}" for l in range(L))
