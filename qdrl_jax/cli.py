@@ -15,11 +15,12 @@ import jax
 import numpy as np
 
 from qdrl_jax import compile_cache, cuda_graphs, networks
-from qdrl_jax.checkpoint import CheckpointError, Checkpointer, error_reason, policy_info, policy_of, save_policy
+from qdrl_jax.checkpoint import (POLICY_FILES, CheckpointError, Checkpointer, error_reason, policy_info, policy_of,
+                                 save_policy)
 from qdrl_jax.config import Config
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.precision import use_training_precision
-from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_safe, read_jsonl
+from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_safe, read_jsonl, rewrite
 from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.stats import eval_figures
 from qdrl_jax.train import evaluates, make_train, with_env_defaults
@@ -201,9 +202,14 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         runlog = RunLog(run_dir, keep_chunks=start_chunk if resume else None,
                         keep_episodes=episodes_so_far if resume else None)
         counts = param_counts(state.sac)
-        if start_chunk < trainer.num_chunks:  # a resume's --total-steps (and --out) as given now
+        if not resume:
             with open(config_path, "w") as f:
                 f.write(config.to_json())
+        elif start_chunk < trainer.num_chunks:  # the budget it trains to now; every other key as saved
+            with open(config_path) as f:
+                saved = json.load(f)
+            if saved.get("total_steps") != config.total_steps:
+                rewrite(config_path, json.dumps({**saved, "total_steps": config.total_steps}, indent=2, sort_keys=True))
         if not resume:
             with open(os.path.join(run_dir, "params.json"), "w") as f:
                 json.dump(counts, f, indent=2)
@@ -214,7 +220,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                 write_circuit_diagram(run_dir, n_qubits, config.n_layers, params=state.sac.actor_params,
                                       entangler=config.entangler, readout=config.readout,
                                       values_of="as initialised; the trained ones: python -m "
-                                                f"qdrl_jax.circuit_diagram --run {run_dir}")
+                                                "qdrl_jax.circuit_diagram --run RUN_DIR")
         log(f"run dir {run_dir}: {config.env} {config.kind} actor, seed {config.seed}")
         per_chunk = config.steps_per_chunk * config.num_envs
         planned = trainer.prefill_steps * config.num_envs + trainer.num_chunks * per_chunk
@@ -244,13 +250,9 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         # policy_best.msgpack on disk never comes from past the run's newest checkpoint.
         evals = [r["eval_return"] for r in logged if r.get("eval_return") is not None]
         best = policy_info(run_dir, "best") if resume else None
-        if best and best["chunk"] > max(start_chunk, trainer.num_chunks):
-            # From a checkpoint moved aside, past where this run will end: not its history. (A
-            # chunk it trains again reproduces the evaluation bit for bit, so it keeps that one.)
-            os.remove(os.path.join(run_dir, "policy_best.msgpack"))
-            log(f"warning: the best policy, from chunk {best['chunk']}, is past the checkpoint resumed and the run's "
-                f"end; removed, a new best is kept from the next evaluation")
-            best = None
+        if best and best["chunk"] > start_chunk and not (
+                best["chunk"] <= trainer.num_chunks and evaluates(config, best["chunk"], trainer.num_chunks)):
+            best = _set_best_aside(run_dir, best["chunk"], log)  # None
         # A run from before best files were kept has none: a new one must beat its logged evaluations.
         best_return = best["eval_return"] if best else max(evals, default=-np.inf)
         best_pending = None
@@ -310,6 +312,20 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             runlog.close()
         checkpoints.close(raise_errors=False)
     return summary
+
+
+def _set_best_aside(run_dir: str, chunk: int, log) -> None:
+    """A resume from before the best policy's chunk that will not evaluate that chunk again (a
+    chunk trained again reproduces its evaluation bit for bit) cannot stand by it: its log ends
+    before it. The file is moved aside, never deleted; the next best must beat the logged ones."""
+    path = os.path.join(run_dir, POLICY_FILES["best"])
+    aside = f"{path}.chunk-{chunk}.set-aside"
+    try:
+        os.replace(path, aside)
+    except OSError as err:
+        raise UsageError(f"--resume: cannot move {path} aside ({err.strerror or err})") from None
+    log(f"warning: the best policy came from chunk {chunk}, which this resume does not evaluate again; "
+        f"moved aside as {os.path.basename(aside)}")
 
 
 class _StopFlag:

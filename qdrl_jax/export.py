@@ -77,6 +77,8 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
         raise ValueError(f"--obs has {np.size(obs)} values; {config.env} observations have {obs_dim}")
     if obs is not None and not np.all(np.isfinite(obs)):
         raise ValueError("--obs holds a non-finite value")
+    if out:  # before the policy's restore
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     _, env, _, sac_state, info = load_run(run_dir, config, policy, log)
     if obs is None:
         obs = np.asarray(env.reset(jax.random.PRNGKey(seed)).obs, np.float64)

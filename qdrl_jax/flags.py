@@ -38,14 +38,16 @@ def field_default(field: dataclasses.Field):
     return field.default if field.default is not dataclasses.MISSING else field.default_factory()
 
 
-def add_config_flags(parser: argparse.ArgumentParser, lists: tuple[str, ...] = ()) -> None:
+def add_config_flags(parser: argparse.ArgumentParser, lists: tuple[str, ...] = (),
+                     out_default: str = "runs/<env>-<kind>-<seed>-<time>") -> None:
     """One flag per Config field (--total-steps for total_steps), default None so that only the
-    flags given override the config; fields in `lists` take comma lists of floats (a sweep's grid)."""
+    flags given override the config; fields in `lists` take comma lists of floats (a sweep's grid);
+    `out_default` is what --help says --out defaults to (the CLI makes it per run)."""
     for field in dataclasses.fields(Config):
         flag = "--" + field.name.replace("_", "-")
         default = field_default(field)
         per_env = {env: _shown(spec.training[field.name]) for env, spec in ENVS.items() if field.name in spec.training}
-        shown = "runs/<env>-<kind>-<seed>-<time>" if field.name == "out" else _shown(default)  # made per run
+        shown = out_default if field.name == "out" else _shown(default)
         help_text = f"{field.metadata.get('help', '')} (default: {shown}"
         help_text += "; per env: " + ", ".join(f"{e}={v}" for e, v in per_env.items()) + ")" if per_env else ")"
         if isinstance(default, bool):

@@ -213,6 +213,8 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
     if config.env == "point":
         raise ValueError("the point task has no MuJoCo model to render")
     max_steps = max_steps or config.episode_length
+    if out:  # before minutes of restoring and simulating
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     _, env, sac, sac_state, info = load_run(run_dir, dataclasses.replace(config, episode_length=max_steps), policy, log)
     step, env_steps = info["chunk"], info["env_steps"]
     traj = rollout(env, sac, sac_state, episodes, max_steps, seed)

@@ -52,9 +52,9 @@ class RunLog:
         rows = []
         if keep_chunks is not None:
             rows = [r for r in read_jsonl(self.metrics_path) if r["chunk"] <= keep_chunks]
-            _rewrite(self.metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
+            rewrite(self.metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
             episodes = _read_episodes(self.episodes_path)[:keep_episodes]
-            _rewrite(self.episodes_path, _episodes_text(episodes))
+            rewrite(self.episodes_path, _episodes_text(episodes))
         new_episode_file = not os.path.exists(self.episodes_path)
         self._metrics = open(self.metrics_path, "a")
         self._episodes = open(self.episodes_path, "a", newline="")
@@ -108,7 +108,8 @@ def _episodes_text(rows) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _rewrite(path: str, text: str) -> None:
+def rewrite(path: str, text: str) -> None:
+    """Replace the file at `path` with `text` whole: a kill or a full disk leaves the old file."""
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         f.write(text)

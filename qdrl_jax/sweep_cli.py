@@ -305,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "program. Vmappable fields (" + ", ".join(VMAPPABLE) + ") take comma lists; their "
                     "cartesian product is the grid. Other flags are those of qdrl-train.",
     )
-    add_config_flags(parser, lists=VMAPPABLE)
+    add_config_flags(parser, lists=VMAPPABLE, out_default="runs/sweep-<env>-<kind>-<time>")
     parser.add_argument("--seeds", default="5", help="number of seeds (from --seed on) or a comma list (default: 5)")
     parser.add_argument("--segment-chunks", type=int, default=None,
                         help="chunks per compiled call; the host logs between calls (default: --eval-every, "

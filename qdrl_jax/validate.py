@@ -33,8 +33,9 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
         raise ConfigError(f"--eval-every must be positive (or 0: only at the end), got {config.eval_every}")
     if config.n_qubits < 0:
         raise ConfigError(f"--n-qubits must be positive (or 0 for the default), got {config.n_qubits}")
-    if config.n_qubits and config.qubits_per_obs:
-        raise ConfigError(f"--qubits-per-obs sets the qubits to one per observation; drop --n-qubits {config.n_qubits}")
+    if config.n_qubits and config.qubits_per_obs and not config.quantum_critic:  # else it sets the critics'
+        raise ConfigError(f"--qubits-per-obs sets the actor's qubits to one per observation; drop --n-qubits "
+                          f"{config.n_qubits} (it would set only quantum critics')")
     for name in ("batch_size", "num_envs", "learning_starts"):
         if getattr(config, name) > config.buffer_size:
             raise ConfigError(f"--{name.replace('_', '-')} {getattr(config, name)} is larger than the replay buffer "

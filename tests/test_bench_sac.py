@@ -50,9 +50,9 @@ def test_eval_mode_times_the_clis_evaluation_program():
     cli_program = jax.jit(train.make_train(config).evaluate_policy, compiler_options=cuda_graphs.compiler_options())
     assert fn.lower(*programs["evaluation"][1]).as_text() == cli_program.lower(like, key).as_text()
     policy, (state, obs) = programs["policy"]
-    expected = obs
+    expected, sac = obs, train.make_train(config).sac
     for _ in range(config.episode_length):  # each trip's action fed into the next trip's observation
-        action = train.make_train(config).sac.deterministic_policy(state, expected, None)
+        action = sac.deterministic_policy(state, expected, None)
         expected = expected.at[:, :action.shape[1]].add(1e-3 * action)
     assert not jnp.array_equal(expected, obs)
     np.testing.assert_allclose(policy(state, obs), expected, rtol=1e-5, atol=1e-7)

@@ -178,8 +178,9 @@ def _contact_states(model, n, seed=0):
 def test_walker_mjx_matches_cpu_mujoco_with_contacts(walker):
     """Tuned MJX (f32) vs converged f64 CPU MuJoCo on the same XML, one env step from a contact state.
 
-    The tolerances are about 10x the one-step differences between solver settings that
-    BENCHMARKS.md's "Env step" section lists (qvel changes by O(10) per step).
+    The tolerances are about 10x the one-step qvel differences between solver settings that
+    BENCHMARKS.md's "Env step" section lists (qvel changes by O(10) per step); qpos moves by
+    qvel * dt, so its tolerance is qvel's times about dt.
     """
     ref = copy.deepcopy(walker.env.sys.mj_model)
     ref.opt.iterations, ref.opt.ls_iterations, ref.opt.tolerance = 200, 200, 1e-12

@@ -82,6 +82,10 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys, monkeypatch):
     assert "comma-separated numbers" in capsys.readouterr().err
     assert export.main([str(tmp_path / "run"), "--obs", "nan,0,0,0"]) == 2
     assert "non-finite" in capsys.readouterr().err
+    (tmp_path / "file").write_text("")
+    assert export.main([str(tmp_path / "run"), "--out", str(tmp_path / "file" / "circuit")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "File exists" in err[0], err
     classical = tmp_path / "classical"
     classical.mkdir()
     (classical / "config.json").write_text(with_env_defaults(Config(), {"env": "point"}).to_json())

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from qdrl_jax import cli, quantum, sweep_cli, train
-from qdrl_jax.checkpoint import Checkpointer
+from qdrl_jax.checkpoint import Checkpointer, policy_info
 from qdrl_jax.config import Config
 from qdrl_jax.runlog import read_jsonl
 from qdrl_jax.train import make_train, with_env_defaults
@@ -143,6 +143,16 @@ def test_unwritable_out_is_refused_before_compiling(main, tmp_path, capsys, monk
     assert main(["--env", "point", "--out", str(tmp_path / "file" / "run")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot write there" in err[0] and "Not a directory" in err[0], err
+    assert main(["--env", "point", "--out", str(tmp_path / "file")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a file; give a directory" in err[0], err
+    assert (tmp_path / "file").read_text() == ""
+
+
+def test_n_qubits_beside_qubits_per_obs_sets_the_critics_or_is_refused():
+    with pytest.raises(ConfigError, match="drop --n-qubits 16"):
+        validate(point(quantum=True, qubits_per_obs=True, n_qubits=16))
+    validate(point(quantum=True, qubits_per_obs=True, quantum_critic=True, n_qubits=16))
 
 
 def test_statevector_memory_estimate_refuses_with_numbers():
@@ -265,12 +275,19 @@ def test_resume_skips_a_damaged_checkpoint_and_equals_an_uninterrupted_run(tmp_p
     drop = {"sps", "wall_s"}
     rows = lambda d: [{k: v for k, v in r.items() if k not in drop} for r in read_jsonl(os.path.join(d, "metrics.jsonl"))]  # noqa: E731
     assert rows(reference) == rows(run_dir)
-    assert open(os.path.join(reference, "episodes.csv")).read() == open(os.path.join(run_dir, "episodes.csv")).read()
+    episodes = lambda d: open(os.path.join(d, "episodes.csv"), "rb").read()  # noqa: E731  (bytes: line endings too)
+    assert episodes(reference) == episodes(run_dir)
     assert tensorboard_steps(run_dir) == tensorboard_steps(reference) == [r["env_steps"] for r in rows(reference)]
-    # Checkpoint 10 damaged, a resume that ends sooner: the best policy, chunk 10's, is no longer the run's.
+    # The 1,500-step run's best, its final evaluation at chunk 7, is not one the 2,100-step schedule
+    # makes: set aside, the best is the uninterrupted run's (chunk 10's, its only evaluation).
+    assert "chunk 7, which this resume does not evaluate again" in out, out
+    assert os.path.exists(os.path.join(run_dir, "policy_best.msgpack.chunk-7.set-aside"))
+    assert policy_info(run_dir, "best") == policy_info(reference, "best") and policy_info(run_dir, "best")["chunk"] == 10
+    assert json.load(open(os.path.join(run_dir, "config.json")))["total_steps"] == 2100  # the budget it trained to
+    # Checkpoint 10 damaged, a resume that ends sooner: chunk 10's best is set aside too.
     damage(os.path.join(run_dir, "checkpoints"), 10)
     assert cli.main(["--resume", "--out", run_dir, "--total-steps", "1500"]) == 0
-    assert "the best policy, from chunk 10, is past" in capsys.readouterr().out
+    assert "chunk 10, which this resume does not evaluate again" in capsys.readouterr().out
     assert not os.path.exists(os.path.join(run_dir, "policy_best.msgpack"))
     summary = json.load(open(os.path.join(run_dir, "summary.json")))
     assert summary["evaluations"] == 0 and summary["best_eval_env_steps"] is None  # none logged up to chunk 9
