@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from hlo import kernel_count  # noqa: E402  (benchmarks/, the script's own folder)
 from qdrl_jax import quantum  # noqa: E402
 from qdrl_jax.circuit_diagram import qnode  # noqa: E402
+from qdrl_jax.flags import Parser, count, output_file, positive_ints  # noqa: E402
 
 warnings.filterwarnings("ignore", message="Explicitly requested dtype")  # PennyLane's complex128 casts
 CONE_METHODS = ("lightcone", "heisenberg", "heisenberg_fused")  # those that hold no full state
@@ -242,18 +243,18 @@ def summary(rows, n):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
-    ap.add_argument("--out", default="bench_out/circuit.json", help="JSON path")
+    ap.add_argument("--out", type=output_file, default="bench_out/circuit.json", help="JSON path")
     ap.add_argument("--no-pennylane", action="store_true")
     ap.add_argument("--sections", default="a,b,c", help="comma list of a, b, c")
-    ap.add_argument("--batches-a", default=None, help="comma list: section a's batch sizes (default 1,32,256,1024)")
-    ap.add_argument("--pennylane-batches", default=None,
+    ap.add_argument("--batches-a", type=positive_ints, default=None, help="comma list: section a's batch sizes (default 1,32,256,1024)")
+    ap.add_argument("--pennylane-batches", type=positive_ints, default=None,
                     help="comma list of section-a batch sizes that also time PennyLane (default: all)")
-    ap.add_argument("--in-program", type=int, default=0, metavar="K",
+    ap.add_argument("--in-program", type=count, default=0, metavar="K",
                     help="time K evaluations unrolled in one compiled program and report the time per "
                          "evaluation (not for PennyLane); default 0: one jitted call per evaluation")
-    ap.add_argument("--cone-ns", default=None,
+    ap.add_argument("--cone-ns", type=positive_ints, default=None,
                     help="comma list: section c's register sizes (default 17,64,244; --quick 8,32)")
     ap.add_argument("--mem-budget", type=float, default=64 * 2**30, help="bytes, if the device does not report it")
     args = ap.parse_args(argv)
@@ -275,11 +276,11 @@ def main(argv=None) -> int:
     n, L = (6, 2) if quick else (17, 2)
     batches_a = [1, 8] if quick else [1, 32, 256, 1024]
     if args.batches_a:
-        batches_a = [int(b) for b in args.batches_a.split(",")]
+        batches_a = args.batches_a
     big_b = 32 if quick else 4096
     cone_ns, cone_bs = ([8, 32], [8, 64]) if quick else ([17, 64, 244], [256, 4096])
     if args.cone_ns:
-        cone_ns = [int(v) for v in args.cone_ns.split(",")]
+        cone_ns = args.cone_ns
 
     dev = jax.devices()[0]
     bw = copy_bandwidth((64 if quick else 1024) << 20)
@@ -293,7 +294,7 @@ def main(argv=None) -> int:
         for B in batches_a:
             pl = have_pl and not (quick and B > 1)  # PennyLane compiles slowly on a CPU
             if args.pennylane_batches:
-                pl = pl and B in {int(b) for b in args.pennylane_batches.split(",")}
+                pl = pl and B in set(args.pennylane_batches)
             for name in ["statevector"] + (["pennylane"] if pl else []) + ["lightcone"] + heis:
                 run_case(rows, "a", name, n, L, B, bw, args)
             jax_pl_failed = any(r["method"] == "pennylane" and r.get("note", "").startswith("failed") for r in rows)

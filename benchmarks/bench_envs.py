@@ -40,6 +40,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import envs  # noqa: E402
+from qdrl_jax.flags import Parser, output_file, positive_int, positive_ints  # noqa: E402
 
 VARIANTS = {
     "xml": dict(mjx_step=True, solver_iterations=4, ls_iterations=50, euler_damping=True),
@@ -115,19 +116,21 @@ def physics_check(variant, num_envs, steps):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="tiny sizes: a CPU smoke run of every part")
-    p.add_argument("--out", default="bench_out/envs.json", help="JSON path")
+    p.add_argument("--out", type=output_file, default="bench_out/envs.json", help="JSON path")
     p.add_argument("--envs", default="walker2d,humanoid", help="throughput part: comma list of envs")
-    p.add_argument("--num-envs", default="128,1024,4096", help="comma list of batch sizes")
-    p.add_argument("--steps", type=int, default=200, help="scan length K")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--num-envs", type=positive_ints, default="128,1024,4096", help="comma list of batch sizes")
+    p.add_argument("--steps", type=positive_int, default=200, help="scan length K")
+    p.add_argument("--repeats", type=positive_int, default=3)
     p.add_argument("--parts", default="throughput,step,physics")
     p.add_argument("--variants", help="comma list of walker2d variants for the step part (default: "
                                       f"{','.join(TIMED)}) and the physics part (default: all): {', '.join(VARIANTS)}")
     args = p.parse_args(argv)
     names = args.envs.split(",")
-    counts = [int(n) for n in args.num_envs.split(",")]
+    if set(names) - set(envs.ENVS):
+        p.error(f"--envs takes a comma list of {', '.join(envs.ENVS)}")
+    counts = args.num_envs
     steps, repeats, phys = args.steps, args.repeats, (256, 200)
     timed, checked = TIMED, tuple(VARIANTS)
     if args.variants:

@@ -44,10 +44,11 @@ from hlo import entry_ops, kernel_count  # noqa: E402  (benchmarks/, the script'
 from qdrl_jax import cuda_graphs, envs, replay  # noqa: E402
 from qdrl_jax.compile_cache import compile_all  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
+from qdrl_jax.flags import Parser, output_file, positive_int  # noqa: E402
 from qdrl_jax.precision import use_training_precision  # noqa: E402
 from qdrl_jax.runlog import Phases  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
-from qdrl_jax.validate import validate  # noqa: E402
+from qdrl_jax.validate import ConfigError, validate  # noqa: E402
 
 # brax's training-notebook SAC settings (issue 4), shared by both trainers.
 BRAX_CONFIG = dict(num_envs=128, batch_size=128, updates_per_step=32, actor_lr=6e-4, critic_lr=6e-4,
@@ -152,7 +153,7 @@ def speedups(result: dict, theirs: dict) -> dict:
 
 
 def mode_brax(args) -> dict:
-    config = brax_mode_config(args.steps, json.loads(args.overrides))
+    config = brax_mode_config(args.steps, dict(args.overrides))
     validate(config)  # the CLI's checks, before any training
     result = {"brax": None, "config": BRAX_CONFIG, "ours_config": dataclasses.asdict(config)}
     if args.baseline:  # the product's defaults first, so the overrides' gain is measured on this card too
@@ -238,7 +239,7 @@ def eval_parts(kind: str, overrides: dict) -> dict:
 
 
 def mode_eval(args) -> dict:
-    overrides, kinds = json.loads(args.overrides), kind_list(args.kinds)
+    overrides, kinds = dict(args.overrides), kind_list(args.kinds)
     rows = []
     for kind in kinds:  # saved per kind, so a time limit keeps the first
         rows.append(eval_parts(kind, overrides))
@@ -256,7 +257,7 @@ def mode_eval(args) -> dict:
 
 def mode_quantum(args) -> dict:
     overrides = {"env": "walker2d", "quantum": True, "total_steps": args.steps, "eval_episodes": 16,
-                 **json.loads(args.overrides)}
+                 **dict(args.overrides)}
     config = with_env_defaults(Config(), overrides)
     validate(config)
     result = train_ours(config, args.steps // args.evals, seconds=args.seconds)
@@ -346,7 +347,7 @@ def profile_kind(kind: str, overrides: dict) -> dict:
 
 
 def mode_profile(args) -> dict:
-    overrides, kinds = json.loads(args.overrides), kind_list(args.kinds)
+    overrides, kinds = dict(args.overrides), kind_list(args.kinds)
     rows = []
     for kind in kinds:  # printed and saved per kind, so a time limit keeps the first
         rows.append(profile_kind(kind, overrides))
@@ -370,13 +371,34 @@ def kind_list(kinds: str) -> list[str]:
     return [k for k in kinds.split(",") if k]
 
 
+def _overrides(text: str) -> dict:
+    """--overrides: a JSON object of Config fields."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"not JSON ({err.msg})") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError("give a JSON object of Config fields, e.g. '{\"batch_size\": 256}'")
+    unknown = sorted(set(value) - {f.name for f in dataclasses.fields(Config)})
+    if unknown:
+        raise argparse.ArgumentTypeError(f"no Config field {', '.join(unknown)}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    value = float(text)
+    if not value > 0:  # nan too; inf is no budget
+        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("mode", choices=["brax", "quantum", "profile", "eval"])
-    parser.add_argument("--steps", type=int, default=1_000_000, help="env steps to train (brax, quantum)")
-    parser.add_argument("--evals", type=int, default=10, help="evaluations over the run (brax, quantum)")
-    parser.add_argument("--seconds", type=float, default=float("inf"), help="training-time budget (quantum)")
-    parser.add_argument("--overrides", default="{}", help="JSON dict of Config overrides for our trainer")
+    parser.add_argument("--steps", type=positive_int, default=1_000_000, help="env steps to train (brax, quantum)")
+    parser.add_argument("--evals", type=positive_int, default=10, help="evaluations over the run (brax, quantum)")
+    parser.add_argument("--seconds", type=_seconds, default=float("inf"), help="training-time budget (quantum)")
+    parser.add_argument("--overrides", type=_overrides, default={}, help="JSON dict of Config overrides for our trainer")
     parser.add_argument("--baseline", action="store_true",
                         help="brax mode: also train ours at the product's defaults first (no --overrides), "
                              "for both ratios from one command")
@@ -384,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"profile: comma list of {', '.join(KINDS)} (shots: 1000; depolarizing: 1e-3 per gate; "
                              "parameter-shift: 1000 shots, gradients by the shift rule); eval: of "
                              f"{', '.join(EVAL_KINDS)} (quantum-xla: the circuit as XLA ops, not the Pallas kernel)")
-    parser.add_argument("--out", default="bench_out/sac.json", help="JSON path")
+    parser.add_argument("--out", type=output_file, default="bench_out/sac.json", help="JSON path")
     return parser
 
 
@@ -398,7 +420,11 @@ def main(argv=None) -> int:
         parser.error(f"{args.mode}: --kinds takes a comma list of {', '.join(known)}")
     use_training_precision()  # the float32 matmul precision qdrl-train runs at
     modes = {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile, "eval": mode_eval}
-    write_json(args, modes[args.mode](args))
+    try:
+        result = modes[args.mode](args)
+    except ConfigError as err:  # each mode validates its configs before training
+        parser.error(str(err))
+    write_json(args, result)
     print(f"wrote {args.out}")
     return 0
 

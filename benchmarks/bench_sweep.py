@@ -13,7 +13,6 @@ and writes JSON to --out (default bench_out/sweep-<env>-<kind>.json).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -27,9 +26,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import cuda_graphs, sweep  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
+from qdrl_jax.flags import Parser, output_file, positive_int  # noqa: E402
 from qdrl_jax.precision import use_training_precision  # noqa: E402
 from qdrl_jax.sac import default_hparams  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
+from qdrl_jax.validate import ConfigError, validate  # noqa: E402
 
 
 def bench_sweep(config: Config, seeds: list[int], chunks: int, reps: int) -> dict:
@@ -85,16 +86,18 @@ def _result(mode, config, members, chunks, seconds, compile_s, init_s) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--env", default="walker2d")
     parser.add_argument("--quantum", action="store_true")
-    parser.add_argument("--seeds", type=int, default=8)
-    parser.add_argument("--chunks", type=int, default=4, help="chunks per timed segment")
-    parser.add_argument("--reps", type=int, default=3, help="timed segments per side (after one warm-up)")
-    parser.add_argument("--num-envs", type=int, default=None)
-    parser.add_argument("--buffer-size", type=int, default=None, help="replay capacity per member")
-    parser.add_argument("--quick", action="store_true", help="point task, short: a CPU smoke test")
-    parser.add_argument("--out", default=None, help="JSON path (default bench_out/sweep-<env>-<kind>.json)")
+    parser.add_argument("--seeds", type=positive_int, default=8)
+    parser.add_argument("--chunks", type=positive_int, default=4, help="chunks per timed segment")
+    parser.add_argument("--reps", type=positive_int, default=3, help="timed segments per side (after one warm-up)")
+    parser.add_argument("--num-envs", type=positive_int, default=None)
+    parser.add_argument("--buffer-size", type=positive_int, default=None, help="replay capacity per member")
+    parser.add_argument("--quick", action="store_true", help="point task, 2 chunks, 1 timed segment: a CPU smoke test "
+                                                                "(in place of --env, --chunks and --reps)")
+    parser.add_argument("--out", type=output_file, default=None,
+                        help="JSON path (default bench_out/sweep-<env>-<kind>.json)")
     args = parser.parse_args(argv)
     use_training_precision()  # the float32 matmul precision qdrl-sweep runs at
     overrides = {"env": "point" if args.quick else args.env, "quantum": args.quantum}
@@ -103,16 +106,19 @@ def main(argv=None) -> int:
     for key in ("num_envs", "buffer_size"):
         if getattr(args, key) is not None:
             overrides[key] = getattr(args, key)
-    config = with_env_defaults(Config(), overrides)
-    # Enough budget for the timed and warm-up segments (the schedule only sizes the run).
-    per_chunk = config.steps_per_chunk * config.num_envs
-    config = dataclasses.replace(config, total_steps=config.learning_starts + (args.reps + 1) * args.chunks * per_chunk)
+    try:
+        config = with_env_defaults(Config(), overrides)
+        # Enough budget for the timed and warm-up segments (the schedule only sizes the run).
+        per_chunk = config.steps_per_chunk * config.num_envs
+        config = dataclasses.replace(config, total_steps=config.learning_starts + (args.reps + 1) * args.chunks * per_chunk)
+        validate(config)
+    except (ConfigError, ValueError) as err:
+        parser.error(str(err))
     seeds = list(range(args.seeds))
     device = jax.devices()[0].device_kind
     print(f"{config.env} {config.kind}, {args.seeds} seeds, {config.num_envs} envs x {config.steps_per_chunk} steps "
           f"x {config.updates_per_step} updates per chunk, batch {config.batch_size}, on {device}", flush=True)
-    out = args.out or os.path.join("bench_out", f"sweep-{config.env}-{config.kind}.json")
-    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    out = args.out or output_file(os.path.join("bench_out", f"sweep-{config.env}-{config.kind}.json"))
     print(f"\n{'mode':<24} {'members':>7} {'env steps':>11} {'train s':>8} {'sps total':>11} {'sps/member':>11} "
           f"{'compile s':>9} {'init s':>7}", flush=True)
     results, speedup = [], None

@@ -15,7 +15,6 @@ gymnasium_eval.json into the run directory, which experiments/report.py picks up
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -26,20 +25,31 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from qdrl_jax.flags import add_policy_flag  # noqa: E402
+from qdrl_jax.flags import Parser, add_policy_flag, count, positive_int  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
 
+class Refused(Exception):
+    """Input this script cannot evaluate: one line on stderr, exit code 2."""
+
+
+def check_run(run_dir: str) -> None:
+    """A walker2d run, or Refused; before anything is restored or printed."""
+    if not os.path.exists(os.path.join(run_dir, "config.json")):
+        raise Refused(f"{run_dir} holds no run (no config.json)")
+    env = load_config(run_dir).env
+    if env != "walker2d":
+        raise Refused(f"{run_dir}: env {env!r}; Gymnasium evaluation is for walker2d runs only")
+
+
 def restore(run_dir: str, which: str = "best"):
     """The run's `which` policy (trained.load_run's TrainedRun), for a walker2d run."""
-    config = load_config(run_dir)
-    if config.env != "walker2d":
-        raise SystemExit(f"{run_dir}: env {config.env!r}; Gymnasium evaluation is for walker2d runs only")
+    check_run(run_dir)
     try:
-        return load_run(run_dir, config, which, log=print)
+        return load_run(run_dir, load_config(run_dir), which, log=print)
     except FileNotFoundError as err:
-        raise SystemExit(f"{err}: nothing to evaluate") from None
+        raise Refused(f"{err}: nothing to evaluate") from None
 
 
 def gymnasium_returns(run, episodes: int, seed: int) -> list[dict]:
@@ -97,10 +107,10 @@ def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int, whic
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(description=__doc__.split("\n\n")[0])
     parser.add_argument("path", help="run directory, sweep member directory, or sweep directory (all members)")
-    parser.add_argument("--episodes", type=int, default=10, help="Gymnasium episodes (default: 10)")
-    parser.add_argument("--mjx-episodes", type=int, default=None,
+    parser.add_argument("--episodes", type=positive_int, default=10, help="Gymnasium episodes (default: 10)")
+    parser.add_argument("--mjx-episodes", type=count, default=None,
                         help="fresh MJX evaluation episodes (default: --episodes; 0 to skip and use the logged one)")
     parser.add_argument("--seed", type=int, default=0, help="Gymnasium reset seeds are seed, seed+1, ...")
     add_policy_flag(parser)
@@ -108,13 +118,20 @@ def main(argv=None) -> int:
     members = os.path.join(args.path, "members")
     run_dirs = [os.path.join(members, d) for d in sorted(os.listdir(members))] if os.path.isdir(members) else [args.path]
     mjx_episodes = args.episodes if args.mjx_episodes is None else args.mjx_episodes
-    print(f"{'run':<48} {'Gymnasium return':>18} {'MJX return':>12} {'logged MJX eval':>16}")
-    for run_dir in run_dirs:
-        r = evaluate_run(run_dir, args.episodes, mjx_episodes, args.seed, args.policy)
-        mjx = f"{r['mjx_return_mean']:.1f}" if "mjx_return_mean" in r else "n/a"
-        logged = "n/a" if r["logged_eval_return"] is None else f"{r['logged_eval_return']:.1f}"
-        print(f"{run_dir[-48:]:<48} {r['gymnasium_return_mean']:>9.1f} ± {r['gymnasium_return_std']:<6.1f} "
-              f"{mjx:>12} {logged:>16}", flush=True)
+    try:
+        for run_dir in run_dirs:
+            check_run(run_dir)
+        print(f"{'run':<48} {'Gymnasium return':>18} {'MJX return':>12} {'logged MJX eval':>16}")
+        for run_dir in run_dirs:
+            r = evaluate_run(run_dir, args.episodes, mjx_episodes, args.seed, args.policy)
+            mjx = f"{r['mjx_return_mean']:.1f}" if "mjx_return_mean" in r else "n/a"
+            logged = "n/a" if r["logged_eval_return"] is None else f"{r['logged_eval_return']:.1f}"
+            name = run_dir if len(run_dir) <= 48 else "..." + run_dir[-45:]
+            print(f"{name:<48} {r['gymnasium_return_mean']:>9.1f} ± {r['gymnasium_return_std']:<6.1f} "
+                  f"{mjx:>12} {logged:>16}", flush=True)
+    except Refused as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -27,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from qdrl_jax import compile_cache  # noqa: E402
 from qdrl_jax.cli import UsageError, writable_dir  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
-from qdrl_jax.flags import add_policy_flag  # noqa: E402
+from qdrl_jax.flags import Parser, add_policy_flag, positive_int  # noqa: E402
 from qdrl_jax.runlog import json_safe  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
@@ -134,19 +134,17 @@ def heat_map(result: dict, path: str) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run_dir", help="a quantum run directory or sweep member (config.json, its policy files)")
     parser.add_argument("--shots", type=lambda t: _numbers(t, int), default=[0, 10_000, 1_000, 100],
                         help="comma list of shots per expectation, 0 for exact (default: 0,10000,1000,100)")
     parser.add_argument("--depolarizing", type=lambda t: _numbers(t, float), default=[0.0, 1e-3, 1e-2],
                         help="comma list of depolarizing probabilities per gate (default: 0,0.001,0.01)")
-    parser.add_argument("--episodes", type=int, default=16, help="evaluation episodes per grid point (default: 16)")
+    parser.add_argument("--episodes", type=positive_int, default=16, help="evaluation episodes per grid point (default: 16)")
     parser.add_argument("--seed", type=int, default=0, help="the episodes' initial states and the shots' key")
     parser.add_argument("--out", default=None, help="where to write hardware_eval.json and .png (default: the run)")
     add_policy_flag(parser)
     args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error("--episodes must be at least 1")
     if not os.path.exists(os.path.join(args.run_dir, "config.json")):
         parser.error(f"{args.run_dir} holds no config.json: not a run directory")
     out = args.out or args.run_dir

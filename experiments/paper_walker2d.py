@@ -3,8 +3,8 @@
   python experiments/paper_walker2d.py                                 # 1M steps, 5 seeds per method
   python experiments/paper_walker2d.py --steps 200000 --seeds 3 --name walker2d-short
   python experiments/paper_walker2d.py --methods quantum -- --circuit-lr 1e-2   # extra sweep flags after --
-  python experiments/paper_walker2d.py --report-only --name walker2d
-  python experiments/paper_walker2d.py --report-only --gifs --name walker2d    # render the GIFs here
+  python experiments/paper_walker2d.py --report-only --name walker2d-1m     # the committed study's report
+  python experiments/paper_walker2d.py --report-only --gifs --name walker2d-1m    # render the GIFs here
 
 Each method is one `python -m qdrl_jax.sweep` program (all seeds vmapped), trained for the same
 env-step budget with the same SAC settings; only the actor differs (the paper's 17-qubit,
@@ -19,7 +19,6 @@ experiments/results/<name>/ (GIFs named <method>.gif placed there are embedded).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shlex
@@ -31,9 +30,35 @@ sys.path[:0] = [ROOT, HERE]
 
 # Each method is one sweep: its name (the results' raw/<name>/ and the report's label) and flags.
 METHODS = {"classical": ["--no-quantum"], "quantum": ["--quantum"]}
-# --quick: a CPU smoke test of the whole pipeline (minutes, mostly compilation), not an experiment.
+# --quick: a CPU smoke test of the whole pipeline (minutes, mostly compilation), not an experiment:
+# these sweep flags, and QUICK_BUDGET where --steps and --seeds are not given.
 QUICK = ["--num-envs", "4", "--batch-size", "16", "--updates-per-step", "1", "--learning-starts", "64",
          "--buffer-size", "1024", "--steps-per-chunk", "8", "--hidden", "32,32", "--episode-length", "50"]
+QUICK_BUDGET = {"steps": 600, "seeds": 2}
+
+
+class Refused(Exception):
+    """Bad input: one line on stderr, exit code 2, before any directory is made."""
+
+
+def check_args(args, methods: dict) -> list[str]:
+    """The chosen methods, or Refused."""
+    if not args.name or args.name in (".", "..") or os.sep in args.name or (os.altsep and os.altsep in args.name):
+        raise Refused(f"--name {args.name!r}: give a directory name under experiments/results/, without a path")
+    chosen = [m for m in args.methods.split(",") if m.strip()]
+    unknown = sorted(set(chosen) - set(methods))
+    if not chosen or unknown:
+        raise Refused(f"--methods {args.methods!r}: choose from {', '.join(methods)}")
+    if len(set(chosen)) < len(chosen):
+        raise Refused(f"--methods {args.methods!r} names a method twice")
+    rel = os.path.join("experiments", "results", args.name)
+    if args.report_only and not os.path.isdir(os.path.join(rel, "raw")):
+        raise Refused(f"--report-only: {rel} holds no study (no raw/); train it first, without --report-only")
+    if not args.report_only:
+        taken = [m for m in chosen if os.path.exists(os.path.join(rel, "raw", m))]
+        if taken:
+            raise Refused(f"{rel} already holds {', '.join(taken)}; choose another --name, or --report-only")
+    return chosen
 
 
 def sweep_argv(env: str, flags: list[str], args, extra: list[str], out: str) -> list[str]:
@@ -47,19 +72,24 @@ def sweep_argv(env: str, flags: list[str], args, extra: list[str], out: str) -> 
 
 def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_steps: int = 1_000_000,
               methods: dict[str, list[str]] = METHODS, name: str | None = None,
-              title: str = "classical vs quantum SAC", report_args: tuple = ()) -> int:
+              title: str = "classical vs quantum SAC", report_args: tuple = (), description: str | None = None) -> int:
+    from qdrl_jax.flags import Parser, count, positive_int
+
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     argv = argv[:argv.index("--")] if "--" in argv else argv
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("Walker2d", env))
+    parser = Parser(description=description or __doc__.split("\n\n")[0].replace("Walker2d", env))
     parser.add_argument("--name", default=name or env, help=f"results/<name> directory (default: {name or env})")
-    parser.add_argument("--steps", type=int, default=default_steps,
-                        help=f"env steps per seed, summed over envs (default: {default_steps:,})")
-    parser.add_argument("--seeds", type=int, default=5, help="seeds per method (default: 5)")
-    parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--eval-every", type=int, default=12, help="chunks between deterministic evaluations")
-    parser.add_argument("--eval-episodes", type=int, default=8)
-    parser.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed (default: env's)")
+    parser.add_argument("--steps", type=positive_int, default=None,
+                        help=f"env steps per seed, summed over envs (default: {default_steps:,}; "
+                             f"with --quick {QUICK_BUDGET['steps']:,})")
+    parser.add_argument("--seeds", type=positive_int, default=None,
+                        help=f"seeds per method (default: 5; with --quick {QUICK_BUDGET['seeds']})")
+    parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default: 0)")
+    parser.add_argument("--eval-every", type=count, default=12,
+                        help="chunks between deterministic evaluations (default: 12; 0: only at the end)")
+    parser.add_argument("--eval-episodes", type=positive_int, default=8, help="episodes per evaluation (default: 8)")
+    parser.add_argument("--num-envs", type=positive_int, default=None, help="parallel envs per seed (default: env's)")
     parser.add_argument("--methods", default=",".join(methods), help=f"comma list of {', '.join(methods)}")
     parser.add_argument("--report-only", action="store_true", help="only regenerate the report from the logs")
     parser.add_argument("--gifs", action="store_true",
@@ -67,10 +97,15 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
                              "policy.msgpack, e.g. on a machine with OpenGL after training on one without)")
     parser.add_argument("--quick", action="store_true", help="tiny nets, envs and episodes: a CPU smoke test")
     args = parser.parse_args(argv)
-    chosen = [m for m in args.methods.split(",") if m]
-    if set(chosen) - set(methods) or args.seeds < 1:
-        parser.error(f"--methods takes {', '.join(methods)}; --seeds at least 1")
+    for key, value in QUICK_BUDGET.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value if args.quick else {"steps": default_steps, "seeds": 5}[key])
     os.chdir(ROOT)  # paths in the logged commands are relative to the repository root
+    try:
+        chosen = check_args(args, methods)
+    except Refused as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     rel = os.path.join("experiments", "results", args.name)
     os.makedirs(rel, exist_ok=True)
     commands = []
@@ -92,6 +127,12 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
             render_best_seed(rel, method)
     import report
 
+    report_args = list(report_args)
+    if "--baseline" in report_args:  # a study without the baseline's sweep yet is read without it
+        at = report_args.index("--baseline")
+        if not os.path.isdir(os.path.join(rel, "raw", report_args[at + 1])):
+            print(f"note: no {report_args[at + 1]} sweep in {rel} yet: the report has no baseline", flush=True)
+            del report_args[at:at + 2]
     return report.main([rel, "--title", f"{args.name}: {title}", *report_args])
 
 

@@ -18,13 +18,13 @@ circuit's compilation, upload and queue.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax.config import ENVS, Config  # noqa: E402
+from qdrl_jax.flags import Parser, positive_float, positive_int  # noqa: E402
 from qdrl_jax.quantum.parameter_shift import evaluations_per_sample  # noqa: E402
 from qdrl_jax.trained import load_config  # noqa: E402
 
@@ -65,13 +65,12 @@ def table(c: dict, rate: float) -> list[str]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], allow_abbrev=False)
+    parser = Parser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories (config.json) of quantum runs")
-    parser.add_argument("--shots", type=int, default=None, help="shots per circuit (default: the run's --shots)")
-    parser.add_argument("--shot-rate", type=float, default=1e4, help="shots per second of the QPU (default: 1e4)")
+    parser.add_argument("--shots", type=positive_int, default=None, help="shots per circuit (default: the run's --shots)")
+    parser.add_argument("--shot-rate", type=positive_float, default=1e4,
+                        help="shots per second of the QPU (default: 1e4)")
     args = parser.parse_args(argv)
-    if args.shot_rate <= 0 or (args.shots is not None and args.shots <= 0):
-        parser.exit(2, "qpu_cost.py: error: --shots and --shot-rate must be positive\n")
     for run in args.runs:
         try:
             config = load_config(run)

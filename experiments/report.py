@@ -22,7 +22,6 @@ next to the deterministic evaluation on separate envs that training itself never
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -35,7 +34,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import stats  # noqa: E402
-from qdrl_jax.runlog import json_safe  # noqa: E402
+from qdrl_jax.flags import Parser, positive_int  # noqa: E402
+from qdrl_jax.runlog import json_safe, read_jsonl  # noqa: E402
 
 FIGURES = {
     "return_per_episode.png": "Return per training episode",
@@ -77,8 +77,7 @@ def find_runs(paths) -> list[str]:
 def load_run(run_dir: str) -> dict:
     with open(os.path.join(run_dir, "config.json")) as f:
         config = json.load(f)
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        rows = [json.loads(line) for line in f if line.strip()]
+    rows = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
     episodes = {"return": [], "env_steps": [], "length": [], "forward_velocity": []}
     path = os.path.join(run_dir, "episodes.csv")
     if os.path.exists(path):
@@ -498,13 +497,26 @@ def commands_text(paths, out_dir: str, argv) -> list[str]:
 
 
 def write_report(paths, out_dir: str, window: int, argv, title: str | None = None, baseline: str | None = None) -> str:
+    missing = [p for p in paths if not os.path.isdir(p)]
+    if missing:
+        raise Refused(f"{', '.join(missing)}: no such directory")
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise Refused(f"--out {out_dir} is a file; give a directory")
     runs = [load_run(d) for d in find_runs(paths)]
     if not runs:
-        raise SystemExit(f"no runs (directories with config.json and metrics.jsonl) under {', '.join(paths)}")
-    os.makedirs(out_dir, exist_ok=True)
+        raise Refused(f"no runs (directories with config.json and metrics.jsonl) under {', '.join(paths)}")
+    envs = sorted({r["config"].get("env", "?") for r in runs})
+    if len(envs) > 1:
+        raise Refused(f"the runs are of several envs ({', '.join(envs)}); report each env on its own")
     for r in runs:
         r["name"] = os.path.relpath(r["dir"], out_dir)
     groups = group_runs(runs)
+    if baseline is not None and baseline not in groups:
+        raise Refused(f"--baseline {baseline!r} is none of the groups: {', '.join(groups)}")
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as err:
+        raise Refused(f"--out {out_dir}: cannot make it ({err.strerror or err})") from None
     figures = plot_all(groups, out_dir, window)
     table, data = build_tables(groups, baseline)
     env = runs[0]["config"].get("env", "?")
@@ -562,18 +574,26 @@ def gif_caption(gif_path: str, out_dir: str) -> str:
             + (f" (`{info['command']}`)" if info.get("command") else ""))
 
 
+class Refused(Exception):
+    """Input this report cannot be built from: one line on stderr, exit code 2, nothing written."""
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = Parser(description=__doc__.split("\n\n")[0])
     parser.add_argument("paths", nargs="+", help="results, sweep or run directories (searched recursively)")
     parser.add_argument("--out", default=None, help="where to write REPORT.md and figures (default: first path)")
-    parser.add_argument("--window", type=int, default=100, help="episodes in the moving average (default: 100)")
+    parser.add_argument("--window", type=positive_int, default=100, help="episodes in the moving average (default: 100)")
     parser.add_argument("--title", default=None, help="report title")
     parser.add_argument("--baseline", default=None,
                         help="the quantum group the others are read against (e.g. quantum): a design study, or, "
                              "without a classical group, a study of one circuit under shots or noise")
     args = parser.parse_args(argv)
-    path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title, args.baseline)
+    try:
+        path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title, args.baseline)
+    except (Refused, ValueError) as err:  # ValueError: a log that is not JSON (read_jsonl)
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(f"wrote {path}")
     return 0
 

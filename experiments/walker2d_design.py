@@ -6,7 +6,7 @@
 
 Each row is one sweep (its seeds vmapped) that changes one thing from the default circuit (17
 qubits, L = 2 re-uploading layers, CZ ring, <Z_i> readout, linear head), beside the classical
-baseline; `no-entangler` is the no-entanglement control. experiments/report.py then tables each
+baseline; `quantum-no-entangler` is the no-entanglement control. experiments/report.py then tables each
 row against the default circuit and the classical actor, with the share of the gap it closes.
 Same flags as paper_walker2d.py.
 """
@@ -33,4 +33,5 @@ ROWS = {
 
 if __name__ == "__main__":
     raise SystemExit(run_paper("walker2d", script="walker2d_design.py", default_steps=300_000, methods=ROWS,
-                               name="design", title="the quantum actor's circuit", report_args=("--baseline", "quantum")))
+                               name="design", title="the quantum actor's circuit", report_args=("--baseline", "quantum"),
+                               description=__doc__.split("\n\n")[0]))

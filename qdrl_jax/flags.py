@@ -1,9 +1,11 @@
-"""Command-line flags from Config: one flag per field, shared by qdrl-train and qdrl-sweep."""
+"""Command-line flags: one per Config field, shared by qdrl-train and qdrl-sweep, and the parser and
+value types every command and script uses."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import re
 import sys
 
@@ -77,15 +79,57 @@ def _shown(value) -> str:
     return ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
 
-def positive_int(text: str) -> int:
-    """argparse type of a count or a size."""
+def _int_at_least(low: int, what: str):
+    """argparse type of an integer `low` or more."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {value}")
+        return value
+
+    return parse
+
+
+positive_int = _int_at_least(1, "a positive integer")  # a count or a size
+count = _int_at_least(0, "0 or more")  # a count that may be 0
+
+
+def positive_float(text: str) -> float:
+    """argparse type of a rate or a scale: finite and above 0."""
     try:
-        value = int(text)
+        value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {value}")
     return value
+
+
+def output_file(text: str) -> str:
+    """argparse type of a file a script writes when it ends: its directory is made and the path
+    checked now, so that a bad --out is refused before the work, not after it."""
+    directory = os.path.dirname(os.path.abspath(text))
+    try:
+        os.makedirs(directory, exist_ok=True)
+    except OSError as err:
+        raise argparse.ArgumentTypeError(f"cannot make {directory} ({err.strerror or err})") from None
+    if os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"{text} is a directory; give a file path")
+    if not os.access(directory, os.W_OK):
+        raise argparse.ArgumentTypeError(f"cannot write in {directory}")
+    return text
+
+
+def positive_ints(text: str) -> list[int]:
+    """argparse type of a comma list of counts or sizes."""
+    values = _items(text, int, "integers")
+    if min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: each must be a positive integer")
+    return values
 
 
 def _int_tuple(text: str) -> tuple[int, ...]:

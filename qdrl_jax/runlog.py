@@ -37,10 +37,22 @@ def json_safe(obj):
 
 
 def read_jsonl(path: str) -> list[dict]:
+    """A JSONL log's rows; a last line that a kill cut off (no newline after it) is left out."""
     if not os.path.exists(path):
         return []
     with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        lines = f.read().split("\n")
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:
+                break
+            raise ValueError(f"{path}: line {i + 1} is not JSON") from None
+    return rows
 
 
 class RunLog:

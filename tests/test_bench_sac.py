@@ -16,7 +16,6 @@ from qdrl_jax import cuda_graphs, envs, train
 from qdrl_jax.cli import build_parser
 from qdrl_jax.config import Config
 from qdrl_jax.flags import explicit_flags
-from qdrl_jax.validate import ConfigError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
@@ -86,11 +85,25 @@ def test_baseline_runs_the_product_defaults_before_the_overrides(tmp_path, monke
     assert final["brax"]["complete"]
 
 
-def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch):
+def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch, capsys):
     monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
     monkeypatch.setattr(bench_sac, "train_brax", lambda *a, **k: pytest.fail("trained"))
-    with pytest.raises(ConfigError, match="--batch-size"):
+    with pytest.raises(SystemExit) as stop:
         bench_sac.main(["brax", "--overrides", '{"batch_size": 0}'])
+    assert stop.value.code == 2 and "--batch-size must be positive" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--overrides", "{bad"], "not JSON"), (["--overrides", "[1]"], "a JSON object"),
+    (["--overrides", '{"bogus": 1}'], "no Config field bogus"), (["--evals", "0"], "must be a positive integer"),
+    (["--seconds", "nan"], "must be positive"),
+])
+def test_bad_arguments_are_one_line_before_anything_trains(flags, message, capsys, monkeypatch):
+    monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
+    with pytest.raises(SystemExit) as stop:
+        bench_sac.main(["quantum", *flags])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1 and message in err[0], err
 
 
 def test_baseline_is_refused_outside_brax_mode(capsys):

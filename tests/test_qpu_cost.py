@@ -43,8 +43,10 @@ def test_counts_of_the_walker2d_shots_study(tmp_path, capsys):
     ({"shots": 0}, [], "trained on exact expectations: give --shots N"),
     ({"quantum": False}, [], "trains a classical actor"),
     ({"shots": 100, "quantum_critic": True}, [], "trains quantum critics"),
-    ({"shots": 100}, ["--shot-rate", "0"], "must be positive"),
-    ({"shots": 100}, ["--shots", "-5"], "must be positive"),
+    ({"shots": 100}, ["--shot-rate", "0"], "must be a positive finite number"),
+    ({"shots": 100}, ["--shot-rate", "nan"], "must be a positive finite number"),
+    ({"shots": 100}, ["--shot-rate", "inf"], "must be a positive finite number"),
+    ({"shots": 100}, ["--shots", "-5"], "must be a positive integer"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, overrides, args, message):
     write_config(tmp_path / "run", **overrides)

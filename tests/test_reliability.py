@@ -426,3 +426,12 @@ def test_ctrl_c_finishes_chunk_checkpoints_and_exits_130(tmp_path, uninterrupted
     assert _train(["--resume", "--out", run_dir], tmp_path).wait() == 0
     assert_same_state(expected, restore_latest(run_dir, config))
     assert _rows(run_dir) == rows
+
+
+def test_a_log_line_cut_off_by_a_kill_is_left_out_and_a_damaged_one_named(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    path.write_text('{"chunk": 1}\n{"chunk": 2')  # killed inside the second row's write
+    assert read_jsonl(str(path)) == [{"chunk": 1}]
+    path.write_text('{"chunk": 1}\n{"chu\n{"chunk": 3}\n')
+    with pytest.raises(ValueError, match="metrics.jsonl: line 2 is not JSON"):
+        read_jsonl(str(path))

@@ -1,0 +1,75 @@
+"""The experiment scripts refuse bad input as the CLIs do: one line on stderr, exit code 2, and
+nothing written (no results directory made, no report or JSON replaced)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from qdrl_jax.config import Config
+from qdrl_jax.train import with_env_defaults
+
+import experiment_scripts
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RESULTS = os.path.join(ROOT, "experiments", "results")
+
+
+def one_line_exit_2(call, capsys) -> str:
+    try:
+        code = call()
+    except SystemExit as stop:  # argparse's refusals
+        code = stop.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, (code, err)
+    return err[0]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--report-only", "--name", "no-such-study"], "holds no study"),
+    (["--name", ""], "give a directory name"),
+    (["--name", "../elsewhere"], "give a directory name"),
+    (["--methods", ","], "choose from classical, quantum"),
+    (["--methods", "quantum,bogus"], "choose from classical, quantum"),
+    (["--methods", "quantum,quantum"], "names a method twice"),
+    (["--name", "walker2d-1m"], "already holds classical, quantum"),
+    (["--seeds", "0"], "must be a positive integer"),
+    (["--steps", "-5"], "must be a positive integer"),
+    (["--eval-every", "-1"], "must be 0 or more"),
+])
+def test_paper_scripts_refuse_before_making_a_directory(argv, message, capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)  # run_paper works from the repository root
+    monkeypatch.syspath_prepend(experiment_scripts.EXPERIMENTS)  # paper_walker2d imports report from there
+    before = sorted(os.listdir(RESULTS))
+    paper = experiment_scripts.load("paper_walker2d")
+    assert message in one_line_exit_2(lambda: paper.run_paper("walker2d", argv), capsys)
+    assert sorted(os.listdir(RESULTS)) == before
+
+
+def test_report_refuses_what_it_cannot_build(tmp_path, capsys):
+    report = experiment_scripts.load("report")
+    (tmp_path / "file").write_text("x")
+    study = os.path.join(RESULTS, "walker2d-1m")
+    cases = [
+        ([str(tmp_path / "nope")], "no such directory"),
+        ([str(tmp_path)], "no runs"),
+        ([study, "--out", str(tmp_path / "file")], "is a file"),
+        ([study, "--baseline", "nosuch", "--out", str(tmp_path / "r")], "--baseline 'nosuch' is none of the groups"),
+        ([study, os.path.join(RESULTS, "humanoid-1m"), "--out", str(tmp_path / "r")], "several envs"),
+        ([study, "--window", "0"], "must be a positive integer"),
+    ]
+    for argv, message in cases:
+        assert message in one_line_exit_2(lambda: report.main(argv), capsys), argv
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_eval_gymnasium_refuses_runs_it_cannot_evaluate(tmp_path, capsys):
+    script = experiment_scripts.load("eval_gymnasium")
+    (tmp_path / "point").mkdir()
+    (tmp_path / "point" / "config.json").write_text(with_env_defaults(Config(), {"env": "point"}).to_json())
+    assert "holds no run" in one_line_exit_2(lambda: script.main([str(tmp_path / "nope")]), capsys)
+    assert "walker2d runs only" in one_line_exit_2(lambda: script.main([str(tmp_path / "point")]), capsys)
+    assert "must be a positive integer" in one_line_exit_2(
+        lambda: script.main([str(tmp_path / "point"), "--episodes", "0"]), capsys)
+    assert not (tmp_path / "point" / "gymnasium_eval.json").exists()
