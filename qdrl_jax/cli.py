@@ -69,6 +69,11 @@ def param_counts(sac_state) -> dict:
             "critic": networks.count_params(sac_state.critic_params)}
 
 
+def holds_sweep(path: str) -> bool:
+    """Whether `path` is a sweep's directory (qdrl-sweep's sweep.json or members/)."""
+    return any(os.path.exists(os.path.join(path, p)) for p in ("sweep.json", "members"))
+
+
 def writable_dir(path: str, flag: str = "--out") -> None:
     """Create `path` and check that files can be written there, before anything compiles."""
     if os.path.isfile(path):
@@ -140,7 +145,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
     config_path = os.path.join(run_dir, "config.json")
     if not resume and os.path.exists(config_path):
         raise UsageError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
-    if any(os.path.exists(os.path.join(run_dir, p)) for p in ("sweep.json", "members")):
+    if holds_sweep(run_dir):
         raise UsageError(f"{run_dir} holds a sweep; choose another --out (its members/<name> resume as runs)")
     writable_dir(run_dir)
 
@@ -202,15 +207,14 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         runlog = RunLog(run_dir, keep_chunks=start_chunk if resume else None,
                         keep_episodes=episodes_so_far if resume else None)
         counts = param_counts(state.sac)
-        if not resume:
-            with open(config_path, "w") as f:
-                f.write(config.to_json())
-        elif start_chunk < trainer.num_chunks:  # the budget it trains to now; every other key as saved
+        if resume and start_chunk < trainer.num_chunks:  # the budget it trains to now; every other key as saved
             with open(config_path) as f:
                 saved = json.load(f)
             if saved.get("total_steps") != config.total_steps:
                 rewrite(config_path, json.dumps({**saved, "total_steps": config.total_steps}, indent=2, sort_keys=True))
         if not resume:
+            with open(config_path, "w") as f:
+                f.write(config.to_json())
             with open(os.path.join(run_dir, "params.json"), "w") as f:
                 json.dump(counts, f, indent=2)
             if config.quantum:

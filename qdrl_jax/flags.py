@@ -126,10 +126,7 @@ def output_file(text: str) -> str:
 
 def positive_ints(text: str) -> list[int]:
     """argparse type of a comma list of counts or sizes."""
-    values = _items(text, int, "integers")
-    if min(values) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: each must be a positive integer")
-    return values
+    return _items(text, positive_int, "integers")
 
 
 def _int_tuple(text: str) -> tuple[int, ...]:

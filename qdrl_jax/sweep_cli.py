@@ -23,7 +23,7 @@ import numpy as np
 
 from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
-from qdrl_jax.cli import SUMMARY_KEYS, UsageError, chunk_row, circuit_methods, writable_dir
+from qdrl_jax.cli import SUMMARY_KEYS, UsageError, chunk_row, circuit_methods, holds_sweep, writable_dir
 from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.precision import use_training_precision
@@ -85,7 +85,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
     """
     progress = progress or (lambda line: print(line, file=sys.stderr, flush=True))
     out_dir = config.out or os.path.join("runs", f"sweep-{config.env}-{config.kind}-{time.strftime('%Y%m%d-%H%M%S')}")
-    if any(os.path.exists(os.path.join(out_dir, p)) for p in ("sweep.json", "members")):
+    if holds_sweep(out_dir):
         raise SweepError(f"{out_dir} already holds a sweep; choose another --out")
     if os.path.exists(os.path.join(out_dir, "config.json")):
         raise SweepError(f"{out_dir} already holds a qdrl-train run; choose another --out")

@@ -1,6 +1,8 @@
-"""Test-session settings, applied before jax is imported by any test module."""
+"""Test-session settings, applied before jax is imported by any test module, and shared fixtures."""
 
 import os
+
+import pytest
 
 # XLA:CPU at backend optimisation level 0 compiles about twice as fast and computes the same
 # HLO; the suite is dominated by compiling MJX and circuit gradients, not by running them.
@@ -24,3 +26,20 @@ _SLOWEST_FIRST = ("test_train_walker.py", "test_envs.py", "test_reliability.py",
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(_SLOWEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file stays in order
+
+
+@pytest.fixture
+def refusal(capsys):
+    """refusal(call) -> the one stderr line of a command refused with exit code 2, returned by
+    `call` or raised by argparse as SystemExit."""
+
+    def run(call) -> str:
+        try:
+            code = call()
+        except SystemExit as stop:
+            code = stop.code
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, (code, err)
+        return err[0]
+
+    return run

@@ -16,16 +16,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RESULTS = os.path.join(ROOT, "experiments", "results")
 
 
-def one_line_exit_2(call, capsys) -> str:
-    try:
-        code = call()
-    except SystemExit as stop:  # argparse's refusals
-        code = stop.code
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1, (code, err)
-    return err[0]
-
-
 @pytest.mark.parametrize("argv, message", [
     (["--report-only", "--name", "no-such-study"], "holds no study"),
     (["--name", ""], "give a directory name"),
@@ -38,16 +28,16 @@ def one_line_exit_2(call, capsys) -> str:
     (["--steps", "-5"], "must be a positive integer"),
     (["--eval-every", "-1"], "must be 0 or more"),
 ])
-def test_paper_scripts_refuse_before_making_a_directory(argv, message, capsys, monkeypatch):
+def test_paper_scripts_refuse_before_making_a_directory(argv, message, refusal, monkeypatch):
     monkeypatch.chdir(ROOT)  # run_paper works from the repository root
     monkeypatch.syspath_prepend(experiment_scripts.EXPERIMENTS)  # paper_walker2d imports report from there
     before = sorted(os.listdir(RESULTS))
     paper = experiment_scripts.load("paper_walker2d")
-    assert message in one_line_exit_2(lambda: paper.run_paper("walker2d", argv), capsys)
+    assert message in refusal(lambda: paper.run_paper("walker2d", argv))
     assert sorted(os.listdir(RESULTS)) == before
 
 
-def test_report_refuses_what_it_cannot_build(tmp_path, capsys):
+def test_report_refuses_what_it_cannot_build(tmp_path, refusal):
     report = experiment_scripts.load("report")
     (tmp_path / "file").write_text("x")
     study = os.path.join(RESULTS, "walker2d-1m")
@@ -60,16 +50,16 @@ def test_report_refuses_what_it_cannot_build(tmp_path, capsys):
         ([study, "--window", "0"], "must be a positive integer"),
     ]
     for argv, message in cases:
-        assert message in one_line_exit_2(lambda: report.main(argv), capsys), argv
+        assert message in refusal(lambda: report.main(argv)), argv
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
 
 
-def test_eval_gymnasium_refuses_runs_it_cannot_evaluate(tmp_path, capsys):
+def test_eval_gymnasium_refuses_runs_it_cannot_evaluate(tmp_path, refusal):
     script = experiment_scripts.load("eval_gymnasium")
     (tmp_path / "point").mkdir()
     (tmp_path / "point" / "config.json").write_text(with_env_defaults(Config(), {"env": "point"}).to_json())
-    assert "holds no run" in one_line_exit_2(lambda: script.main([str(tmp_path / "nope")]), capsys)
-    assert "walker2d runs only" in one_line_exit_2(lambda: script.main([str(tmp_path / "point")]), capsys)
-    assert "must be a positive integer" in one_line_exit_2(
-        lambda: script.main([str(tmp_path / "point"), "--episodes", "0"]), capsys)
+    assert "holds no run" in refusal(lambda: script.main([str(tmp_path / "nope")]))
+    assert "walker2d runs only" in refusal(lambda: script.main([str(tmp_path / "point")]))
+    assert "must be a positive integer" in refusal(
+        lambda: script.main([str(tmp_path / "point"), "--episodes", "0"]))
     assert not (tmp_path / "point" / "gymnasium_eval.json").exists()

@@ -121,14 +121,9 @@ def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
     (["--actor-lr", "3e-3,3e-3"], "repeats a value"),
     (["--hidden", "64,x"], "is not a comma list of integers"),
 ])
-def test_bad_sweep_flags_are_one_line_and_exit_2(flags, message, tmp_path, capsys):
+def test_bad_sweep_flags_are_one_line_and_exit_2(flags, message, tmp_path, refusal):
     out = tmp_path / "sweep"
-    try:
-        code = sweep_cli.main(["--env", "point", "--out", str(out)] + flags)
-    except SystemExit as stop:  # argparse's refusals
-        code = stop.code
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and message in err[0], err
+    assert message in refusal(lambda: sweep_cli.main(["--env", "point", "--out", str(out)] + flags))
     assert not out.exists()
 
 
