@@ -355,9 +355,9 @@ def comparison(groups: dict, baseline: str | None = None) -> list[str]:
     lines = ["", "### Quantum minus classical (difference of seed means, 95% two-sample bootstrap CI)"]
     tuned = [label for label in quantum if "(" in label]  # configs of one sweep's grid
     if design or len(tuned) > 1:
-        lines += ["", f"{len(groups) - len(classical)} quantum configurations. The best of them on these same seeds overstates what "
-                      "that configuration would do on fresh seeds (it was picked for being high): confirm a pick "
-                      "with new seeds before reading its interval as a result."]
+        lines += ["", f"{len(groups) - len(classical)} quantum configurations. Where they were compared on these same seeds, the best "
+                      "of them overstates what that configuration would do on fresh seeds (it was picked for being "
+                      "high): confirm a pick on new seeds before reading its interval as a result."]
     for c_label, q_label in pairs:
         if len(pairs) > 1:
             lines += ["", f"#### {q_label} − {c_label}"]
@@ -491,7 +491,13 @@ def commands_text(paths, out_dir: str, argv) -> list[str]:
                 cmd = (_read_json(os.path.join(root, "sweep.json")) or {}).get("command")
                 if cmd:
                     cmds.append(shlex.join(cmd))
-    cmds = list(dict.fromkeys(cmds))
+    # A sweep logged as `python -m qdrl_jax.sweep ...` in commands.txt and as `qdrl-sweep ...` in its
+    # sweep.json is one command: keep the first.
+    module = "python -m qdrl_jax.sweep"
+    kept = {}
+    for c in cmds:
+        kept.setdefault("qdrl-sweep" + c[len(module):] if c.startswith(module) else c, c)
+    cmds = list(kept.values())
     cmds.append("python experiments/report.py " + shlex.join(argv))
     return cmds
 

@@ -26,6 +26,7 @@ ROWS = {
     "quantum-L3": ["--quantum", "--n-layers", "3"],  # L >= 3 runs the light cone
     "quantum-L4": ["--quantum", "--n-layers", "4"],
     "quantum-q34": ["--quantum", "--n-qubits", "34"],  # through a linear encoder
+    "quantum-q18": ["--quantum", "--n-qubits", "18"],  # an encoder at about the default's width: its share of q34's gain
     "quantum-no-entangler": ["--quantum", "--entangler", "none"],
     "quantum-zz": ["--quantum", "--readout", "zz"],  # <Z_i> and <Z_i Z_i+1>
     "quantum-critic": ["--quantum", "--quantum-critic"],

@@ -122,7 +122,9 @@ def test_report_regenerates_table_and_figures(tmp_path):
     for seed in range(3):
         truth["classical"].append(write_run(results / "classical" / "members" / f"c0-s{seed}", False, seed, rng))
         truth["quantum"].append(write_run(results / "runs" / f"walker2d-quantum-{seed}", True, seed, rng))
-    (results / "classical" / "sweep.json").write_text(json.dumps({"command": ["python", "-m", "qdrl_jax.sweep", "--seeds", "3"]}))
+    # The paper scripts log each sweep in commands.txt; its sweep.json records it too, as qdrl-sweep.
+    (results / "commands.txt").write_text("python experiments/paper_walker2d.py\npython -m qdrl_jax.sweep --seeds 3\n")
+    (results / "classical" / "sweep.json").write_text(json.dumps({"command": ["qdrl-sweep", "--seeds", "3"]}))
     (results / "quantum.gif").write_bytes(GIF_1X1)
     render_info = {"run": str(results / "runs" / "walker2d-quantum-1"), "env_steps": 4096, "command": "python -m qdrl_jax.render X",
                    "episodes": [{"episode": 0, "return": 123.45, "length": 1000, "forward_velocity": 0.5}]}
@@ -162,7 +164,7 @@ def test_report_regenerates_table_and_figures(tmp_path):
     diff = np.mean([r["avg_return"] for r in truth["quantum"]]) - np.mean([r["avg_return"] for r in truth["classical"]])
     row = next(line for line in text.splitlines() if line.startswith("| average return |"))
     assert f"| {diff:.1f} [" in row and row.endswith("| quantum higher |")  # fixture: ~300 vs ~200 per episode
-    assert "python -m qdrl_jax.sweep --seeds 3" in text
+    assert "python experiments/paper_walker2d.py\npython -m qdrl_jax.sweep --seeds 3\npython experiments/report.py" in text
     assert "quantum.gif" in text and "classical.gif" not in text
     assert ("**quantum**: `runs/walker2d-quantum-1` after 4,096 env steps, deterministic episode return 123.5 "
             "over 1000 steps, +0.50 m/s (`python -m qdrl_jax.render X`)") in text
