@@ -261,7 +261,7 @@ def mode_quantum(args) -> dict:
     config = with_env_defaults(Config(), overrides)
     validate(config)
     result = train_ours(config, args.steps // args.evals, seconds=args.seconds)
-    print(f"\nquantum SAC walker2d ({device_name()}): {result['sps']:,.0f} env steps/s, "
+    print(f"\nquantum SAC {config.env} ({device_name()}): {result['sps']:,.0f} env steps/s, "
           f"final eval return {result['curve'][-1]['eval_return']:.1f} at {result['env_steps']:,} steps")
     return {"quantum": result, "config": dataclasses.asdict(config)}
 
@@ -359,7 +359,8 @@ def mode_profile(args) -> dict:
 def print_profile(rows: list, overrides: dict) -> None:
     keys = list(dict.fromkeys(k for r in rows for k in r if k != "kind"))
     graphs = "concurrent CUDA graphs" if cuda_graphs.compiler_options() else "XLA's defaults"
-    print(f"\nper-part time per env step, walker2d, brax config {json.dumps(overrides) if overrides else ''} "
+    print(f"\nper-part time per env step, {overrides.get('env', 'walker2d')}, brax config "
+          f"{json.dumps(overrides) if overrides else ''} "
           f"({device_name()}, {graphs}), ms; kernels: work-launching ops of XLA's default compile")
     print(f"{'part':<30}" + "".join(f"{r['kind']:>16}" for r in rows))
     for k in keys:
@@ -415,6 +416,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.mode != "brax" and args.baseline:
         parser.error("--baseline applies to brax mode only")
+    if args.mode == "brax" and args.overrides.get("env", "walker2d") != "walker2d":
+        parser.error("brax mode compares walker2d only: brax's SAC trains its own walker2d")
     known = {"profile": KINDS, "eval": EVAL_KINDS}.get(args.mode)
     if known is not None and (not kind_list(args.kinds) or set(kind_list(args.kinds)) - set(known)):
         parser.error(f"{args.mode}: --kinds takes a comma list of {', '.join(known)}")

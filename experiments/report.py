@@ -503,14 +503,21 @@ def commands_text(paths, out_dir: str, argv) -> list[str]:
 
 
 def write_report(paths, out_dir: str, window: int, argv, title: str | None = None, baseline: str | None = None) -> str:
-    missing = [p for p in paths if not os.path.isdir(p)]
-    if missing:
-        raise Refused(f"{', '.join(missing)}: no such directory")
+    for path in paths:
+        if not os.path.isdir(path):
+            raise Refused(f"{path}: " + ("not a directory" if os.path.exists(path) else "no such directory"))
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
         raise Refused(f"--out {out_dir} is a file; give a directory")
     runs = [load_run(d) for d in find_runs(paths)]
     if not runs:
         raise Refused(f"no runs (directories with config.json and metrics.jsonl) under {', '.join(paths)}")
+    empty = [r["dir"] for r in runs if not r["rows"]]  # e.g. a sweep stopped before its first segment ended
+    runs = [r for r in runs if r["rows"]]
+    if not runs:
+        raise Refused(f"no run under {', '.join(paths)} has logged a chunk yet")
+    if empty:
+        print(f"note: left out {len(empty)} run(s) with no logged chunk: "
+              + ", ".join(os.path.relpath(d) for d in empty), file=sys.stderr)
     envs = sorted({r["config"].get("env", "?") for r in runs})
     if len(envs) > 1:
         raise Refused(f"the runs are of several envs ({', '.join(envs)}); report each env on its own")

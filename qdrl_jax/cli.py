@@ -148,6 +148,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
     if holds_sweep(run_dir):
         raise UsageError(f"{run_dir} holds a sweep; choose another --out (its members/<name> resume as runs)")
     writable_dir(run_dir)
+    log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
 
     phases = Phases(sys.stdout if log is print else None)
     with phases("building envs and networks"):
@@ -244,6 +245,10 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         if start_chunk >= trainer.num_chunks:
             log(f"{run_dir} already holds {start_chunk} chunks ({int(state.env_steps):,} env steps), as many as "
                 f"--total-steps {config.total_steps:,} asks or more; pass a larger --total-steps to train on")
+            latest = policy_info(run_dir)
+            if latest is None or latest["chunk"] != start_chunk:  # from a checkpoint a damaged newer one hid
+                save_policy(run_dir, state.sac, int(state.env_steps), start_chunk,
+                            eval_return=summary.get("eval_return", np.nan))
         else:
             progress.update(int(state.env_steps), 0.0, summary.get("avg_return"))
         if stop is not None:
@@ -398,7 +403,7 @@ def main(argv=None) -> int:
             config = with_env_defaults(Config(), overrides)
         validate(config)
         prepare_runtime(args)
-        print(f"float32 matmul precision: {use_training_precision()}")
+        use_training_precision()
         summary = run(config, resume=args.resume, program_cache=not getattr(args, "no_compile_cache", False))
     except (UsageError, ConfigError) as err:
         print(f"error: {err}", file=sys.stderr)

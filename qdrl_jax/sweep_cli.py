@@ -95,6 +95,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         writable_dir(out_dir)
     except UsageError as err:
         raise SweepError(str(err)) from None
+    log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
     if sweep is None:
         try:
             sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
@@ -351,7 +352,7 @@ def main(argv=None) -> int:
         devices = jax.devices()[:args.devices] if args.devices else None
         if devices is not None and len(devices) < args.devices:
             raise SweepError(f"--devices {args.devices}: jax sees {len(devices)} {jax.default_backend()} device(s) here")
-        print(f"float32 matmul precision: {use_training_precision()}")
+        use_training_precision()
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
                   command=["qdrl-sweep", *argv], devices=devices)
     except SweepError as err:

@@ -30,16 +30,17 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture
 def refusal(capsys):
-    """refusal(call) -> the one stderr line of a command refused with exit code 2, returned by
-    `call` or raised by argparse as SystemExit."""
+    """refusal(call) -> the one line of a command refused with exit code 2 (on stderr, nothing on
+    stdout), returned by `call` or raised by argparse as SystemExit."""
 
     def run(call) -> str:
         try:
             code = call()
         except SystemExit as stop:
             code = stop.code
-        err = capsys.readouterr().err.strip().splitlines()
-        assert code == 2 and len(err) == 1, (code, err)
+        captured = capsys.readouterr()
+        err = captured.err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and not captured.out.strip(), (code, err, captured.out)
         return err[0]
 
     return run

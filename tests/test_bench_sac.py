@@ -112,6 +112,11 @@ def test_baseline_is_refused_outside_brax_mode(capsys):
     assert "--baseline applies to brax mode only" in capsys.readouterr().err
 
 
+def test_brax_mode_refuses_another_env(refusal, monkeypatch):
+    monkeypatch.setattr(bench_sac, "train_brax", lambda *a, **k: pytest.fail("trained"))
+    assert "compares walker2d only" in refusal(lambda: bench_sac.main(["brax", "--overrides", '{"env": "humanoid"}']))
+
+
 @pytest.mark.parametrize("mode,kinds", [("profile", "quantum,bogus"), ("eval", "shots"), ("eval", ",")])
 def test_unknown_kinds_are_refused_in_one_line_before_anything_compiles(mode, kinds, capsys, monkeypatch):
     monkeypatch.setattr(bench_sac, "profile_kind", lambda *a: pytest.fail("profiled"))

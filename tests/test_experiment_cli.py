@@ -40,10 +40,14 @@ def test_paper_scripts_refuse_before_making_a_directory(argv, message, refusal, 
 def test_report_refuses_what_it_cannot_build(tmp_path, refusal):
     report = experiment_scripts.load("report")
     (tmp_path / "file").write_text("x")
+    (tmp_path / "stopped" / "members" / "c0-s0").mkdir(parents=True)  # a sweep stopped before any chunk
+    (tmp_path / "stopped" / "members" / "c0-s0" / "config.json").write_text(Config().to_json())
+    (tmp_path / "stopped" / "members" / "c0-s0" / "metrics.jsonl").write_text("")
     study = os.path.join(RESULTS, "walker2d-1m")
     cases = [
         ([str(tmp_path / "nope")], "no such directory"),
-        ([str(tmp_path)], "no runs"),
+        ([str(tmp_path / "file")], "not a directory"),
+        ([str(tmp_path / "stopped")], "has logged a chunk yet"),
         ([study, "--out", str(tmp_path / "file")], "is a file"),
         ([study, "--baseline", "nosuch", "--out", str(tmp_path / "r")], "--baseline 'nosuch' is none of the groups"),
         ([study, os.path.join(RESULTS, "humanoid-1m"), "--out", str(tmp_path / "r")], "several envs"),
@@ -51,7 +55,8 @@ def test_report_refuses_what_it_cannot_build(tmp_path, refusal):
     ]
     for argv, message in cases:
         assert message in refusal(lambda: report.main(argv)), argv
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "stopped"]
+    assert sorted(p.name for p in (tmp_path / "stopped").iterdir()) == ["members"]
 
 
 def test_eval_gymnasium_refuses_runs_it_cannot_evaluate(tmp_path, refusal):

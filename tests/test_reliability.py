@@ -284,6 +284,7 @@ def test_resume_skips_a_damaged_checkpoint_and_equals_an_uninterrupted_run(tmp_p
     assert cli.main(["--resume", "--out", run_dir, "--total-steps", "1500"]) == 0
     assert "chunk 10, which this resume does not evaluate again" in capsys.readouterr().out
     assert not os.path.exists(os.path.join(run_dir, "policy_best.msgpack"))
+    assert policy_info(run_dir)["chunk"] == 9  # the latest policy is the resumed checkpoint's, not chunk 10's
     summary = json.load(open(os.path.join(run_dir, "summary.json")))
     assert summary["evaluations"] == 0 and summary["best_eval_env_steps"] is None  # none logged up to chunk 9
 

@@ -114,7 +114,7 @@ def write_run(run_dir, quantum: bool, seed: int, rng, **overrides) -> dict:
             "velocities": [r["eval_forward_velocity"] for r in rows if "eval_forward_velocity" in r]}
 
 
-def test_report_regenerates_table_and_figures(tmp_path):
+def test_report_regenerates_table_and_figures(tmp_path, capsys):
     rng = np.random.default_rng(0)
     results = tmp_path / "results"
     truth = {"classical": [], "quantum": []}
@@ -125,6 +125,10 @@ def test_report_regenerates_table_and_figures(tmp_path):
     # The paper scripts log each sweep in commands.txt; its sweep.json records it too, as qdrl-sweep.
     (results / "commands.txt").write_text("python experiments/paper_walker2d.py\npython -m qdrl_jax.sweep --seeds 3\n")
     (results / "classical" / "sweep.json").write_text(json.dumps({"command": ["qdrl-sweep", "--seeds", "3"]}))
+    stopped = results / "classical" / "members" / "c0-s9"  # a member whose sweep stopped before its first chunk
+    stopped.mkdir()
+    (stopped / "config.json").write_text(Config(env="walker2d", seed=9).to_json())
+    (stopped / "metrics.jsonl").write_text("")
     (results / "quantum.gif").write_bytes(GIF_1X1)
     render_info = {"run": str(results / "runs" / "walker2d-quantum-1"), "env_steps": 4096, "command": "python -m qdrl_jax.render X",
                    "episodes": [{"episode": 0, "return": 123.45, "length": 1000, "forward_velocity": 0.5}]}
@@ -132,7 +136,9 @@ def test_report_regenerates_table_and_figures(tmp_path):
 
     report = experiment_scripts.load("report")
     assert report.main([str(results), "--window", "5"]) == 0
+    assert "left out 1 run(s) with no logged chunk" in capsys.readouterr().err
     text = (results / "REPORT.md").read_text()
+    assert "c0-s9" not in text
     import matplotlib.image
 
     for name in report.FIGURES:
