@@ -40,6 +40,7 @@ def test_paper_scripts_refuse_before_making_a_directory(argv, message, refusal, 
 def test_report_refuses_what_it_cannot_build(tmp_path, refusal):
     report = experiment_scripts.load("report")
     (tmp_path / "file").write_text("x")
+    (tmp_path / "empty").mkdir()
     (tmp_path / "stopped" / "members" / "c0-s0").mkdir(parents=True)  # a sweep stopped before any chunk
     (tmp_path / "stopped" / "members" / "c0-s0" / "config.json").write_text(Config().to_json())
     (tmp_path / "stopped" / "members" / "c0-s0" / "metrics.jsonl").write_text("")
@@ -47,6 +48,7 @@ def test_report_refuses_what_it_cannot_build(tmp_path, refusal):
     cases = [
         ([str(tmp_path / "nope")], "no such directory"),
         ([str(tmp_path / "file")], "not a directory"),
+        ([str(tmp_path / "empty")], "no runs"),
         ([str(tmp_path / "stopped")], "has logged a chunk yet"),
         ([study, "--out", str(tmp_path / "file")], "is a file"),
         ([study, "--baseline", "nosuch", "--out", str(tmp_path / "r")], "--baseline 'nosuch' is none of the groups"),
@@ -55,7 +57,7 @@ def test_report_refuses_what_it_cannot_build(tmp_path, refusal):
     ]
     for argv, message in cases:
         assert message in refusal(lambda: report.main(argv)), argv
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "stopped"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "file", "stopped"]
     assert sorted(p.name for p in (tmp_path / "stopped").iterdir()) == ["members"]
 
 
