@@ -19,6 +19,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from paper_walker2d import METHODS, run_paper  # noqa: E402
 
+ROWS = {**METHODS, "quantum-244": ["--quantum", "--qubits-per-obs"]}
+
 if __name__ == "__main__":
-    raise SystemExit(run_paper("humanoid", script="paper_humanoid.py",
-                               methods={**METHODS, "quantum-244": ["--quantum", "--qubits-per-obs"]}))
+    raise SystemExit(run_paper("humanoid", script="paper_humanoid.py", methods=ROWS))

@@ -70,3 +70,20 @@ def test_eval_gymnasium_refuses_runs_it_cannot_evaluate(tmp_path, refusal):
     assert "must be a positive integer" in refusal(
         lambda: script.main([str(tmp_path / "point"), "--episodes", "0"]))
     assert not (tmp_path / "point" / "gymnasium_eval.json").exists()
+
+
+def test_every_study_row_is_a_sweep_the_sweep_cli_accepts(tmp_path):
+    """A row whose flags the sweep refuses would cost a GPU call to find out."""
+    import types
+
+    from qdrl_jax import sweep_cli
+    from qdrl_jax.sweep import plan
+
+    paper = experiment_scripts.load("paper_walker2d")
+    args = types.SimpleNamespace(seeds=5, first_seed=100, steps=300_000, eval_every=12, eval_episodes=8,
+                                 num_envs=None, quick=False)
+    for env, script in (("walker2d", "walker2d_design"), ("humanoid", "paper_humanoid")):
+        for name, flags in experiment_scripts.load(script).ROWS.items():
+            argv = paper.sweep_argv(env, flags, args, ["--no-checkpoints"], str(tmp_path / name))
+            config, grid, seeds, _ = sweep_cli.parse_args(argv)
+            assert config.env == env and len(plan(config, grid, seeds)) == 5, name
