@@ -8,7 +8,8 @@
   python benchmarks/bench_sac.py eval --kinds classical,quantum,quantum-xla   # where an evaluation's time goes
 
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
-also the product's walker2d defaults, and compiles as `qdrl-train` does (concurrent CUDA
+also the product's walker2d defaults (--overrides may name another env, but not in brax mode),
+and compiles as `qdrl-train` does (concurrent CUDA
 graphs on a GPU, at its float32 matmul precision). SPS counts env transitions, summed over envs, per second of training;
 compilation, the random prefill and evaluation are excluded. --overrides (a JSON dict of Config
 fields, e.g. '{"mjx_step": true}') apply to our trainer only. brax mode saves its JSON after our

@@ -26,6 +26,7 @@ import csv
 import json
 import math
 import os
+import re
 import shlex
 import sys
 
@@ -486,17 +487,16 @@ def commands_text(paths, out_dir: str, argv) -> list[str]:
         if os.path.exists(path):
             cmds += [c for c in open(path).read().splitlines() if c.strip()]
         for root, dirs, files in os.walk(base):
-            dirs[:] = [d for d in dirs if d not in ("members", "checkpoints", "tb")]
+            dirs[:] = sorted(d for d in dirs if d not in ("members", "checkpoints", "tb"))
             if "sweep.json" in files:
                 cmd = (_read_json(os.path.join(root, "sweep.json")) or {}).get("command")
                 if cmd:
                     cmds.append(shlex.join(cmd))
     # A sweep logged as `python -m qdrl_jax.sweep ...` in commands.txt and as `qdrl-sweep ...` in its
     # sweep.json is one command: keep the first.
-    module = "python -m qdrl_jax.sweep"
     kept = {}
     for c in cmds:
-        kept.setdefault("qdrl-sweep" + c[len(module):] if c.startswith(module) else c, c)
+        kept.setdefault(re.sub(r"^python3? -m qdrl_jax\.sweep(?= |$)", "qdrl-sweep", c), c)
     cmds = list(kept.values())
     cmds.append("python experiments/report.py " + shlex.join(argv))
     return cmds

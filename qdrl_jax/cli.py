@@ -148,18 +148,26 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
     if holds_sweep(run_dir):
         raise UsageError(f"{run_dir} holds a sweep; choose another --out (its members/<name> resume as runs)")
     writable_dir(run_dir)
-    log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
-
-    phases = Phases(sys.stdout if log is print else None)
-    with phases("building envs and networks"):
-        trainer = make_train(config)
-    k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
-    t_start = time.perf_counter()
-    options = cuda_graphs.compiler_options()
     try:
         checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
     except Exception as err:  # noqa: BLE001 - orbax's types, for a path it cannot use
         raise UsageError(f"{run_dir}/checkpoints cannot hold checkpoints ({type(err).__name__}: {err})") from None
+    if resume and not checkpoints.all_steps():  # refused before tracing; one that none restores, after it
+        checkpoints.close(raise_errors=False)
+        raise UsageError(f"--resume: no checkpoint in {checkpoints.directory} to resume from; "
+                         "to start over, train into a new --out")
+    log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
+
+    phases = Phases(sys.stdout if log is print else None)
+    try:
+        with phases("building envs and networks"):
+            trainer = make_train(config)
+    except BaseException:
+        checkpoints.close(raise_errors=False)
+        raise
+    k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
+    t_start = time.perf_counter()
+    options = cuda_graphs.compiler_options()
     runlog = progress = stop = None
     try:  # every exit, refused or not, closes the checkpointer: no orbax thread outlives the run
         # Every program compiles before the first env step, so that what follows is training alone
@@ -242,13 +250,12 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         progress = Progress(planned)
         logged = read_jsonl(runlog.metrics_path)
         summary = logged[-1] if logged else {}
+        if resume and _policy_chunk(run_dir) != start_chunk:  # e.g. a damaged newer checkpoint was skipped
+            save_policy(run_dir, state.sac, int(state.env_steps), start_chunk,
+                        eval_return=summary.get("eval_return", np.nan))
         if start_chunk >= trainer.num_chunks:
             log(f"{run_dir} already holds {start_chunk} chunks ({int(state.env_steps):,} env steps), as many as "
                 f"--total-steps {config.total_steps:,} asks or more; pass a larger --total-steps to train on")
-            latest = policy_info(run_dir)
-            if latest is None or latest["chunk"] != start_chunk:  # from a checkpoint a damaged newer one hid
-                save_policy(run_dir, state.sac, int(state.env_steps), start_chunk,
-                            eval_return=summary.get("eval_return", np.nan))
         else:
             progress.update(int(state.env_steps), 0.0, summary.get("avg_return"))
         if stop is not None:
@@ -321,6 +328,15 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             runlog.close()
         checkpoints.close(raise_errors=False)
     return summary
+
+
+def _policy_chunk(run_dir: str) -> int | None:
+    """The chunk of the run's policy.msgpack; None where it is missing or cannot be read."""
+    try:
+        info = policy_info(run_dir)
+    except Exception:  # noqa: BLE001 - msgpack's errors for a cut-off or foreign file
+        return None
+    return info["chunk"] if info else None
 
 
 def _set_best_aside(run_dir: str, chunk: int, log) -> None:

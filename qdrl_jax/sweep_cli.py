@@ -95,7 +95,6 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         writable_dir(out_dir)
     except UsageError as err:
         raise SweepError(str(err)) from None
-    log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
     if sweep is None:
         try:
             sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
@@ -103,6 +102,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
             if not os.listdir(out_dir):  # refused: leave no empty --out behind
                 os.rmdir(out_dir)
             raise
+    log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
     config = dataclasses.replace(sweep.config, out=out_dir)
     grid = {k: list(dict.fromkeys(m.swept[k] for m in sweep.members)) for k in sweep.members[0].swept}
     seeds = list(dict.fromkeys(m.seed for m in sweep.members))

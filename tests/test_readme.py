@@ -1,6 +1,5 @@
-"""The README's commands are ones the code accepts: its training and sweep lines parse and pass
-the checks that run before anything compiles, its flag table names real flags, and the scripts
-it runs exist."""
+"""The README against the code: its qdrl-train and qdrl-sweep lines parse and pass the checks that
+run before anything compiles, its flag table names real flags, and the scripts it runs exist."""
 
 from __future__ import annotations
 
@@ -16,20 +15,21 @@ from qdrl_jax.train import with_env_defaults
 from qdrl_jax.validate import validate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-README = open(os.path.join(ROOT, "README.md")).read()
-CODE = [line.split("  #")[0].strip() for block in re.findall(r"```\n(.*?)```", README, re.S) for line in block.splitlines()]
+README = open(os.path.join(ROOT, "README.md"), encoding="utf-8").read()
+# Each line of the code blocks as words, its comment dropped.
+CODE = [shlex.split(line, comments=True) for block in re.findall(r"```[^\n]*\n(.*?)```", README, re.S)
+        for line in block.splitlines()]
 
 
 def test_training_and_sweep_lines_pass_the_checks():
-    train = [c for c in CODE if c.startswith("qdrl-train ")]
-    sweeps = [c for c in CODE if c.startswith("qdrl-sweep ")]
+    train = [words[1:] for words in CODE if words[:1] == ["qdrl-train"]]
+    sweeps = [words[1:] for words in CODE if words[:1] == ["qdrl-sweep"]]
     assert len(train) >= 3 and sweeps
-    for line in train:
-        overrides = explicit_flags(cli.build_parser().parse_args(shlex.split(line)[1:]))
-        validate(with_env_defaults(Config(), overrides))
-    for line in sweeps:
-        config, grid, seeds, _ = sweep_cli.parse_args(shlex.split(line)[1:])
-        assert plan(config, grid, seeds), line
+    for argv in train:
+        validate(with_env_defaults(Config(), explicit_flags(cli.build_parser().parse_args(argv))))
+    for argv in sweeps:
+        config, grid, seeds, _ = sweep_cli.parse_args(argv)
+        assert plan(config, grid, seeds), argv
 
 
 def test_the_flag_table_names_qdrl_train_flags():
@@ -40,7 +40,7 @@ def test_the_flag_table_names_qdrl_train_flags():
 
 
 def test_the_scripts_it_runs_exist():
-    scripts = {word for line in CODE for word in line.split() if re.fullmatch(r"(experiments|benchmarks)/\w+\.py", word)}
+    scripts = {word for words in CODE for word in words if re.fullmatch(r"(experiments|benchmarks)/\w+\.py", word)}
     assert len(scripts) >= 8
     for script in scripts:
         assert os.path.isfile(os.path.join(ROOT, script)), script

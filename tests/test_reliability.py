@@ -120,6 +120,7 @@ def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
     (["--actor-lr", "3e-3,,1e-3"], "is not a comma list of numbers"),
     (["--actor-lr", "3e-3,3e-3"], "repeats a value"),
     (["--hidden", "64,x"], "is not a comma list of integers"),
+    (["--eval-every", "2", "--segment-chunks", "4"], "must divide --eval-every 2"),  # refused by make_sweep
 ])
 def test_bad_sweep_flags_are_one_line_and_exit_2(flags, message, tmp_path, refusal):
     out = tmp_path / "sweep"
@@ -195,7 +196,7 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, monkeypatch
     assert [r["chunk"] for r in read_jsonl(os.path.join(config.out, "metrics.jsonl"))] == list(range(1, bad_chunk))
 
 
-def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys):
+def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys, refusal):
     assert cli.main(["--resume", "--out", str(tmp_path / "nothing")]) == 2
     assert "no run to resume" in capsys.readouterr().err
     run_dir = str(tmp_path / "run")
@@ -216,8 +217,7 @@ def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys):
     # resume is refused and the logs stay as they are: a run never starts over in place.
     shutil.rmtree(os.path.join(run_dir, "checkpoints"))
     os.makedirs(os.path.join(run_dir, "checkpoints"))
-    assert cli.main(["--resume", "--out", run_dir]) == 2
-    assert "no checkpoint in" in capsys.readouterr().err
+    assert "no checkpoint in" in refusal(lambda: cli.main(["--resume", "--out", run_dir]))  # before tracing
     assert open(os.path.join(run_dir, "metrics.jsonl")).read() == metrics_before
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         f.write("{}")
@@ -281,6 +281,8 @@ def test_resume_skips_a_damaged_checkpoint_and_equals_an_uninterrupted_run(tmp_p
     assert json.load(open(os.path.join(run_dir, "config.json")))["total_steps"] == 2100  # the budget it trained to
     # Checkpoint 10 damaged, a resume that ends sooner: chunk 10's best is set aside too.
     damage(os.path.join(run_dir, "checkpoints"), 10)
+    with open(os.path.join(run_dir, "policy.msgpack"), "wb") as f:  # and a policy file cut short
+        f.write(b"\x85\xa6policy")
     assert cli.main(["--resume", "--out", run_dir, "--total-steps", "1500"]) == 0
     assert "chunk 10, which this resume does not evaluate again" in capsys.readouterr().out
     assert not os.path.exists(os.path.join(run_dir, "policy_best.msgpack"))
