@@ -152,24 +152,18 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
     except Exception as err:  # noqa: BLE001 - orbax's types, for a path it cannot use
         raise UsageError(f"{run_dir}/checkpoints cannot hold checkpoints ({type(err).__name__}: {err})") from None
-    if resume and not checkpoints.all_steps():  # refused before tracing; one that none restores, after it
-        checkpoints.close(raise_errors=False)
-        raise UsageError(f"--resume: no checkpoint in {checkpoints.directory} to resume from; "
-                         "to start over, train into a new --out")
-    log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
-
-    phases = Phases(sys.stdout if log is print else None)
-    try:
-        with phases("building envs and networks"):
-            trainer = make_train(config)
-    except BaseException:
-        checkpoints.close(raise_errors=False)
-        raise
-    k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
-    t_start = time.perf_counter()
-    options = cuda_graphs.compiler_options()
     runlog = progress = stop = None
     try:  # every exit, refused or not, closes the checkpointer: no orbax thread outlives the run
+        if resume and not checkpoints.all_steps():  # refused before tracing; one that none restores, after it
+            raise UsageError(f"--resume: no checkpoint in {checkpoints.directory} to resume from; "
+                             "to start over, train into a new --out")
+        log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
+        phases = Phases(sys.stdout if log is print else None)
+        with phases("building envs and networks"):
+            trainer = make_train(config)
+        k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
+        t_start = time.perf_counter()
+        options = cuda_graphs.compiler_options()
         # Every program compiles before the first env step, so that what follows is training alone
         # and the progress bar's ETA holds from its first line. Tracing holds the GIL; XLA's
         # compiles do not, and run side by side (or load from the persistent cache). The state's
