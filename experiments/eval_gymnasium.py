@@ -25,22 +25,18 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from qdrl_jax.flags import Parser, add_policy_flag, count, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, add_policy_flag, count, positive_int  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
 
-class Refused(Exception):
-    """Input this script cannot evaluate: one line on stderr, exit code 2."""
-
-
 def check_run(run_dir: str) -> None:
-    """A walker2d run, or Refused; before anything is restored or printed."""
+    """A walker2d run, or UsageError; before anything is restored or printed."""
     if not os.path.exists(os.path.join(run_dir, "config.json")):
-        raise Refused(f"{run_dir} holds no run (no config.json)")
+        raise UsageError(f"{run_dir} holds no run (no config.json)")
     env = load_config(run_dir).env
     if env != "walker2d":
-        raise Refused(f"{run_dir}: env {env!r}; Gymnasium evaluation is for walker2d runs only")
+        raise UsageError(f"{run_dir}: env {env!r}; Gymnasium evaluation is for walker2d runs only")
 
 
 def restore(run_dir: str, which: str = "best"):
@@ -49,7 +45,7 @@ def restore(run_dir: str, which: str = "best"):
     try:
         return load_run(run_dir, load_config(run_dir), which, log=print)
     except FileNotFoundError as err:
-        raise Refused(f"{err}: nothing to evaluate") from None
+        raise UsageError(f"{err}: nothing to evaluate") from None
 
 
 def gymnasium_returns(run, episodes: int, seed: int) -> list[dict]:
@@ -129,7 +125,7 @@ def main(argv=None) -> int:
             name = run_dir if len(run_dir) <= 48 else "..." + run_dir[-45:]
             print(f"{name:<48} {r['gymnasium_return_mean']:>9.1f} ± {r['gymnasium_return_std']:<6.1f} "
                   f"{mjx:>12} {logged:>16}", flush=True)
-    except Refused as err:
+    except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -25,9 +25,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import compile_cache  # noqa: E402
-from qdrl_jax.cli import UsageError, writable_dir  # noqa: E402
+from qdrl_jax.cli import writable_dir  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
-from qdrl_jax.flags import Parser, add_policy_flag, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, add_policy_flag, positive_int  # noqa: E402
 from qdrl_jax.runlog import json_safe  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402

@@ -28,6 +28,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path[:0] = [ROOT, HERE]
 
+from qdrl_jax.flags import UsageError  # noqa: E402
+
 # Each method is one sweep: its name (the results' raw/<name>/ and the report's label) and flags.
 METHODS = {"classical": ["--no-quantum"], "quantum": ["--quantum"]}
 # --quick: a CPU smoke test of the whole pipeline (minutes, mostly compilation), not an experiment:
@@ -37,27 +39,23 @@ QUICK = ["--num-envs", "4", "--batch-size", "16", "--updates-per-step", "1", "--
 QUICK_BUDGET = {"steps": 600, "seeds": 2}
 
 
-class Refused(Exception):
-    """Bad input: one line on stderr, exit code 2, before any directory is made."""
-
-
 def check_args(args, methods: dict) -> list[str]:
-    """The chosen methods, or Refused."""
+    """The chosen methods, or UsageError."""
     if not args.name or args.name in (".", "..") or os.sep in args.name or (os.altsep and os.altsep in args.name):
-        raise Refused(f"--name {args.name!r}: give a directory name under experiments/results/, without a path")
+        raise UsageError(f"--name {args.name!r}: give a directory name under experiments/results/, without a path")
     chosen = [m for m in args.methods.split(",") if m.strip()]
     unknown = sorted(set(chosen) - set(methods))
     if not chosen or unknown:
-        raise Refused(f"--methods {args.methods!r}: choose from {', '.join(methods)}")
+        raise UsageError(f"--methods {args.methods!r}: choose from {', '.join(methods)}")
     if len(set(chosen)) < len(chosen):
-        raise Refused(f"--methods {args.methods!r} names a method twice")
+        raise UsageError(f"--methods {args.methods!r} names a method twice")
     rel = os.path.join("experiments", "results", args.name)
     if args.report_only and not os.path.isdir(os.path.join(rel, "raw")):
-        raise Refused(f"--report-only: {rel} holds no study (no raw/); train it first, without --report-only")
+        raise UsageError(f"--report-only: {rel} holds no study (no raw/); train it first, without --report-only")
     if not args.report_only:
         taken = [m for m in chosen if os.path.exists(os.path.join(rel, "raw", m))]
         if taken:
-            raise Refused(f"{rel} already holds {', '.join(taken)}; choose another --name, or --report-only")
+            raise UsageError(f"{rel} already holds {', '.join(taken)}; choose another --name, or --report-only")
     return chosen
 
 
@@ -103,7 +101,7 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
     os.chdir(ROOT)  # paths in the logged commands are relative to the repository root
     try:
         chosen = check_args(args, methods)
-    except Refused as err:
+    except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     rel = os.path.join("experiments", "results", args.name)

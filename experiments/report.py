@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import stats  # noqa: E402
-from qdrl_jax.flags import Parser, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, positive_int  # noqa: E402
 from qdrl_jax.runlog import json_safe, read_jsonl  # noqa: E402
 
 FIGURES = {
@@ -505,31 +505,31 @@ def commands_text(paths, out_dir: str, argv) -> list[str]:
 def write_report(paths, out_dir: str, window: int, argv, title: str | None = None, baseline: str | None = None) -> str:
     for path in paths:
         if not os.path.isdir(path):
-            raise Refused(f"{path}: " + ("not a directory" if os.path.exists(path) else "no such directory"))
+            raise UsageError(f"{path}: " + ("not a directory" if os.path.exists(path) else "no such directory"))
     if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise Refused(f"--out {out_dir} is a file; give a directory")
+        raise UsageError(f"--out {out_dir} is a file; give a directory")
     runs = [load_run(d) for d in find_runs(paths)]
     if not runs:
-        raise Refused(f"no runs (directories with config.json and metrics.jsonl) under {', '.join(paths)}")
+        raise UsageError(f"no runs (directories with config.json and metrics.jsonl) under {', '.join(paths)}")
     empty = [r["dir"] for r in runs if not r["rows"]]  # e.g. a sweep stopped before its first segment ended
     runs = [r for r in runs if r["rows"]]
     if not runs:
-        raise Refused(f"no run under {', '.join(paths)} has logged a chunk yet")
+        raise UsageError(f"no run under {', '.join(paths)} has logged a chunk yet")
     if empty:
         print(f"note: left out {len(empty)} run(s) with no logged chunk: "
               + ", ".join(os.path.relpath(d) for d in empty), file=sys.stderr)
     envs = sorted({r["config"].get("env", "?") for r in runs})
     if len(envs) > 1:
-        raise Refused(f"the runs are of several envs ({', '.join(envs)}); report each env on its own")
+        raise UsageError(f"the runs are of several envs ({', '.join(envs)}); report each env on its own")
     for r in runs:
         r["name"] = os.path.relpath(r["dir"], out_dir)
     groups = group_runs(runs)
     if baseline is not None and baseline not in groups:
-        raise Refused(f"--baseline {baseline!r} is none of the groups: {', '.join(groups)}")
+        raise UsageError(f"--baseline {baseline!r} is none of the groups: {', '.join(groups)}")
     try:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as err:
-        raise Refused(f"--out {out_dir}: cannot make it ({err.strerror or err})") from None
+        raise UsageError(f"--out {out_dir}: cannot make it ({err.strerror or err})") from None
     figures = plot_all(groups, out_dir, window)
     table, data = build_tables(groups, baseline)
     env = runs[0]["config"].get("env", "?")
@@ -587,10 +587,6 @@ def gif_caption(gif_path: str, out_dir: str) -> str:
             + (f" (`{info['command']}`)" if info.get("command") else ""))
 
 
-class Refused(Exception):
-    """Input this report cannot be built from: one line on stderr, exit code 2, nothing written."""
-
-
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = Parser(description=__doc__.split("\n\n")[0])
@@ -604,7 +600,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title, args.baseline)
-    except (Refused, ValueError) as err:  # ValueError: a log that is not JSON (read_jsonl)
+    except (UsageError, ValueError) as err:  # ValueError: a log that is not JSON (read_jsonl)
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"wrote {path}")

@@ -18,17 +18,14 @@ from qdrl_jax import compile_cache, cuda_graphs, networks
 from qdrl_jax.checkpoint import (POLICY_FILES, CheckpointError, Checkpointer, error_reason, policy_info, policy_of,
                                  save_policy)
 from qdrl_jax.config import Config
-from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
-from qdrl_jax.precision import use_training_precision
+from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags,
+                            prepare_runtime)
+from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_safe, read_jsonl, rewrite
 from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.stats import eval_figures
 from qdrl_jax.train import evaluates, make_train, with_env_defaults
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
-
-
-class UsageError(Exception):
-    """Bad input: reported as one line on stderr with exit code 2."""
 
 
 class NonFiniteError(FloatingPointError):
@@ -109,13 +106,12 @@ def chunk_row(out: dict, chunk: int, episodes_before: int, config: Config) -> tu
 
 
 def restore_newest(checkpoints: Checkpointer, like, log=print):
-    """The newest checkpoint that restores. Those newer than it, which do not, are moved aside
-    as <step>.damaged (never deleted; a resumed run writes those steps anew), each named in one
-    line. Where none restores, nothing is moved and the resume is refused."""
+    """The newest checkpoint that restores, of at least one (run refuses a resume without any before
+    tracing). Those newer than it, which do not, are moved aside as <step>.damaged (never deleted; a
+    resumed run writes those steps anew), each named in one line. Where none restores, nothing is
+    moved and the resume is refused."""
     steps = sorted(checkpoints.all_steps(), reverse=True)
     where = checkpoints.directory
-    if not steps:
-        raise UsageError(f"--resume: no checkpoint in {where} to resume from; to start over, train into a new --out")
     failed = []
     for step in steps:
         try:
@@ -157,7 +153,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         if resume and not checkpoints.all_steps():  # refused before tracing; one that none restores, after it
             raise UsageError(f"--resume: no checkpoint in {checkpoints.directory} to resume from; "
                              "to start over, train into a new --out")
-        log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
+        log(precision_line())
         phases = Phases(sys.stdout if log is print else None)
         with phases("building envs and networks"):
             trainer = make_train(config)

@@ -11,6 +11,10 @@ import sys
 
 from qdrl_jax.config import ENVS, VMAPPABLE, Config
 
+
+class UsageError(Exception):
+    """Bad input: reported as one line on stderr with exit code 2, before anything is written."""
+
 _NEGATIVE_NUMBER = re.compile(r"^-(\d|\.\d|inf$|nan$)", re.IGNORECASE)
 
 

@@ -22,3 +22,8 @@ def use_training_precision() -> str:
     if jax.config.jax_default_matmul_precision is None:
         jax.config.update("jax_default_matmul_precision", "highest")
     return jax.config.jax_default_matmul_precision
+
+
+def precision_line() -> str:
+    """The line a training command prints once its output directory is checked."""
+    return f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}"

@@ -23,10 +23,11 @@ import numpy as np
 
 from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
-from qdrl_jax.cli import SUMMARY_KEYS, UsageError, chunk_row, circuit_methods, holds_sweep, writable_dir
-from qdrl_jax.flags import Parser, add_config_flags, add_runtime_flags, explicit_flags, prepare_runtime
+from qdrl_jax.cli import SUMMARY_KEYS, chunk_row, circuit_methods, holds_sweep, writable_dir
+from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags, positive_int,
+                            prepare_runtime)
 from qdrl_jax.config import VMAPPABLE, Config
-from qdrl_jax.precision import use_training_precision
+from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import RunLog, json_safe
 from qdrl_jax.sac import METRICS
 from qdrl_jax.sweep import Member, Sweep, SweepError, make_sweep, member_slice, plan, shardable_circuits
@@ -102,7 +103,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
             if not os.listdir(out_dir):  # refused: leave no empty --out behind
                 os.rmdir(out_dir)
             raise
-    log(f"float32 matmul precision: {jax.config.jax_default_matmul_precision or 'default'}")
+    log(precision_line())
     config = dataclasses.replace(sweep.config, out=out_dir)
     grid = {k: list(dict.fromkeys(m.swept[k] for m in sweep.members)) for k in sweep.members[0].swept}
     seeds = list(dict.fromkeys(m.seed for m in sweep.members))
@@ -308,10 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_config_flags(parser, lists=VMAPPABLE, out_default="runs/sweep-<env>-<kind>-<time>")
     parser.add_argument("--seeds", default="5", help="number of seeds (from --seed on) or a comma list (default: 5)")
-    parser.add_argument("--segment-chunks", type=int, default=None,
+    parser.add_argument("--segment-chunks", type=positive_int, default=None,
                         help="chunks per compiled call; the host logs between calls (default: --eval-every, "
                              "else about 20 segments per run)")
-    parser.add_argument("--devices", type=int, default=None,
+    parser.add_argument("--devices", type=positive_int, default=None,
                         help="use the first N local devices, members sharded over them (default: all that "
                              "divide the member count)")
     parser.add_argument("--checkpoints", action=argparse.BooleanOptionalAction, default=True,
@@ -338,9 +339,6 @@ def parse_args(argv=None) -> tuple[Config, dict, list[int], argparse.Namespace]:
         raise SweepError(f"--seeds {args.seeds}: give a count or a comma list of integers") from None
     if not seeds:
         raise SweepError(f"--seeds {args.seeds}: give a positive count or a comma list of integers")
-    for flag, value in (("--segment-chunks", args.segment_chunks), ("--devices", args.devices)):
-        if value is not None and value < 1:
-            raise SweepError(f"{flag} must be positive, got {value}")
     return with_env_defaults(Config(), overrides), grid, seeds, args
 
 

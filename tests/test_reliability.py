@@ -114,8 +114,8 @@ def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
 
 @pytest.mark.parametrize("flags, message", [
     (["--seeds", "0"], "--seeds 0: give a positive count"),
-    (["--segment-chunks", "0"], "--segment-chunks must be positive"),
-    (["--devices", "0"], "--devices must be positive"),
+    (["--segment-chunks", "0"], "argument --segment-chunks: must be a positive integer, got 0"),
+    (["--devices", "0"], "argument --devices: must be a positive integer, got 0"),
     (["--devices", "64"], "--devices 64: jax sees"),
     (["--actor-lr", "3e-3,,1e-3"], "is not a comma list of numbers"),
     (["--actor-lr", "3e-3,3e-3"], "repeats a value"),
