@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from qdrl_jax.flags import Parser, UsageError, add_policy_flag, count, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, add_policy_flag, count, positive_int, refuse  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
@@ -126,8 +126,7 @@ def main(argv=None) -> int:
             print(f"{name:<48} {r['gymnasium_return_mean']:>9.1f} ± {r['gymnasium_return_std']:<6.1f} "
                   f"{mjx:>12} {logged:>16}", flush=True)
     except UsageError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, err)
     return 0
 
 

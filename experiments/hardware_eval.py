@@ -27,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from qdrl_jax import compile_cache  # noqa: E402
 from qdrl_jax.cli import writable_dir  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
-from qdrl_jax.flags import Parser, UsageError, add_policy_flag, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, add_policy_flag, positive_int, refuse  # noqa: E402
 from qdrl_jax.runlog import json_safe  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
@@ -146,14 +146,13 @@ def main(argv=None) -> int:
     add_policy_flag(parser)
     args = parser.parse_args(argv)
     if not os.path.exists(os.path.join(args.run_dir, "config.json")):
-        parser.error(f"{args.run_dir} holds no config.json: not a run directory")
+        return refuse(parser.prog, f"{args.run_dir} holds no config.json: not a run directory")
     out = args.out or args.run_dir
     try:
         writable_dir(out)  # before the grid's compiles, not after them
         result = evaluate_grid(args.run_dir, args.shots, args.depolarizing, args.episodes, args.seed, args.policy)
     except (ConfigError, UsageError, FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, err)
     with open(os.path.join(out, "hardware_eval.json"), "w") as f:
         json.dump(json_safe(result), f, indent=2)
     heat_map(result, os.path.join(out, "hardware_eval.png"))

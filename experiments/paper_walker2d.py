@@ -71,7 +71,7 @@ def sweep_argv(env: str, flags: list[str], args, extra: list[str], out: str) -> 
 def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_steps: int = 1_000_000,
               methods: dict[str, list[str]] = METHODS, name: str | None = None,
               title: str = "classical vs quantum SAC", report_args: tuple = (), description: str | None = None) -> int:
-    from qdrl_jax.flags import Parser, count, positive_int
+    from qdrl_jax.flags import Parser, count, positive_int, refuse
 
     argv = list(sys.argv[1:] if argv is None else argv)
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -102,8 +102,7 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
     try:
         chosen = check_args(args, methods)
     except UsageError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, err)
     rel = os.path.join("experiments", "results", args.name)
     os.makedirs(rel, exist_ok=True)
     commands = []

@@ -32,7 +32,7 @@ from qdrl_jax.trained import load_config  # noqa: E402
 def cost(config: Config, shots: int | None = None) -> dict:
     """Circuit executions per part of the run, the env steps they serve and the shots per circuit."""
     from qdrl_jax.sac import resolve_qubits
-    from qdrl_jax.train import evaluates, schedule
+    from qdrl_jax.train import evaluation_count, schedule
 
     prefill, num_chunks = schedule(config)
     acting_steps = num_chunks * config.steps_per_chunk  # vectorised steps after the prefill
@@ -42,8 +42,7 @@ def cost(config: Config, shots: int | None = None) -> dict:
         "acting": acting_steps * config.num_envs,
         "updates: forward": updates * 2 * config.batch_size,
         "updates: parameter-shift gradient": updates * evaluations_per_sample(n, config.n_layers) * config.batch_size,
-        "evaluation (at most)": sum(evaluates(config, c, num_chunks) for c in range(1, num_chunks + 1))
-        * config.eval_episodes * config.episode_length,
+        "evaluation (at most)": evaluation_count(config, num_chunks) * config.eval_episodes * config.episode_length,
     }
     return {"circuits": circuits, "env_steps": (prefill + acting_steps) * config.num_envs, "updates": updates,
             "qubits": n, "shots": config.shots if shots is None else shots,

@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import stats  # noqa: E402
-from qdrl_jax.flags import Parser, UsageError, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, positive_int, refuse  # noqa: E402
 from qdrl_jax.runlog import json_safe, read_jsonl  # noqa: E402
 
 FIGURES = {
@@ -601,8 +601,7 @@ def main(argv=None) -> int:
     try:
         path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title, args.baseline)
     except (UsageError, ValueError) as err:  # ValueError: a log that is not JSON (read_jsonl)
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, err)
     print(f"wrote {path}")
     return 0
 

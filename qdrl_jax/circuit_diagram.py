@@ -11,7 +11,6 @@ against an independent implementation: PennyLane's default.qubit.
 from __future__ import annotations
 
 import os
-import sys
 from typing import NamedTuple
 
 import numpy as np
@@ -287,7 +286,7 @@ def _checkpoint_circuit(directory: str):
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser
+    from qdrl_jax.flags import Parser, refuse
 
     parser = Parser(prog="python -m qdrl_jax.circuit_diagram", description=__doc__.split("\n")[0])
     parser.add_argument("--n-qubits", type=int, default=4)
@@ -300,8 +299,7 @@ def main(argv=None) -> int:
         try:
             n, L, entangler, readout, params = _run_params(args.run)
         except (FileNotFoundError, ValueError) as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
+            return refuse(parser.prog, err)
     else:
         n, L, entangler, readout, params = args.n_qubits, args.n_layers, args.entangler, args.readout, None
     print(describe(n, L, entangler, params, readout, "the run's latest" if args.run else ""), end="")

@@ -18,13 +18,13 @@ from qdrl_jax import compile_cache, cuda_graphs, networks
 from qdrl_jax.checkpoint import (POLICY_FILES, CheckpointError, Checkpointer, error_reason, policy_info, policy_of,
                                  save_policy)
 from qdrl_jax.config import Config
-from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags,
+from qdrl_jax.flags import (Parser, UsageError, refuse, add_config_flags, add_runtime_flags, explicit_flags,
                             prepare_runtime)
 from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_safe, read_jsonl, rewrite
 from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.stats import eval_figures
-from qdrl_jax.train import evaluates, make_train, with_env_defaults
+from qdrl_jax.train import evaluates, evaluation_count, make_train, with_env_defaults
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
 
 
@@ -250,7 +250,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             progress.update(int(state.env_steps), 0.0, summary.get("avg_return"))
         if stop is not None:
             stop.install()
-        evals_left = sum(1 for c in range(start_chunk + 1, trainer.num_chunks + 1) if evaluates(config, c, trainer.num_chunks))
+        evals_left = evaluation_count(config, trainer.num_chunks, after=start_chunk)
         evals_done, eval_s, train_s = 0, 0.0, 0.0
         # The best-evaluated policy is kept on the host and written with each checkpoint, so the
         # policy_best.msgpack on disk never comes from past the run's newest checkpoint.
@@ -398,7 +398,8 @@ def load_for_resume(run_dir: str, overrides: dict) -> Config:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     overrides = explicit_flags(args)
     try:
         if args.resume:
@@ -412,14 +413,11 @@ def main(argv=None) -> int:
         use_training_precision()
         summary = run(config, resume=args.resume, program_cache=not getattr(args, "no_compile_cache", False))
     except (UsageError, ConfigError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, err)
     except NonFiniteError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 3
+        return refuse(parser.prog, err, 3)
     except CheckpointError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+        return refuse(parser.prog, err, 1)
     except Interrupted as err:
         print(f"interrupted: {err}", file=sys.stderr)
         return 130

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -124,7 +123,7 @@ def _x64():
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, prepare_runtime
+    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, prepare_runtime, refuse
 
     parser = Parser(prog="qdrl-export", description=__doc__.split("\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -138,19 +137,16 @@ def main(argv=None) -> int:
     add_runtime_flags(parser)
     args = parser.parse_args(argv)
     if not os.path.exists(os.path.join(args.run_dir, "config.json")):
-        print(f"error: {args.run_dir} holds no run (no config.json)", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, f"{args.run_dir} holds no run (no config.json)")
     try:
         obs = None if args.obs is None else [float(v) for v in args.obs.split(",")]
     except ValueError:
-        print(f"error: --obs {args.obs!r}: give the observation as comma-separated numbers", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, f"--obs {args.obs!r}: give the observation as comma-separated numbers")
     prepare_runtime(args)
     try:
         paths = export_run(args.run_dir, args.format, obs, args.seed, args.policy, args.out)
     except (OSError, ValueError) as err:  # OSError: an --out that cannot be written, or no policy file
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, err)
     print("\n".join(paths))
     return 0
 

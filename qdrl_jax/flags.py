@@ -15,6 +15,12 @@ from qdrl_jax.config import ENVS, VMAPPABLE, Config
 class UsageError(Exception):
     """Bad input: reported as one line on stderr with exit code 2, before anything is written."""
 
+
+def refuse(prog: str, message, code: int = 2) -> int:
+    """Print `message` as the command's one error line, as argparse words its own; return `code`."""
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return code
+
 _NEGATIVE_NUMBER = re.compile(r"^-(\d|\.\d|inf$|nan$)", re.IGNORECASE)
 
 
@@ -37,7 +43,7 @@ class Parser(argparse.ArgumentParser):
         return super().parse_args(joined, namespace)
 
     def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(refuse(self.prog, f"{message} (see --help)"))
 
 
 def field_default(field: dataclasses.Field):

@@ -21,7 +21,6 @@ import importlib
 import json
 import os
 import shlex
-import sys
 import warnings
 
 INSTALL_HINT = ("apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
@@ -268,7 +267,7 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, positive_int, prepare_runtime
+    from qdrl_jax.flags import Parser, add_policy_flag, refuse, add_runtime_flags, positive_int, prepare_runtime
 
     parser = Parser(prog="qdrl-render", description=__doc__.split("\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -287,15 +286,13 @@ def main(argv=None) -> int:
     add_runtime_flags(parser)
     args = parser.parse_args(argv)
     if not os.path.exists(os.path.join(args.run_dir, "config.json")):
-        print(f"error: {args.run_dir} holds no run (no config.json)", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, f"{args.run_dir} holds no run (no config.json)")
     prepare_runtime(args)
     try:
         paths = render_run(args.run_dir, args.episodes, args.out, args.max_steps, args.width, args.height,
                            args.stride, args.gif_downsample, args.seed, args.policy)
     except (GLUnavailable, OSError, ValueError) as err:  # OSError: an --out that cannot be written, or no run
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return refuse(parser.prog, err)
     print("\n".join(paths))
     return 0
 

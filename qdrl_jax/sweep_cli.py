@@ -25,7 +25,7 @@ from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
 from qdrl_jax.cli import SUMMARY_KEYS, chunk_row, circuit_methods, holds_sweep, writable_dir
 from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags, positive_int,
-                            prepare_runtime)
+                            prepare_runtime, refuse)
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import RunLog, json_safe
@@ -33,6 +33,7 @@ from qdrl_jax.sac import METRICS
 from qdrl_jax.sweep import Member, Sweep, SweepError, make_sweep, member_slice, plan, shardable_circuits
 from qdrl_jax.train import evaluates, with_env_defaults
 
+PROG = "qdrl-sweep"
 SUMMARY_METRICS = ("final_eval_return", "best_eval_return", "last3_eval_return", "avg_return", "max_return",
                    "episodes", "forward_velocity")
 
@@ -302,7 +303,7 @@ def _duration(seconds: float) -> str:
 # -- command line -----------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
-        prog="qdrl-sweep",
+        prog=PROG,
         description="Train S seeds x H hyper-parameter settings of classical or quantum SAC as one compiled "
                     "program. Vmappable fields (" + ", ".join(VMAPPABLE) + ") take comma lists; their "
                     "cartesian product is the grid. Other flags are those of qdrl-train.",
@@ -354,6 +355,5 @@ def main(argv=None) -> int:
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
                   command=["qdrl-sweep", *argv], devices=devices)
     except SweepError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return refuse(PROG, err)
     return 0

@@ -84,6 +84,11 @@ def evaluates(config: Config, chunk: int, num_chunks: int) -> bool:
     return chunk == num_chunks or bool(config.eval_every and chunk % config.eval_every == 0)
 
 
+def evaluation_count(config: Config, num_chunks: int, after: int = 0) -> int:
+    """How many evaluations follow the chunks after `after`, to the run's last."""
+    return sum(evaluates(config, c, num_chunks) for c in range(after + 1, num_chunks + 1))
+
+
 def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
     """The trainer of `config`. ``hide_env_loops`` (default: on a GPU where the env step records
     whole) runs the loops over env steps with their length hidden from XLA (cuda_graphs.py)."""

@@ -30,8 +30,8 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture
 def refusal(capsys):
-    """refusal(call) -> the one line of a command refused with exit code 2 (on stderr, nothing on
-    stdout), returned by `call` or raised by argparse as SystemExit."""
+    """refusal(call) -> the one line of a command refused with exit code 2 (on stderr, "PROG: error:
+    ...", nothing on stdout), returned by `call` or raised by argparse as SystemExit."""
 
     def run(call) -> str:
         try:
@@ -41,6 +41,7 @@ def refusal(capsys):
         captured = capsys.readouterr()
         err = captured.err.strip().splitlines()
         assert code == 2 and len(err) == 1 and not captured.out.strip(), (code, err, captured.out)
+        assert ": error: " in err[0] and not err[0].startswith("error"), err[0]
         return err[0]
 
     return run

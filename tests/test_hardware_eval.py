@@ -56,5 +56,5 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, overrides, mes
     write_run(tmp_path / "run", **overrides)
     assert experiment_scripts.load("hardware_eval").main([str(tmp_path / "run"), *args]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and message in err and "\n" not in err
+    assert ": error: " in err and message in err and "\n" not in err
     assert not (tmp_path / "run" / "hardware_eval.json").exists()

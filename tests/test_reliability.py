@@ -86,7 +86,7 @@ def assert_same_state(a, b):
 def test_bad_config_is_one_line_and_exit_2(flags, message, capsys):
     assert cli.main(flags + ["--out", "/nonexistent/never-written"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error:") and message in err[0], err
+    assert len(err) == 1 and err[0].startswith("qdrl-train: error: ") and message in err[0], err
     assert not os.path.exists("/nonexistent/never-written")
 
 
@@ -170,7 +170,7 @@ def test_bad_flag_in_a_real_process_has_no_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "qdrl_jax.train", "--env", "point", "--num-envs", "0"],
                           capture_output=True, text=True, cwd=tmp_path, env=_env(tmp_path))
     assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr and "error: --num-envs must be positive" in proc.stderr
+    assert "Traceback" not in proc.stderr and "qdrl-train: error: --num-envs must be positive" in proc.stderr
 
 
 def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):

@@ -40,6 +40,13 @@ def deterministic_rows(run_dir: str, drop=()):
     return [{k: v for k, v in r.items() if k not in TIMING_KEYS | set(drop)} for r in rows]
 
 
+def test_evaluations_follow_every_eval_every_chunks_and_the_last():
+    every3 = Config(eval_every=3)
+    assert [c for c in range(1, 11) if train.evaluates(every3, c, 10)] == [3, 6, 9, 10]
+    assert train.evaluation_count(every3, 10) == 4 and train.evaluation_count(every3, 10, after=6) == 2
+    assert train.evaluation_count(Config(eval_every=0), 10) == 1 and train.evaluation_count(every3, 9) == 3
+
+
 def test_same_seed_gives_identical_metrics(tmp_path):
     config = point(total_steps=4000)
     for name in ("a", "b"):
