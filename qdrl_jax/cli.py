@@ -18,8 +18,8 @@ from qdrl_jax import compile_cache, cuda_graphs, networks
 from qdrl_jax.checkpoint import (POLICY_FILES, CheckpointError, Checkpointer, error_reason, policy_info, policy_of,
                                  save_policy)
 from qdrl_jax.config import Config
-from qdrl_jax.flags import (Parser, UsageError, refuse, add_config_flags, add_runtime_flags, explicit_flags,
-                            prepare_runtime)
+from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags,
+                            prepare_runtime, refuse)
 from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_safe, read_jsonl, rewrite
 from qdrl_jax.sac import METRICS, resolve_qubits

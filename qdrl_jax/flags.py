@@ -21,6 +21,7 @@ def refuse(prog: str, message, code: int = 2) -> int:
     print(f"{prog}: error: {message}", file=sys.stderr)
     return code
 
+
 _NEGATIVE_NUMBER = re.compile(r"^-(\d|\.\d|inf$|nan$)", re.IGNORECASE)
 
 

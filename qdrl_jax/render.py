@@ -267,7 +267,7 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, add_policy_flag, refuse, add_runtime_flags, positive_int, prepare_runtime
+    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, positive_int, prepare_runtime, refuse
 
     parser = Parser(prog="qdrl-render", description=__doc__.split("\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
