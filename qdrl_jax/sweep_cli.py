@@ -353,7 +353,7 @@ def main(argv=None) -> int:
             raise SweepError(f"--devices {args.devices}: jax sees {len(devices)} {jax.default_backend()} device(s) here")
         use_training_precision()
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
-                  command=["qdrl-sweep", *argv], devices=devices)
+                  command=[PROG, *argv], devices=devices)
     except SweepError as err:
         return refuse(PROG, err)
     return 0
