@@ -32,8 +32,6 @@ from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
 def check_run(run_dir: str) -> None:
     """A walker2d run, or UsageError; before anything is restored or printed."""
-    if not os.path.exists(os.path.join(run_dir, "config.json")):
-        raise UsageError(f"{run_dir} holds no run (no config.json)")
     env = load_config(run_dir).env
     if env != "walker2d":
         raise UsageError(f"{run_dir}: env {env!r}; Gymnasium evaluation is for walker2d runs only")

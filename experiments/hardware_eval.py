@@ -63,11 +63,16 @@ def grid_configs(config: Config, shots: list[int], ps: list[float], episodes: in
     return out
 
 
-def evaluate_grid(run_dir: str, shots: list[int], ps: list[float], episodes: int, seed: int, which: str) -> dict:
+def evaluate_grid(run_dir: str, shots: list[int], ps: list[float], episodes: int, seed: int, which: str,
+                  out: str | None = None) -> dict:
+    """The grid's evaluations of the run's `which` policy. `out`, the directory its files will go
+    to, is made once the run and the grid are checked: before the grid's compiles, not after them."""
     config = load_config(run_dir)
     if not config.quantum:
         raise ConfigError(f"{run_dir} trained a classical actor: hardware conditions act on a quantum one")
     configs = grid_configs(config, shots, ps, episodes)
+    if out:
+        writable_dir(out)
     run = load_run(run_dir, config, which, log=print)
     sac_state, info = run.state, run.info
     key = jax.random.PRNGKey(seed)
@@ -145,12 +150,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="where to write hardware_eval.json and .png (default: the run)")
     add_policy_flag(parser)
     args = parser.parse_args(argv)
-    if not os.path.exists(os.path.join(args.run_dir, "config.json")):
-        return refuse(parser.prog, f"{args.run_dir} holds no config.json: not a run directory")
     out = args.out or args.run_dir
     try:
-        writable_dir(out)  # before the grid's compiles, not after them
-        result = evaluate_grid(args.run_dir, args.shots, args.depolarizing, args.episodes, args.seed, args.policy)
+        result = evaluate_grid(args.run_dir, args.shots, args.depolarizing, args.episodes, args.seed, args.policy, out)
     except (ConfigError, UsageError, FileNotFoundError, ValueError) as err:
         return refuse(parser.prog, err)
     with open(os.path.join(out, "hardware_eval.json"), "w") as f:

@@ -24,7 +24,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax.config import ENVS, Config  # noqa: E402
-from qdrl_jax.flags import Parser, positive_float, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, positive_float, positive_int, refuse  # noqa: E402
 from qdrl_jax.quantum.parameter_shift import evaluations_per_sample  # noqa: E402
 from qdrl_jax.trained import load_config  # noqa: E402
 
@@ -70,18 +70,20 @@ def main(argv=None) -> int:
     parser.add_argument("--shot-rate", type=positive_float, default=1e4,
                         help="shots per second of the QPU (default: 1e4)")
     args = parser.parse_args(argv)
-    for run in args.runs:
+    costs = {}
+    for run in args.runs:  # all checked before any table is printed
         try:
             config = load_config(run)
-        except (OSError, ValueError) as e:
-            parser.exit(2, f"qpu_cost.py: error: {run}: no readable config.json ({e})\n")
+        except UsageError as err:
+            return refuse(parser.prog, err)
         if config.quantum_critic:
-            parser.exit(2, f"qpu_cost.py: error: {run} trains quantum critics: this counts an actor's circuits only\n")
+            return refuse(parser.prog, f"{run} trains quantum critics: this counts an actor's circuits only")
         if not config.quantum:
-            parser.exit(2, f"qpu_cost.py: error: {run} trains a classical actor: no circuits to count\n")
-        c = cost(config, args.shots)
-        if not c["shots"]:
-            parser.exit(2, f"qpu_cost.py: error: {run} trained on exact expectations: give --shots N\n")
+            return refuse(parser.prog, f"{run} trains a classical actor: no circuits to count")
+        costs[run] = cost(config, args.shots)
+        if not costs[run]["shots"]:
+            return refuse(parser.prog, f"{run} trained on exact expectations: give --shots N")
+    for run, c in costs.items():
         print(f"## {run}\n")
         print("\n".join(table(c, args.shot_rate)) + "\n")
     return 0

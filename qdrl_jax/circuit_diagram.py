@@ -286,7 +286,7 @@ def _checkpoint_circuit(directory: str):
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, refuse
+    from qdrl_jax.flags import Parser, UsageError, refuse
 
     parser = Parser(prog="python -m qdrl_jax.circuit_diagram", description=__doc__.split("\n")[0])
     parser.add_argument("--n-qubits", type=int, default=4)
@@ -298,7 +298,7 @@ def main(argv=None) -> int:
     if args.run:
         try:
             n, L, entangler, readout, params = _run_params(args.run)
-        except (FileNotFoundError, ValueError) as err:
+        except (UsageError, FileNotFoundError, ValueError) as err:
             return refuse(parser.prog, err)
     else:
         n, L, entangler, readout, params = args.n_qubits, args.n_layers, args.entangler, args.readout, None

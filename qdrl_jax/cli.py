@@ -25,6 +25,7 @@ from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_s
 from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.stats import eval_figures
 from qdrl_jax.train import evaluates, evaluation_count, make_train, with_env_defaults
+from qdrl_jax.trained import load_config
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
 
 
@@ -379,17 +380,10 @@ def _check_finite(row: dict, out: dict, checkpoints: Checkpointer) -> None:
 def load_for_resume(run_dir: str, overrides: dict) -> Config:
     """The config saved in `run_dir`, with out=run_dir whatever it says; only the budget
     (--total-steps) may change on resume."""
-    config_path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(config_path):
-        raise UsageError(f"--resume: no run to resume in {run_dir} (no config.json)")
     try:
-        with open(config_path) as f:
-            data = json.load(f)
-        if not isinstance(data, dict) or "env" not in data:
-            raise ValueError("it holds no env")
-        saved = Config.from_dict(data)
-    except (ValueError, TypeError) as err:
-        raise UsageError(f"--resume: {config_path} is not a qdrl-jax config ({err})") from None
+        saved = load_config(run_dir)
+    except UsageError as err:
+        raise UsageError(f"--resume: {err}") from None
     for name, value in overrides.items():
         if name not in ("total_steps", "out") and getattr(saved, name) != value:
             raise UsageError(f"--resume: the run in {run_dir} has {name}={getattr(saved, name)!r}, "

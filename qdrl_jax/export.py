@@ -123,7 +123,7 @@ def _x64():
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, prepare_runtime, refuse
+    from qdrl_jax.flags import Parser, UsageError, add_policy_flag, add_runtime_flags, prepare_runtime, refuse
 
     parser = Parser(prog="qdrl-export", description=__doc__.split("\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -136,8 +136,6 @@ def main(argv=None) -> int:
                         "[RUN_DIR/export/circuit-<policy>-<chunk>]")
     add_runtime_flags(parser)
     args = parser.parse_args(argv)
-    if not os.path.exists(os.path.join(args.run_dir, "config.json")):
-        return refuse(parser.prog, f"{args.run_dir} holds no run (no config.json)")
     try:
         obs = None if args.obs is None else [float(v) for v in args.obs.split(",")]
     except ValueError:
@@ -145,7 +143,7 @@ def main(argv=None) -> int:
     prepare_runtime(args)
     try:
         paths = export_run(args.run_dir, args.format, obs, args.seed, args.policy, args.out)
-    except (OSError, ValueError) as err:  # OSError: an --out that cannot be written, or no policy file
+    except (UsageError, OSError, ValueError) as err:  # OSError: an --out that cannot be written, or no policy file
         return refuse(parser.prog, err)
     print("\n".join(paths))
     return 0

@@ -267,7 +267,8 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, add_policy_flag, add_runtime_flags, positive_int, prepare_runtime, refuse
+    from qdrl_jax.flags import (Parser, UsageError, add_policy_flag, add_runtime_flags, positive_int, prepare_runtime,
+                                refuse)
 
     parser = Parser(prog="qdrl-render", description=__doc__.split("\n")[0],
                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -285,13 +286,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="initial-state noise of the episodes")
     add_runtime_flags(parser)
     args = parser.parse_args(argv)
-    if not os.path.exists(os.path.join(args.run_dir, "config.json")):
-        return refuse(parser.prog, f"{args.run_dir} holds no run (no config.json)")
     prepare_runtime(args)
     try:
         paths = render_run(args.run_dir, args.episodes, args.out, args.max_steps, args.width, args.height,
                            args.stride, args.gif_downsample, args.seed, args.policy)
-    except (GLUnavailable, OSError, ValueError) as err:  # OSError: an --out that cannot be written, or no run
+    except (UsageError, GLUnavailable, OSError, ValueError) as err:  # OSError: an --out that cannot be written
         return refuse(parser.prog, err)
     print("\n".join(paths))
     return 0

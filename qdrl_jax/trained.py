@@ -3,10 +3,11 @@ trained.
 
 The commands that use a trained policy (render, export, experiments/eval_gymnasium.py and
 hardware_eval.py) read it here, so that they build the env and networks as training did and
-restore through one path. Each reads the config first (load_config; circuit_diagram reads only
-that, and its angles from the checkpoint) and checks it before anything is built or restored,
-then passes it to load_run, changed where it evaluates the policy otherwise than training did
-(render's episode length).
+restore through one path. Each reads the config first (load_config, which every command that
+takes a run directory uses, so that all refuse a missing or corrupt one alike; circuit_diagram
+and qpu_cost.py read only that) and checks it before anything is built or restored, then passes
+it to load_run, changed where it evaluates the policy otherwise than training did (render's
+episode length).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import os
 from typing import Any, NamedTuple
 
 from qdrl_jax.config import Config
+from qdrl_jax.flags import UsageError
 
 
 class TrainedRun(NamedTuple):
@@ -27,9 +29,19 @@ class TrainedRun(NamedTuple):
 
 
 def load_config(run_dir: str) -> Config:
-    """The Config of the run in `run_dir` (its config.json)."""
-    with open(os.path.join(run_dir, "config.json")) as f:
-        return Config.from_dict(json.load(f))
+    """The Config of the run in `run_dir` (its config.json); UsageError, for the command to refuse
+    in one line, where there is none or it is not a qdrl-jax config."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        raise UsageError(f"{run_dir} holds no run (no config.json)")
+    try:
+        with open(path) as f:
+            data = json.load(f)
+        if not isinstance(data, dict) or "env" not in data:
+            raise ValueError("it holds no env")
+        return Config.from_dict(data)
+    except (OSError, ValueError, TypeError) as err:
+        raise UsageError(f"{path} is not a qdrl-jax config ({err})") from None
 
 
 def load_run(run_dir: str, config: Config, which: str = "best", log=None) -> TrainedRun:

@@ -48,16 +48,12 @@ def test_counts_of_the_walker2d_shots_study(tmp_path, capsys):
     ({"shots": 100}, ["--shot-rate", "inf"], "must be a positive finite number"),
     ({"shots": 100}, ["--shots", "-5"], "must be a positive integer"),
 ])
-def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, overrides, args, message):
+def test_bad_input_is_one_line_and_exit_2(tmp_path, refusal, overrides, args, message):
     write_config(tmp_path / "run", **overrides)
-    with pytest.raises(SystemExit) as e:
-        experiment_scripts.load("qpu_cost").main([str(tmp_path / "run"), *args])
-    err = capsys.readouterr().err
-    assert e.value.code == 2 and message in err and err.count("\n") == 1
+    assert message in refusal(lambda: experiment_scripts.load("qpu_cost").main([str(tmp_path / "run"), *args]))
 
 
-def test_a_directory_without_a_run_is_one_line_and_exit_2(tmp_path, capsys):
-    with pytest.raises(SystemExit) as e:
-        experiment_scripts.load("qpu_cost").main([str(tmp_path)])
-    err = capsys.readouterr().err
-    assert e.value.code == 2 and "no readable config.json" in err and err.count("\n") == 1
+def test_a_bad_run_among_good_ones_is_refused_before_any_table(tmp_path, refusal):
+    write_config(tmp_path / "good", shots=100)
+    script = experiment_scripts.load("qpu_cost")
+    assert "holds no run" in refusal(lambda: script.main([str(tmp_path / "good"), str(tmp_path / "nope")]))

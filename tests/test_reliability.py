@@ -198,7 +198,7 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, monkeypatch
 
 def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys, refusal):
     assert cli.main(["--resume", "--out", str(tmp_path / "nothing")]) == 2
-    assert "no run to resume" in capsys.readouterr().err
+    assert "--resume: " in (err := capsys.readouterr().err) and "holds no run (no config.json)" in err
     run_dir = str(tmp_path / "run")
     assert cli.main(POINT + ["--total-steps", "1000", "--out", run_dir]) == 0
     metrics_before = open(os.path.join(run_dir, "metrics.jsonl")).read()
@@ -223,6 +223,32 @@ def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys, refusa
         f.write("{}")
     assert cli.main(["--resume", "--out", run_dir]) == 2
     assert "is not a qdrl-jax config" in capsys.readouterr().err
+
+
+def test_every_command_that_reads_a_run_refuses_a_missing_or_corrupt_one_alike(tmp_path, refusal):
+    """They all read the run through trained.load_config: a directory without config.json, or with
+    one that is no config, is refused in one line that names it, and nothing is written."""
+    import experiment_scripts
+
+    from qdrl_jax import circuit_diagram, export, render
+
+    commands = {
+        "qdrl-train --resume": lambda d: cli.main(["--resume", "--out", d]),
+        "qdrl-render": lambda d: render.main([d]),
+        "qdrl-export": lambda d: export.main([d]),
+        "circuit_diagram": lambda d: circuit_diagram.main(["--run", d]),
+        **{script: (lambda name: lambda d: experiment_scripts.load(name).main([d]))(script)
+           for script in ("eval_gymnasium", "hardware_eval", "qpu_cost")},
+    }
+    empty, corrupt = tmp_path / "empty", tmp_path / "corrupt"
+    empty.mkdir()
+    corrupt.mkdir()
+    (corrupt / "config.json").write_text('{"env": "walker2d", "no_such_field": 1}')
+    for name, command in commands.items():
+        assert f"{empty} holds no run (no config.json)" in refusal(lambda: command(str(empty))), name
+        line = refusal(lambda: command(str(corrupt)))
+        assert "config.json is not a qdrl-jax config" in line and "no_such_field" in line, (name, line)
+    assert os.listdir(empty) == [] and os.listdir(corrupt) == ["config.json"]
 
 
 def damage(directory: str, step: int | None = None) -> None:
