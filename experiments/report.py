@@ -551,12 +551,14 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
     lines += ["## Figures", ""]
     for name in figures:
         lines += [f"### {FIGURES[name]}", "", f"![{FIGURES[name]}]({name})", ""]
-    gifs = [(label, os.path.join(out_dir, f"{label.split(' ')[0]}.gif")) for label in groups]
-    gifs = [(label, path) for label, path in gifs if os.path.exists(path)]
+    # One <method>.gif per method, its best member whichever grid point that is (the caption names
+    # the run), so under the method's name, not under each of its configs' labels.
+    methods = dict.fromkeys(label.split(" ")[0] for label in groups)
+    gifs = [(m, path) for m in methods if os.path.exists(path := os.path.join(out_dir, f"{m}.gif"))]
     if gifs:
         lines += ["## Policies", ""]
-        for label, path in gifs:
-            lines += [f"**{label}**" + gif_caption(path, out_dir), "", f"![{label}]({rel(path)})", ""]
+        for method, path in gifs:
+            lines += [f"**{method}**" + gif_caption(path, out_dir), "", f"![{method}]({rel(path)})", ""]
     lines += ["## Runs", "", *[f"- {label}: " + ", ".join(f"`{r['name']}`" for r in rs) for label, rs in groups.items()], ""]
     with open(os.path.join(out_dir, "REPORT.md"), "w") as f:
         f.write("\n".join(lines))

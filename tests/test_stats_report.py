@@ -178,18 +178,21 @@ def test_report_regenerates_table_and_figures(tmp_path, capsys):
 
 def test_report_of_a_quantum_tuning_sweep_beside_a_classical_baseline(tmp_path):
     """Several quantum configs: labels name only what varies within a kind, and each config
-    gets its own difference table against the baseline, with the selection caveat."""
+    gets its own difference table against the baseline, with the selection caveat; the kind's one
+    GIF (its best member) is shown once, under the kind."""
     rng = np.random.default_rng(1)
     results = tmp_path / "results"
     truth = {"classical": [write_run(results / "c" / f"s{seed}", False, seed, rng) for seed in range(3)]}
     for i, lr in enumerate((1e-3, 1e-2)):
         truth[f"quantum (circuit_lr={lr})"] = [write_run(results / "q" / f"c{i}-s{seed}", True, seed, rng, circuit_lr=lr)
                                                for seed in range(3)]
+    (results / "quantum.gif").write_bytes(GIF_1X1)
     report = experiment_scripts.load("report")
     assert report.main([str(results), "--window", "5"]) == 0
     assert list(json.loads((results / "report.json").read_text())) == list(truth)
     text = (results / "REPORT.md").read_text()
     assert "overstates" in text
+    assert text.count("](quantum.gif)") == 1 and "\n**quantum**\n" in text
     classical_avg = np.mean([r["avg_return"] for r in truth["classical"]])
     for label in list(truth)[1:]:
         section = text.split(f"#### {label} − classical\n", 1)[1]
