@@ -25,23 +25,25 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.flags import Parser, UsageError, add_policy_flag, count, positive_int, refuse  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
 
-def check_run(run_dir: str) -> None:
-    """A walker2d run, or UsageError; before anything is restored or printed."""
-    env = load_config(run_dir).env
-    if env != "walker2d":
-        raise UsageError(f"{run_dir}: env {env!r}; Gymnasium evaluation is for walker2d runs only")
+def check_run(run_dir: str) -> Config:
+    """The Config of a walker2d run, or UsageError; before anything is restored or printed."""
+    config = load_config(run_dir)
+    if config.env != "walker2d":
+        raise UsageError(f"{run_dir}: env {config.env!r}; Gymnasium evaluation is for walker2d runs only")
+    return config
 
 
 def restore(run_dir: str, which: str = "best"):
     """The run's `which` policy (trained.load_run's TrainedRun), for a walker2d run."""
-    check_run(run_dir)
+    config = check_run(run_dir)
     try:
-        return load_run(run_dir, load_config(run_dir), which, log=print)
+        return load_run(run_dir, config, which, log=print)
     except FileNotFoundError as err:
         raise UsageError(f"{err}: nothing to evaluate") from None
 
