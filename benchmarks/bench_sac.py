@@ -6,6 +6,7 @@
   python benchmarks/bench_sac.py profile --overrides '{"buffer_size": 20000, "learning_starts": 1024}'  # CPU
   python benchmarks/bench_sac.py profile --kinds quantum,shots,depolarizing,parameter-shift   # a QPU's costs
   python benchmarks/bench_sac.py eval --kinds classical,quantum,quantum-xla   # where an evaluation's time goes
+  python benchmarks/bench_sac.py eval --beside-chunks 12   # could an evaluation run while training goes on?
 
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
 also the product's walker2d defaults (--overrides may name another env, but not in brax mode),
@@ -20,7 +21,8 @@ step: the whole training step (a chunk divided by its steps), the env step alone
 updates_per_step SAC updates, and one actor and one critic forward+backward pass per update,
 with the kernels each launches (work-launching ops of the compiled program). eval times the
 CLI's evaluation program per env step, the same loop under XLA's default compile, and its env
-steps and policy alone.
+steps and policy alone; with --beside-chunks N, N training chunks alone and in one program with
+an evaluation, and the seconds that saves against running them one after the other.
 
 Each mode prints a table and writes JSON to --out.
 """
@@ -45,7 +47,7 @@ from hlo import entry_ops, kernel_count  # noqa: E402  (benchmarks/, the script'
 from qdrl_jax import cuda_graphs, envs, replay  # noqa: E402
 from qdrl_jax.compile_cache import compile_all  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
-from qdrl_jax.flags import Parser, output_file, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, count, output_file, positive_int  # noqa: E402
 from qdrl_jax.precision import use_training_precision  # noqa: E402
 from qdrl_jax.runlog import Phases  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
@@ -222,19 +224,44 @@ def eval_programs(config: Config) -> dict:
     }
 
 
-def eval_parts(kind: str, overrides: dict) -> dict:
+def beside_programs(config: Config, chunks: int) -> dict:
+    """name -> (jitted function, arguments): `chunks` of the CLI's chunks from a prefilled state,
+    alone and in one program with the evaluation of the state they start from. The evaluation
+    reads nothing the chunks write, so XLA may run the two side by side (on a GPU the concurrent
+    graphs schedule independent commands together): if it does, the CLI could evaluate a policy
+    while the next chunks train."""
+    product = make_train(config)
+    key = jax.random.PRNGKey(0)
+    state = jax.jit(product.init)(key)
+
+    def run_chunks(state):
+        return product.env_loop(lambda s, _: (product.chunk(s)[0], None), state, chunks)[0]
+
+    return {"chunks": (jit(run_chunks), (state,)),
+            "chunks_beside_evaluation": (jit(lambda s, k: (run_chunks(s), product.evaluate(s, k))), (state, key))}
+
+
+def eval_parts(kind: str, overrides: dict, beside_chunks: int = 0) -> dict:
     """Milliseconds per env step of each of eval_programs, their compile seconds, and the entry
-    ops of the CLI's program (on a GPU, a `while` there runs from the host, a trip at a time)."""
+    ops of the CLI's program (on a GPU, a `while` there runs from the host, a trip at a time);
+    with beside_chunks, the seconds of beside_programs and what running them as one saves."""
     config = eval_config(kind, overrides)
     validate(config)
     programs = eval_programs(config)
+    beside = beside_programs(config, beside_chunks) if beside_chunks else {}
     timed = Phases()  # silent: compile_all's per-program seconds
-    compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in programs.items()}, timed)
+    compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in {**programs, **beside}.items()}, timed)
     row = {"kind": kind, "env": config.env, "episode_length": config.episode_length,
            "eval_episodes": config.eval_episodes}
     for name, (_, a) in programs.items():
         row[f"{name}_ms"] = 1e3 * time_fn(compiled[name], *a, repeats=3) / config.episode_length
-    row.update({f"compile_{name}_s": timed.seconds[f"compiling {name}"] for name in programs})
+    for name, (_, a) in beside.items():
+        row[f"{name}_s"] = time_fn(compiled[name], *a, repeats=3)
+    if beside:
+        row["beside_chunks"] = beside_chunks
+        row["saved_beside_s"] = (row["chunks_s"] + row["evaluation_ms"] * config.episode_length / 1e3
+                                 - row["chunks_beside_evaluation_s"])
+    row.update({f"compile_{name}_s": timed.seconds[f"compiling {name}"] for name in {**programs, **beside}})
     row["evaluation_entry_ops"] = dict(entry_ops(compiled["evaluation"]))
     return row
 
@@ -243,11 +270,14 @@ def mode_eval(args) -> dict:
     overrides, kinds = dict(args.overrides), kind_list(args.kinds)
     rows = []
     for kind in kinds:  # saved per kind, so a time limit keeps the first
-        rows.append(eval_parts(kind, overrides))
+        rows.append(eval_parts(kind, overrides, args.beside_chunks))
         write_json(args, {"eval": rows, "overrides": overrides})
     parts = ["evaluation_ms", "evaluation_xla_defaults_ms", "env_steps_ms", "policy_ms"]
+    if args.beside_chunks:
+        parts += ["chunks_s", "chunks_beside_evaluation_s", "saved_beside_s"]
     graphs = "concurrent CUDA graphs" if cuda_graphs.compiler_options() else "XLA's defaults"
-    print(f"\nevaluation, ms per env step of {rows[0]['eval_episodes']} envs, {rows[0]['env']} ({device_name()}, {graphs})")
+    print(f"\nevaluation, ms per env step of {rows[0]['eval_episodes']} envs, {rows[0]['env']} ({device_name()}, {graphs})"
+          + (f"; seconds of {args.beside_chunks} chunks, alone and beside an evaluation" if args.beside_chunks else ""))
     print(f"{'part':<30}" + "".join(f"{r['kind']:>14}" for r in rows))
     for k in parts + ["compile_evaluation_s"]:
         print(f"{k:<30}" + "".join(f"{r[k]:>14.3f}" for r in rows))
@@ -408,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"profile: comma list of {', '.join(KINDS)} (shots: 1000; depolarizing: 1e-3 per gate; "
                              "parameter-shift: 1000 shots, gradients by the shift rule); eval: of "
                              f"{', '.join(EVAL_KINDS)} (quantum-xla: the circuit as XLA ops, not the Pallas kernel)")
+    parser.add_argument("--beside-chunks", type=count, default=0,
+                        help="eval: also time this many training chunks alone and in one program with an "
+                             "evaluation (0: not)")
     parser.add_argument("--out", type=output_file, default="bench_out/sac.json", help="JSON path")
     return parser
 
@@ -417,6 +450,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.mode != "brax" and args.baseline:
         parser.error("--baseline applies to brax mode only")
+    if args.mode != "eval" and args.beside_chunks:
+        parser.error("--beside-chunks applies to eval mode only")
     if args.mode == "brax" and args.overrides.get("env", "walker2d") != "walker2d":
         parser.error("brax mode compares walker2d only: brax's SAC trains its own walker2d")
     known = {"profile": KINDS, "eval": EVAL_KINDS}.get(args.mode)
