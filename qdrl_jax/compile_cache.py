@@ -138,7 +138,10 @@ def _read_lines(path: str) -> list[str]:
 class CacheHits:
     """The programs (by compile_all's thread names) that jax loaded from its persistent cache
     while entered. Such a program serializes incompletely (on a CPU without its kernels' code:
-    loading it fails with "Function ... not found"), so only those compiled afresh are stored."""
+    loading it fails with "Function ... not found"), so only those compiled afresh are stored. A
+    program jax's cache already holds, stored under no key (the same HLO after an edit of this
+    package's source, say), is therefore traced on each run while jax's cache keeps it, by
+    default for good: storing it would take a compile afresh, far longer than a trace."""
 
     def __enter__(self):
         self.names: set[str] = set()
