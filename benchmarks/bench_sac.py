@@ -198,11 +198,20 @@ def eval_config(kind: str, overrides: dict) -> Config:
     return profile_config(False, {**EVAL_KINDS[kind], **overrides})
 
 
-def eval_programs(config: Config) -> dict:
+# eval_programs' two with --beside-chunks, timed in seconds of the call, not per evaluation step.
+BESIDE = ("chunks", "chunks_beside_evaluation")
+
+
+def eval_programs(config: Config, beside_chunks: int = 0) -> dict:
     """name -> (jitted function, arguments): the CLI's evaluation program (one loop of
     episode_length steps of eval_episodes envs), the same loop under XLA's default compile, and
     its halves alone: the env steps (zero actions, as profile times them) and the deterministic policy (its actions fed
-    back into its observation, so that no trip can be hoisted out of the loop)."""
+    back into its observation, so that no trip can be hoisted out of the loop). With beside_chunks,
+    also BESIDE: that many of the CLI's chunks from a prefilled state, alone and in one program
+    with the evaluation of the state they start from. The evaluation reads nothing the chunks
+    write, so XLA may run the two side by side (on a GPU the concurrent graphs schedule
+    independent commands together): if it does, the CLI could evaluate a policy while the next
+    chunks train."""
     product, plain = make_train(config), make_train(config, hide_env_loops=False)
     key, length, n = jax.random.PRNGKey(0), config.episode_length, config.eval_episodes
     sac_state = jax.jit(product.sac.init)(key)
@@ -216,52 +225,42 @@ def eval_programs(config: Config) -> dict:
             return obs.at[:, :action.shape[1]].add(1e-3 * action), None
         return product.env_loop(trip, obs, length)[0]
 
-    return {
+    programs = {
         "evaluation": (jit(product.evaluate_policy), (sac_state, key)),
         "evaluation_xla_defaults": (jax.jit(plain.evaluate_policy), (sac_state, key)),
         "env_steps": (env_steps_alone(product, length), (env_state, zeros)),
         "policy": (jit(policy_loop), (sac_state, env_state.obs)),
     }
+    if beside_chunks:
+        state = jax.jit(product.init)(key)
 
+        def run_chunks(state):
+            return product.env_loop(lambda s, _: (product.chunk(s)[0], None), state, beside_chunks)[0]
 
-def beside_programs(config: Config, chunks: int) -> dict:
-    """name -> (jitted function, arguments): `chunks` of the CLI's chunks from a prefilled state,
-    alone and in one program with the evaluation of the state they start from. The evaluation
-    reads nothing the chunks write, so XLA may run the two side by side (on a GPU the concurrent
-    graphs schedule independent commands together): if it does, the CLI could evaluate a policy
-    while the next chunks train."""
-    product = make_train(config)
-    key = jax.random.PRNGKey(0)
-    state = jax.jit(product.init)(key)
-
-    def run_chunks(state):
-        return product.env_loop(lambda s, _: (product.chunk(s)[0], None), state, chunks)[0]
-
-    return {"chunks": (jit(run_chunks), (state,)),
-            "chunks_beside_evaluation": (jit(lambda s, k: (run_chunks(s), product.evaluate(s, k))), (state, key))}
+        programs["chunks"] = (jit(run_chunks), (state,))
+        programs["chunks_beside_evaluation"] = (jit(lambda s, k: (run_chunks(s), product.evaluate(s, k))), (state, key))
+    return programs
 
 
 def eval_parts(kind: str, overrides: dict, beside_chunks: int = 0) -> dict:
     """Milliseconds per env step of each of eval_programs, their compile seconds, and the entry
     ops of the CLI's program (on a GPU, a `while` there runs from the host, a trip at a time);
-    with beside_chunks, the seconds of beside_programs and what running them as one saves."""
+    with beside_chunks, the seconds of BESIDE and what running them as one saves."""
     config = eval_config(kind, overrides)
     validate(config)
-    programs = eval_programs(config)
-    beside = beside_programs(config, beside_chunks) if beside_chunks else {}
+    programs = eval_programs(config, beside_chunks)
     timed = Phases()  # silent: compile_all's per-program seconds
-    compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in {**programs, **beside}.items()}, timed)
+    compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in programs.items()}, timed)
     row = {"kind": kind, "env": config.env, "episode_length": config.episode_length,
            "eval_episodes": config.eval_episodes}
     for name, (_, a) in programs.items():
-        row[f"{name}_ms"] = 1e3 * time_fn(compiled[name], *a, repeats=3) / config.episode_length
-    for name, (_, a) in beside.items():
-        row[f"{name}_s"] = time_fn(compiled[name], *a, repeats=3)
-    if beside:
+        seconds = time_fn(compiled[name], *a, repeats=3)
+        row.update({f"{name}_s": seconds} if name in BESIDE else {f"{name}_ms": 1e3 * seconds / config.episode_length})
+    if beside_chunks:
         row["beside_chunks"] = beside_chunks
         row["saved_beside_s"] = (row["chunks_s"] + row["evaluation_ms"] * config.episode_length / 1e3
                                  - row["chunks_beside_evaluation_s"])
-    row.update({f"compile_{name}_s": timed.seconds[f"compiling {name}"] for name in {**programs, **beside}})
+    row.update({f"compile_{name}_s": timed.seconds[f"compiling {name}"] for name in programs})
     row["evaluation_entry_ops"] = dict(entry_ops(compiled["evaluation"]))
     return row
 

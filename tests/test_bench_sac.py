@@ -63,9 +63,9 @@ def test_chunks_beside_an_evaluation_compute_what_each_computes_alone():
     config = bench_sac.eval_config("classical", {"env": "point", "episode_length": 6, "eval_episodes": 2,
                                                  "num_envs": 4, "batch_size": 8, "learning_starts": 8,
                                                  "buffer_size": 64, "steps_per_chunk": 2, "updates_per_step": 2})
-    beside = bench_sac.beside_programs(config, 3)
-    chunks, (state,) = beside["chunks"]
-    together, (_, key) = beside["chunks_beside_evaluation"]
+    programs = bench_sac.eval_programs(config, 3)
+    chunks, (state,) = programs["chunks"]
+    together, (_, key) = programs["chunks_beside_evaluation"]
     trained, returns = together(state, key)
     assert int(trained.chunk) == 3 and int(trained.env_steps) > int(state.env_steps)
     for a, b in zip(jax.tree_util.tree_leaves(trained), jax.tree_util.tree_leaves(chunks(state))):
