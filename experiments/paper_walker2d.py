@@ -150,5 +150,7 @@ def render_best_seed(rel: str, method: str) -> None:
               f"python -m qdrl_jax.render {best['dir']} --out {rel}/{method}.gif", flush=True)
 
 
+TARGET_RETURN = "3000"  # the report's time to a policy that walks: the README's headline wall-clock figure
+
 if __name__ == "__main__":
-    raise SystemExit(run_paper("walker2d"))
+    raise SystemExit(run_paper("walker2d", report_args=("--target-return", TARGET_RETURN)))

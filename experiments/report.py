@@ -3,6 +3,7 @@
   python experiments/report.py experiments/results/walker2d            # a paper_walker2d.py results dir
   python experiments/report.py runs/walker2d-*-* --out reports/mine     # plain train run directories
   python experiments/report.py experiments/results/walker2d-design --baseline quantum   # a design study
+  python experiments/report.py experiments/results/walker2d-1m --target-return 3000      # + time to eval >= 3,000
 
 Every directory under the given paths that holds config.json and metrics.jsonl is a run (so sweep
 members and `python -m qdrl_jax.train` runs both count). Runs are grouped by their config minus
@@ -10,7 +11,8 @@ seed and out. A group that is one sweep of its own (a study's raw/<method>/) is 
 sweep's name; otherwise by actor kind plus whatever else differs between configs of that kind.
 Each quantum group gets its own quantum-minus-classical table; with --baseline, each quantum
 variant is read against that group and classical in one table instead, or, where no group is
-classical, each group minus the baseline. Humanoid reports say which runs walk. A hand-written
+classical, each group minus the baseline. Humanoid reports say which runs walk; --target-return R
+adds how soon each seed's evaluation first reached R (wall_s and env steps). A hand-written
 notes.md in the output directory is embedded as the report's reading. Writes into the output
 directory (default: the first path): the figures as PNG, report.json and REPORT.md.
 
@@ -22,6 +24,7 @@ next to the deterministic evaluation on separate envs that training itself never
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import math
@@ -291,7 +294,7 @@ def _params(runs: list[dict]) -> tuple[str, str]:
     return fmt(p["actor"]), fmt(p["critic"])
 
 
-def build_tables(groups: dict, baseline: str | None = None) -> tuple[list[str], dict]:
+def build_tables(groups: dict, baseline: str | None = None, target: float | None = None) -> tuple[list[str], dict]:
     data = {}
     for label, runs in groups.items():
         data[label] = {key: stats.summarize([r["summary"][key] for r in runs]) for key, _, _ in COLUMNS}
@@ -316,7 +319,10 @@ def build_tables(groups: dict, baseline: str | None = None) -> tuple[list[str], 
             s = r["summary"]
             cells = " | ".join("n/a" if not math.isfinite(s[k]) else f.format(s[k]) for k, _, f in COLUMNS)
             lines.append(f"| {label} | {r['config'].get('seed')} | {s['env_steps']:,} | {cells} | `{r['name']}` |")
-    lines += design_table(groups, baseline) + walking(groups) + comparison(groups, baseline)
+    reached, reached_data = time_to_target(groups, target)
+    for label, d in reached_data.items():
+        data[label]["time_to_target"] = d
+    lines += design_table(groups, baseline) + walking(groups) + reached + comparison(groups, baseline)
     sweeps = sweep_throughput(groups)
     if sweeps:
         lines += ["", "### Sweep programs (all seeds of a method vmapped into one program)", "",
@@ -460,6 +466,45 @@ def walking(groups: dict) -> list[str]:
             "| --- | --- | --- | ---: |", *rows]
 
 
+def first_at(rows: list[dict], target: float) -> tuple[int, float] | None:
+    """(env steps, wall_s) of a run's first deterministic evaluation at or above target, or None."""
+    row = next((r for r in rows if _num(r.get("eval_return")) >= target), None)
+    return None if row is None else (int(row["env_steps"]), _num(row.get("wall_s")))
+
+
+def _spread(values: np.ndarray) -> str:
+    """'median [min, max]', where inf is a seed that never reached the target (NaN: no wall_s logged)."""
+    def show(x):
+        return f"{x:,.0f}" if math.isfinite(x) else "not reached" if x == math.inf else "n/a"
+    return f"{show(np.median(values))} [{show(values.min())}, {show(values.max())}]"
+
+
+def time_to_target(groups: dict, target: float | None) -> tuple[list[str], dict]:
+    """How soon each group's runs first evaluate at >= target: the median over all its seeds, a
+    seed that never does counting as slower than any that does (so the median is "not reached"
+    when fewer than half reach it), with the range and each seed's seconds."""
+    if target is None:
+        return [], {}
+    lines = ["", f"### Time to a deterministic evaluation ≥ {target:,g}", "",
+             "Seconds are the log's `wall_s` at that evaluation: from the start of the run's first program "
+             "(after Python's imports and building the envs), compile and every earlier evaluation "
+             "included; a sweep's members share one clock. *not reached*: not within the run's env steps.", "",
+             "| method | seeds reaching it | seconds, median [min, max] | env steps, median [min, max] | seconds per seed |",
+             "| --- | --- | --- | --- | --- |"]
+    data = {}
+    for label, runs in groups.items():
+        hits = [first_at(r["rows"], target) for r in runs]
+        steps = np.array([math.inf if h is None else h[0] for h in hits], dtype=np.float64)
+        secs = np.array([math.inf if h is None else h[1] for h in hits], dtype=np.float64)
+        per_seed = ", ".join(f"{r['config'].get('seed')}: " + ("—" if h is None else f"{h[1]:.0f}")
+                             for r, h in zip(runs, hits))
+        lines.append(f"| {label} | {sum(h is not None for h in hits)} of {len(runs)} | {_spread(secs)} | "
+                     f"{_spread(steps)} | {per_seed} |")
+        data[label] = {"target": target, "env_steps": [None if h is None else h[0] for h in hits],
+                       "wall_s": [None if h is None else h[1] for h in hits]}
+    return lines, data
+
+
 def sweep_throughput(groups: dict) -> list[tuple]:
     """(label, sweep dir, summary.json) of each sweep that a group's runs are members of."""
     found = []
@@ -502,7 +547,8 @@ def commands_text(paths, out_dir: str, argv) -> list[str]:
     return cmds
 
 
-def write_report(paths, out_dir: str, window: int, argv, title: str | None = None, baseline: str | None = None) -> str:
+def write_report(paths, out_dir: str, window: int, argv, title: str | None = None, baseline: str | None = None,
+                 target: float | None = None) -> str:
     for path in paths:
         if not os.path.isdir(path):
             raise UsageError(f"{path}: " + ("not a directory" if os.path.exists(path) else "no such directory"))
@@ -531,7 +577,7 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
     except OSError as err:
         raise UsageError(f"--out {out_dir}: cannot make it ({err.strerror or err})") from None
     figures = plot_all(groups, out_dir, window)
-    table, data = build_tables(groups, baseline)
+    table, data = build_tables(groups, baseline, target)
     env = runs[0]["config"].get("env", "?")
     rel = lambda p: os.path.relpath(p, out_dir)  # noqa: E731
     lines = [f"# {title or 'Classical vs quantum SAC'} on {env}", "",
@@ -589,6 +635,17 @@ def gif_caption(gif_path: str, out_dir: str) -> str:
             + (f" (`{info['command']}`)" if info.get("command") else ""))
 
 
+def finite_float(text: str) -> float:
+    """argparse type of a return to reach: any finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {value}")
+    return value
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = Parser(description=__doc__.split("\n\n")[0])
@@ -599,9 +656,13 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline", default=None,
                         help="the quantum group the others are read against (e.g. quantum): a design study, or, "
                              "without a classical group, a study of one circuit under shots or noise")
+    parser.add_argument("--target-return", type=finite_float, default=None, metavar="R",
+                        help="also tabulate how soon each run's deterministic evaluation first reached R "
+                             "(seconds and env steps)")
     args = parser.parse_args(argv)
     try:
-        path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title, args.baseline)
+        path = write_report(args.paths, args.out or args.paths[0], args.window, argv, args.title, args.baseline,
+                            args.target_return)
     except (UsageError, ValueError) as err:  # ValueError: a log that is not JSON (read_jsonl)
         return refuse(parser.prog, err)
     print(f"wrote {path}")

@@ -54,6 +54,8 @@ def test_report_refuses_what_it_cannot_build(tmp_path, refusal):
         ([study, "--baseline", "nosuch", "--out", str(tmp_path / "r")], "--baseline 'nosuch' is none of the groups"),
         ([study, os.path.join(RESULTS, "humanoid-1m"), "--out", str(tmp_path / "r")], "several envs"),
         ([study, "--window", "0"], "must be a positive integer"),
+        ([study, "--target-return", "x"], "'x' is not a number"),
+        ([study, "--target-return", "nan"], "must be a finite number"),
     ]
     for argv, message in cases:
         assert message in refusal(lambda: report.main(argv)), argv

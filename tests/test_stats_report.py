@@ -267,6 +267,35 @@ def test_humanoid_report_says_which_runs_walk(tmp_path):
         assert f"| {name} | {end} of 4 | {ever} of 4 | {fastest:.2f} |" in text
 
 
+def test_time_to_target_counts_each_seeds_first_evaluation_at_or_above_it(tmp_path):
+    """--target-return R: each seed's first evaluation >= R (its env steps and wall_s), the median
+    over all seeds with a seed that never reaches R counted as slower than any that does."""
+    results = tmp_path / "results"
+    evals = {"classical": [[100, 310], [320, 290], [250, 300]],  # reached at chunk 4, 2, 4
+             "quantum": [[100, 200], [150, 305], [90, 100]]}     # only seed 1 reaches it
+    for label, per_seed in evals.items():
+        for seed, returns in enumerate(per_seed):
+            run_dir = results / label / f"s{seed}"
+            write_run(run_dir, label == "quantum", seed, np.random.default_rng(seed))
+            rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+            for row, value in zip([r for r in rows if "eval_return" in r], returns):
+                row["eval_return"] = float(value)
+            (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    report = experiment_scripts.load("report")
+    assert report.main([str(results), "--window", "5", "--target-return", "300"]) == 0
+    text = (results / "REPORT.md").read_text()
+    assert "### Time to a deterministic evaluation ≥ 300" in text
+    # write_run logs an evaluation at chunks 2 and 4: env steps 1000 c, wall_s 10 c.
+    assert "| classical | 3 of 3 | 40 [20, 40] | 4,000 [2,000, 4,000] | 0: 40, 1: 20, 2: 40 |" in text
+    assert ("| quantum | 1 of 3 | not reached [40, not reached] | not reached [4,000, not reached] "
+            "| 0: —, 1: 40, 2: — |") in text
+    data = json.loads((results / "report.json").read_text())
+    assert data["quantum"]["time_to_target"] == {"target": 300.0, "env_steps": [None, 4000, None],
+                                                 "wall_s": [None, 40.0, None]}
+    assert report.main([str(results), "--window", "5"]) == 0  # without it: no such table
+    assert "Time to a deterministic evaluation" not in (results / "REPORT.md").read_text()
+
+
 def test_the_committed_study_report_regenerates_from_its_committed_files(tmp_path, monkeypatch):
     """experiments/results/walker2d-1m keeps what `paper_walker2d.py --report-only` reads: its
     REPORT.md and report.json come back the same from a copy without checkpoints or logs."""
@@ -277,7 +306,7 @@ def test_the_committed_study_report_regenerates_from_its_committed_files(tmp_pat
         (tmp_path / study / name).unlink()
     monkeypatch.chdir(tmp_path)  # the report names its paths relative to the repository root
     report = experiment_scripts.load("report")
-    assert report.main([study, "--title", "walker2d-1m: classical vs quantum SAC"]) == 0
+    assert report.main([study, "--title", "walker2d-1m: classical vs quantum SAC", "--target-return", "3000"]) == 0
     for name in ("REPORT.md", "report.json"):
         with open(os.path.join(ROOT, study, name)) as committed:
             assert (tmp_path / study / name).read_text() == committed.read(), name
