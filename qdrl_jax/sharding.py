@@ -25,12 +25,16 @@ def mesh_for(count: int, devices=None, axis: str = AXIS) -> Mesh:
     return Mesh(np.array(usable_devices(count, devices)), (axis,))
 
 
+def _leading(x, mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P(mesh.axis_names[0]) if getattr(x, "ndim", len(getattr(x, "shape", ()))) > 0 else P())
+
+
 def shard_leading(tree, mesh: Mesh):
     """Place every leaf split along its leading axis over the mesh (scalars replicated)."""
-    axis = mesh.axis_names[0]
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, _leading(x, mesh)), tree)
 
-    def put(x):
-        spec = P(axis) if getattr(x, "ndim", 0) > 0 else P()
-        return jax.device_put(x, NamedSharding(mesh, spec))
 
-    return jax.tree_util.tree_map(put, tree)
+def leading_shapes(tree, mesh: Mesh):
+    """Shapes and dtypes of `tree` (arrays or ShapeDtypeStructs) placed as shard_leading places
+    them: what a program compiled ahead of its inputs lowers on."""
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=_leading(x, mesh)), tree)

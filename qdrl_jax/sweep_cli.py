@@ -81,7 +81,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
               sweep: Sweep | None = None, devices=None) -> dict:
     """Train the whole grid into config.out; returns the summary also written to summary.json.
 
-    ``sweep``: a ``make_sweep`` result to use (and reuse the compiled init of) instead of building one
+    ``sweep``: a ``make_sweep`` result to use instead of building one
     from config, grid, seeds and segment_chunks. ``devices``: where the members run, sharded along
     the member axis (default: every local device that divides the member count evenly).
     """
@@ -119,10 +119,27 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
 
     mesh = sharding.mesh_for(m_count, devices)
     eval_keys = sharding.shard_leading(sweep.eval_keys, mesh)
+    init_args = sharding.shard_leading((sweep.train_keys, sweep.hparams), mesh)
+    log(f"sweep {out_dir}: {config.env} {config.kind}, {m_count} members "
+        f"({len(members) // len(seeds)} configs x {len(seeds)} seeds), {trainer.num_chunks} chunks in "
+        f"{sweep.num_segments} segments of {sweep.segment_chunks} on {mesh.devices.size} device(s)")
+    if config.quantum or config.quantum_critic:  # "auto" depends on the backend (and the devices): say what runs
+        log("circuit simulator: " + circuit_methods(config))
+    log(f"compiling init ({trainer.prefill_steps} random-action steps), segment ({sweep.segment_chunks} chunks x "
+        f"{config.steps_per_chunk} steps x {config.num_envs} envs x {m_count} members) and evaluation ...")
     t_start = time.perf_counter()
-    state = sweep.init(*sharding.shard_leading((sweep.train_keys, sweep.hparams), mesh))
-    state = jax.block_until_ready(sharding.shard_leading(state, mesh))
-    init_s = time.perf_counter() - t_start
+    # The three programs compile side by side before init runs, the segment and the evaluation on
+    # the state's shapes (XLA releases the GIL while it compiles: the wait is the slowest of them).
+    init = sweep.init.trace(*init_args)
+    like = sharding.leading_shapes(init.out_info, mesh)
+    compiled = compile_cache.compile_all({"init": init.lower(),
+                                          "segment": sweep.segment.lower(like, jnp.int32(sweep.segment_chunks)),
+                                          "evaluation": sweep.evaluate.lower(like, eval_keys, jnp.int32(0))})
+    segment, evaluate = compiled["segment"], compiled["evaluation"]
+    compile_s = time.perf_counter() - t_start
+    state = jax.block_until_ready(sharding.shard_leading(compiled["init"](*init_args), mesh))
+    init_s = time.perf_counter() - t_start - compile_s
+    log(f"compiled in {compile_s:.1f} s; init+prefill {init_s:.1f} s")
     counts = {"actor": networks.count_params(member_slice(state.sac.actor_params, 0)),
               "critic": networks.count_params(member_slice(state.sac.critic_params, 0))}
     for ml in logs:
@@ -138,20 +155,6 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
     }
     with open(os.path.join(out_dir, "sweep.json"), "w") as f:
         json.dump(meta, f, indent=2)
-    log(f"sweep {out_dir}: {config.env} {config.kind}, {m_count} members "
-        f"({len(members) // len(seeds)} configs x {len(seeds)} seeds), {trainer.num_chunks} chunks in "
-        f"{sweep.num_segments} segments of {sweep.segment_chunks} on {mesh.devices.size} device(s); "
-        f"init+prefill {init_s:.1f} s")
-    if config.quantum or config.quantum_critic:  # "auto" depends on the backend (and the devices): say what runs
-        log("circuit simulator: " + circuit_methods(config))
-
-    t0 = time.perf_counter()
-    compiled = compile_cache.compile_all({"segment": sweep.segment.lower(state, jnp.int32(sweep.segment_chunks)),
-                                          "evaluation": sweep.evaluate.lower(state, eval_keys, jnp.int32(0))})
-    segment, evaluate = compiled["segment"], compiled["evaluation"]
-    compile_s = time.perf_counter() - t0
-    log(f"compiled segment ({sweep.segment_chunks} chunks x {config.steps_per_chunk} steps x "
-        f"{config.num_envs} envs x {m_count} members) and evaluation in {compile_s:.1f} s")
 
     per_chunk = config.steps_per_chunk * config.num_envs
     total_steps = trainer.prefill_steps * config.num_envs + trainer.num_chunks * per_chunk
