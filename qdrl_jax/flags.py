@@ -183,9 +183,13 @@ def add_policy_flag(parser: argparse.ArgumentParser) -> None:
 
 
 def prepare_runtime(args) -> None:
-    """Before anything compiles: the compilation cache, and one line where jax sees no GPU that
-    the machine has."""
+    """Before anything compiles: the compilation cache, one line where jax sees no GPU that the
+    machine has, and stdout line-buffered, so that a run's lines reach a file or a pipe (nohup,
+    tee) as they are printed rather than when a block fills or the run ends."""
     import shutil
+
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(line_buffering=True)
 
     from qdrl_jax import compile_cache
 

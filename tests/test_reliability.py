@@ -378,6 +378,25 @@ def test_refused_resume_in_a_real_process_prints_no_traceback(tmp_path):
     assert "no checkpoint in" in proc.stderr
 
 
+def test_a_sweeps_lines_reach_a_pipe_as_it_prints_them(tmp_path):
+    """Without PYTHONUNBUFFERED, as under nohup or tee: the line that says what the sweep compiles
+    arrives while it compiles, not when the sweep ends."""
+    env = {k: v for k, v in _env(tmp_path).items() if k != "PYTHONUNBUFFERED"}
+    proc = subprocess.Popen([sys.executable, "-m", "qdrl_jax.sweep", *POINT, "--seeds", "2", "--out", "sweep"],
+                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("compiling init"):
+                break
+        assert lines and lines[-1].startswith("compiling init"), lines
+        assert not (tmp_path / "sweep" / "summary.json").exists()  # still to compile and train
+    finally:
+        proc.kill()
+        proc.wait()
+
+
 def _env(tmp_path) -> dict:
     # The suite's persistent compilation cache (conftest.py, inherited through os.environ), with
     # every entry kept, makes each subprocess's compile a cache hit.
