@@ -173,7 +173,8 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                     "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, {})}
         if resume:
             del programs["init"]
-        key = compile_cache.programs_key(config, options) if program_cache else None
+        stores = program_cache and compile_cache.stores_programs(config)
+        key = compile_cache.programs_key(config, options) if stores else None
         stored = None
         if key and compile_cache.has_programs(key, programs):
             with phases(f"loading compiled programs ({', '.join(programs)})"):

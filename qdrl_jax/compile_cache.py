@@ -81,10 +81,22 @@ HOST_FIELDS = ("out", "seed", "total_steps", "eval_every", "checkpoint_every")
 _PACKAGES = ("jax", "jaxlib", "jax-cuda12-plugin", "jax-cuda12-pjrt", "mujoco", "mujoco-mjx", "brax", "flax",
              "optax", "numpy")
 _JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable")
-# Where a loaded program has run. A program that crashes on load cannot fall back, and tracing
+# Where any loaded program has run. A program that crashes on load cannot fall back, and tracing
 # does more than trace: lowering a LAPACK call is what points jaxlib's CPU kernels at scipy's
-# LAPACK (hence _prepare_kernels). On a GPU, stored programs stay off until they have run there.
+# LAPACK (hence _prepare_kernels). On a GPU, loaded programs have run where they hold no kernel of
+# their own, only XLA's fusions and cuBLAS (stores_programs); not yet with a Pallas circuit kernel
+# or cuSOLVER's factorisation (humanoid's and --mjx-step's env step).
 LOADING_BACKENDS = ("cpu",)
+
+
+def stores_programs(config) -> bool:
+    """Whether qdrl-train stores config's programs whole and loads them here: on LOADING_BACKENDS,
+    and on a GPU for walker2d's default env step with MLP actor and critics."""
+    backend = jax.default_backend()
+    if backend in LOADING_BACKENDS:
+        return True
+    return (backend == "gpu" and config.env == "walker2d" and not config.mjx_step
+            and not (config.quantum or config.quantum_critic))
 
 
 def programs_key(config, compiler_options: dict) -> str:
@@ -158,7 +170,7 @@ class CacheHits:
 
 def _programs_path(key: str, name: str) -> str | None:
     folder = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
-    if not folder or jax.default_backend() not in LOADING_BACKENDS:
+    if not folder:
         return None
     return os.path.join(folder, PROGRAMS_DIR, f"{key}-{name}.pkl.z")
 

@@ -316,6 +316,20 @@ def test_compile_cache_folder_and_switch(monkeypatch, tmp_path):
         jax.config.update("jax_compilation_cache_dir", before[1])
 
 
+def test_programs_are_stored_whole_where_loaded_ones_have_run(monkeypatch):
+    """Every program on a CPU; on a GPU only those without kernels of their own (walker2d's default
+    step, MLP actor and critics), not a Pallas circuit's or cuSOLVER's; none on other backends."""
+    from qdrl_jax import compile_cache
+
+    walker = Config(env="walker2d")
+    others = [dataclasses.replace(walker, **kw) for kw in
+              ({"quantum": True}, {"quantum_critic": True}, {"mjx_step": True}, {"env": "humanoid"})]
+    for backend, classical, rest in (("cpu", True, True), ("gpu", True, False), ("tpu", False, False)):
+        monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
+        assert compile_cache.stores_programs(walker) is classical, backend
+        assert [compile_cache.stores_programs(c) for c in others] == [rest] * len(others), backend
+
+
 def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_path, monkeypatch):
     from qdrl_jax import compile_cache
 
