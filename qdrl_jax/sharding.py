@@ -37,4 +37,5 @@ def shard_leading(tree, mesh: Mesh):
 def leading_shapes(tree, mesh: Mesh):
     """Shapes and dtypes of `tree` (arrays or ShapeDtypeStructs) placed as shard_leading places
     them: what a program compiled ahead of its inputs lowers on."""
-    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=_leading(x, mesh)), tree)
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=_leading(x, mesh),
+                                                             weak_type=getattr(x, "weak_type", False)), tree)
