@@ -24,7 +24,6 @@ next to the deterministic evaluation on separate envs that training itself never
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -38,7 +37,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import stats  # noqa: E402
-from qdrl_jax.flags import Parser, UsageError, positive_int, refuse  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, finite_float, positive_int, refuse  # noqa: E402
 from qdrl_jax.runlog import json_safe, read_jsonl  # noqa: E402
 
 FIGURES = {
@@ -633,17 +632,6 @@ def gif_caption(gif_path: str, out_dir: str) -> str:
     return (f": `{run}` after {info.get('env_steps', 0):,} env steps, deterministic episode return "
             f"{ep['return']:.1f} over {ep['length']} steps, {ep['forward_velocity']:+.2f} m/s"
             + (f" (`{info['command']}`)" if info.get("command") else ""))
-
-
-def finite_float(text: str) -> float:
-    """argparse type of a return to reach: any finite number."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {value}")
-    return value
 
 
 def main(argv=None) -> int:

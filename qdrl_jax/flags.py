@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import re
 import sys
@@ -109,14 +110,26 @@ positive_int = _int_at_least(1, "a positive integer")  # a count or a size
 count = _int_at_least(0, "0 or more")  # a count that may be 0
 
 
-def positive_float(text: str) -> float:
-    """argparse type of a rate or a scale: finite and above 0."""
+def _number(text: str) -> float:
     try:
-        value = float(text)
+        return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def positive_float(text: str) -> float:
+    """argparse type of a rate or a scale: finite and above 0."""
+    value = _number(text)
     if not 0 < value < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a positive finite number, got {value}")
+    return value
+
+
+def finite_float(text: str) -> float:
+    """argparse type of a value of any sign, such as a return to reach: finite."""
+    value = _number(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {value}")
     return value
 
 
