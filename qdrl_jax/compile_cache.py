@@ -89,13 +89,14 @@ _JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_p
 LOADING_BACKENDS = ("cpu",)
 
 
-def stores_programs(config) -> bool:
-    """Whether qdrl-train stores config's programs whole and loads them here: on LOADING_BACKENDS,
-    and on a GPU for walker2d's default env step with MLP actor and critics."""
+def stores_programs(config, env) -> bool:
+    """Whether qdrl-train stores the programs of config (on env) whole and loads them here: on
+    LOADING_BACKENDS, and on a GPU for MLP actor and critics on an env step without a library
+    factorisation (env.records_whole: walker2d's default step)."""
     backend = jax.default_backend()
     if backend in LOADING_BACKENDS:
         return True
-    return (backend == "gpu" and config.env == "walker2d" and not config.mjx_step
+    return (backend == "gpu" and getattr(env, "records_whole", False)
             and not (config.quantum or config.quantum_critic))
 
 

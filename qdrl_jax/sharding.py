@@ -26,7 +26,7 @@ def mesh_for(count: int, devices=None, axis: str = AXIS) -> Mesh:
 
 
 def _leading(x, mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, P(mesh.axis_names[0]) if getattr(x, "ndim", len(getattr(x, "shape", ()))) > 0 else P())
+    return NamedSharding(mesh, P(mesh.axis_names[0]) if getattr(x, "ndim", 0) > 0 else P())
 
 
 def shard_leading(tree, mesh: Mesh):

@@ -324,10 +324,11 @@ def test_programs_are_stored_whole_where_loaded_ones_have_run(monkeypatch):
     walker = Config(env="walker2d")
     others = [dataclasses.replace(walker, **kw) for kw in
               ({"quantum": True}, {"quantum_critic": True}, {"mjx_step": True}, {"env": "humanoid"})]
+    env = {c: train.make_env(c) for c in [walker, *others]}
     for backend, classical, rest in (("cpu", True, True), ("gpu", True, False), ("tpu", False, False)):
         monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
-        assert compile_cache.stores_programs(walker) is classical, backend
-        assert [compile_cache.stores_programs(c) for c in others] == [rest] * len(others), backend
+        assert compile_cache.stores_programs(walker, env[walker]) is classical, backend
+        assert [compile_cache.stores_programs(c, env[c]) for c in others] == [rest] * len(others), backend
 
 
 def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_path, monkeypatch):
