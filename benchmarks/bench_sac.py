@@ -204,7 +204,8 @@ BESIDE = ("chunks", "chunks_beside_evaluation")
 
 def eval_programs(config: Config, beside_chunks: int = 0) -> dict:
     """name -> (jitted function, arguments): the CLI's evaluation program (one loop of
-    episode_length steps of eval_episodes envs), the same loop under XLA's default compile, and
+    episode_length steps of eval_episodes envs), the same loop under XLA's default compile, with
+    its length hidden as the CLI hides it or shown (which of the two a slow program owes to), and
     its halves alone: the env steps (zero actions, as profile times them) and the deterministic policy (its actions fed
     back into its observation, so that no trip can be hoisted out of the loop). With beside_chunks,
     also BESIDE: that many of the CLI's chunks from a prefilled state, alone and in one program
@@ -228,6 +229,7 @@ def eval_programs(config: Config, beside_chunks: int = 0) -> dict:
     programs = {
         "evaluation": (jit(product.evaluate_policy), (sac_state, key)),
         "evaluation_xla_defaults": (jax.jit(plain.evaluate_policy), (sac_state, key)),
+        "evaluation_hidden_xla_defaults": (jax.jit(product.evaluate_policy), (sac_state, key)),
         "env_steps": (env_steps_alone(product, length), (env_state, zeros)),
         "policy": (jit(policy_loop), (sac_state, env_state.obs)),
     }
@@ -271,16 +273,17 @@ def mode_eval(args) -> dict:
     for kind in kinds:  # saved per kind, so a time limit keeps the first
         rows.append(eval_parts(kind, overrides, args.beside_chunks))
         write_json(args, {"eval": rows, "overrides": overrides})
-    parts = ["evaluation_ms", "evaluation_xla_defaults_ms", "env_steps_ms", "policy_ms"]
+    parts = ["evaluation_ms", "evaluation_xla_defaults_ms", "evaluation_hidden_xla_defaults_ms", "env_steps_ms",
+             "policy_ms"]
     if args.beside_chunks:
         parts += ["chunks_s", "chunks_beside_evaluation_s", "saved_beside_s"]
     graphs = "concurrent CUDA graphs" if cuda_graphs.compiler_options() else "XLA's defaults"
     print(f"\nevaluation, ms per env step of {rows[0]['eval_episodes']} envs, {rows[0]['env']} ({device_name()}, {graphs})"
           + (f"; seconds of {args.beside_chunks} chunks, alone and beside an evaluation" if args.beside_chunks else ""))
-    print(f"{'part':<30}" + "".join(f"{r['kind']:>14}" for r in rows))
+    print(f"{'part':<36}" + "".join(f"{r['kind']:>14}" for r in rows))
     for k in parts + ["compile_evaluation_s"]:
-        print(f"{k:<30}" + "".join(f"{r[k]:>14.3f}" for r in rows))
-    print(f"{'entry while loops (GPU: host)':<30}" + "".join(f"{r['evaluation_entry_ops'].get('while', 0):>14d}"
+        print(f"{k:<36}" + "".join(f"{r[k]:>14.3f}" for r in rows))
+    print(f"{'entry while loops (GPU: host)':<36}" + "".join(f"{r['evaluation_entry_ops'].get('while', 0):>14d}"
                                                               for r in rows), flush=True)
     return {"eval": rows, "overrides": overrides}
 
