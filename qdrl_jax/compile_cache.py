@@ -83,9 +83,10 @@ _PACKAGES = ("jax", "jaxlib", "jax-cuda12-plugin", "jax-cuda12-pjrt", "mujoco", 
 _JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable")
 # Where any loaded program has run. A program that crashes on load cannot fall back, and tracing
 # does more than trace: lowering a LAPACK call is what points jaxlib's CPU kernels at scipy's
-# LAPACK (hence _prepare_kernels). On a GPU, loaded programs have run where they hold no kernel of
-# their own, only XLA's fusions and cuBLAS (stores_programs); not yet with a Pallas circuit kernel
-# or cuSOLVER's factorisation (humanoid's and --mjx-step's env step).
+# LAPACK (hence _prepare_kernels). On a GPU, loaded programs have run at a compiled one's speed
+# where they hold no kernel of their own, only XLA's fusions and cuBLAS (stores_programs). Those
+# with a Pallas circuit kernel or cuSOLVER's factorisation (humanoid's and --mjx-step's env step)
+# have loaded there only in runs too short to show that.
 LOADING_BACKENDS = ("cpu",)
 
 
