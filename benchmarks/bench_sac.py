@@ -20,9 +20,10 @@ product's defaults too ("ours_baseline", "baseline_speedup"). profile times, per
 step: the whole training step (a chunk divided by its steps), the env step alone, the step's
 updates_per_step SAC updates, and one actor and one critic forward+backward pass per update,
 with the kernels each launches (work-launching ops of the compiled program). eval times the
-CLI's evaluation program per env step, the same loop under XLA's default compile, and its env
-steps and policy alone; with --beside-chunks N, N training chunks alone and in one program with
-an evaluation, and the seconds that saves against running them one after the other.
+CLI's evaluation program per env step, the same loop under XLA's default compile (its length
+shown, or hidden as the CLI hides it), and its env steps and policy alone; with --beside-chunks
+N, N training chunks alone and in one program with an evaluation, and the seconds that saves
+against running them one after the other.
 
 Each mode prints a table and writes JSON to --out.
 """
