@@ -6,12 +6,11 @@
   python benchmarks/bench_sac.py profile --overrides '{"buffer_size": 20000, "learning_starts": 1024}'  # CPU
   python benchmarks/bench_sac.py profile --kinds quantum,shots,depolarizing,parameter-shift   # a QPU's costs
   python benchmarks/bench_sac.py eval --kinds classical,quantum,quantum-xla   # where an evaluation's time goes
-  python benchmarks/bench_sac.py eval --beside-chunks 12   # could an evaluation run while training goes on?
 
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
 also the product's walker2d defaults (--overrides may name another env, but not in brax mode),
-and compiles as `qdrl-train` does (concurrent CUDA
-graphs on a GPU, at its float32 matmul precision). SPS counts env transitions, summed over envs, per second of training;
+and compiles as `qdrl-train` does (on a GPU, the training
+as concurrent CUDA graphs and the evaluation under XLA's defaults; at its float32 matmul precision). SPS counts env transitions, summed over envs, per second of training;
 compilation, the random prefill and evaluation are excluded. --overrides (a JSON dict of Config
 fields, e.g. '{"mjx_step": true}') apply to our trainer only. brax mode saves its JSON after our
 run and again at each of brax's evaluations, so a time limit that cuts brax's run still leaves
@@ -20,10 +19,7 @@ product's defaults too ("ours_baseline", "baseline_speedup"). profile times, per
 step: the whole training step (a chunk divided by its steps), the env step alone, the step's
 updates_per_step SAC updates, and one actor and one critic forward+backward pass per update,
 with the kernels each launches (work-launching ops of the compiled program). eval times the
-CLI's evaluation program per env step, the same loop under XLA's default compile (its length
-shown, or hidden as the CLI hides it), and its env steps and policy alone; with --beside-chunks
-N, N training chunks alone and in one program with an evaluation, and the seconds that saves
-against running them one after the other.
+CLI's evaluation program per env step, and its env steps and policy alone, compiled as it is.
 
 Each mode prints a table and writes JSON to --out.
 """
@@ -48,7 +44,7 @@ from hlo import entry_ops, kernel_count  # noqa: E402  (benchmarks/, the script'
 from qdrl_jax import cuda_graphs, envs, replay  # noqa: E402
 from qdrl_jax.compile_cache import compile_all  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
-from qdrl_jax.flags import Parser, count, output_file, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, output_file, positive_int  # noqa: E402
 from qdrl_jax.precision import use_training_precision  # noqa: E402
 from qdrl_jax.runlog import Phases  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
@@ -182,11 +178,12 @@ def mode_brax(args) -> dict:
     return {**result, "brax": theirs, **ratios}
 
 
-def env_steps_alone(trainer, length: int):
-    """(batched env state, actions) -> the state after `length` env steps of those actions, in the
-    trainer's loop over env steps, compiled as the training programs are."""
-    v_step = jax.vmap(trainer.env.step)
-    return jit(lambda es, a: trainer.env_loop(lambda e, _: (v_step(e, a), None), es, length)[0])
+def env_steps_alone(trainer, length: int, loop=None, jit_fn=jit):
+    """(batched env state, actions) -> the state after `length` env steps of those actions, in
+    `loop` (default: the trainer's loop over training env steps), compiled by `jit_fn` (default:
+    as the training programs are)."""
+    v_step, loop = jax.vmap(trainer.env.step), loop or trainer.env_loop
+    return jit_fn(lambda es, a: loop(lambda e, _: (v_step(e, a), None), es, length)[0])
 
 
 # eval's kinds: quantum-xla runs the circuit's closed form as XLA ops, not as the Pallas kernel that
@@ -199,70 +196,50 @@ def eval_config(kind: str, overrides: dict) -> Config:
     return profile_config(False, {**EVAL_KINDS[kind], **overrides})
 
 
-# eval_programs' two with --beside-chunks, timed in seconds of the call, not per evaluation step.
-BESIDE = ("chunks", "chunks_beside_evaluation")
-
-
-def eval_programs(config: Config, beside_chunks: int = 0) -> dict:
+def eval_programs(config: Config) -> dict:
     """name -> (jitted function, arguments): the CLI's evaluation program (one loop of
-    episode_length steps of eval_episodes envs), the same loop under XLA's default compile, with
-    its length hidden as the CLI hides it or shown (which of the two a slow program owes to), and
-    its halves alone: the env steps (zero actions, as profile times them) and the deterministic policy (its actions fed
-    back into its observation, so that no trip can be hoisted out of the loop). With beside_chunks,
-    also BESIDE: that many of the CLI's chunks from a prefilled state, alone and in one program
-    with the evaluation of the state they start from. The evaluation reads nothing the chunks
-    write, so XLA may run the two side by side (on a GPU the concurrent graphs schedule
-    independent commands together): if it does, the CLI could evaluate a policy while the next
-    chunks train."""
-    product, plain = make_train(config), make_train(config, hide_env_loops=False)
+    episode_length steps of eval_episodes envs) and its halves alone, in the same loop and
+    compile: the env steps (zero actions, as profile times them) and the deterministic policy
+    (its actions fed back into its observation, so that no trip can be hoisted out of the loop)."""
+    trainer = make_train(config)
     key, length, n = jax.random.PRNGKey(0), config.episode_length, config.eval_episodes
-    sac_state = jax.jit(product.sac.init)(key)
-    env_state = jax.jit(jax.vmap(product.env.reset))(jax.random.split(key, n))
-    zeros = jnp.zeros((n, product.env.action_size))
+    sac_state = jax.jit(trainer.sac.init)(key)
+    env_state = jax.jit(jax.vmap(trainer.env.reset))(jax.random.split(key, n))
+    zeros = jnp.zeros((n, trainer.env.action_size))
     shot_key = jax.random.PRNGKey(1) if config.shots else None
+    options = cuda_graphs.compiler_options(program="evaluation")
+
+    def jit_eval(fn):
+        return jax.jit(fn, compiler_options=options)
+
+    def loop(body, init, length):  # the evaluation's loop (train.py)
+        return jax.lax.scan(body, init, None, length=length)
 
     def policy_loop(state, obs):  # the state an argument, as in the evaluation: no constant folding
         def trip(obs, _):
-            action = product.sac.deterministic_policy(state, obs, shot_key)
+            action = trainer.sac.deterministic_policy(state, obs, shot_key)
             return obs.at[:, :action.shape[1]].add(1e-3 * action), None
-        return product.env_loop(trip, obs, length)[0]
+        return loop(trip, obs, length)[0]
 
-    programs = {
-        "evaluation": (jit(product.evaluate_policy), (sac_state, key)),
-        "evaluation_xla_defaults": (jax.jit(plain.evaluate_policy), (sac_state, key)),
-        "evaluation_hidden_xla_defaults": (jax.jit(product.evaluate_policy), (sac_state, key)),
-        "env_steps": (env_steps_alone(product, length), (env_state, zeros)),
-        "policy": (jit(policy_loop), (sac_state, env_state.obs)),
+    return {
+        "evaluation": (jit_eval(trainer.evaluate_policy), (sac_state, key)),
+        "env_steps": (env_steps_alone(trainer, length, loop, jit_eval), (env_state, zeros)),
+        "policy": (jit_eval(policy_loop), (sac_state, env_state.obs)),
     }
-    if beside_chunks:
-        state = jax.jit(product.init)(key)
-
-        def run_chunks(state):
-            return product.env_loop(lambda s, _: (product.chunk(s)[0], None), state, beside_chunks)[0]
-
-        programs["chunks"] = (jit(run_chunks), (state,))
-        programs["chunks_beside_evaluation"] = (jit(lambda s, k: (run_chunks(s), product.evaluate(s, k))), (state, key))
-    return programs
 
 
-def eval_parts(kind: str, overrides: dict, beside_chunks: int = 0) -> dict:
+def eval_parts(kind: str, overrides: dict) -> dict:
     """Milliseconds per env step of each of eval_programs, their compile seconds, and the entry
-    ops of the CLI's program (on a GPU, a `while` there runs from the host, a trip at a time);
-    with beside_chunks, the seconds of BESIDE and what running them as one saves."""
+    ops of the CLI's program (on a GPU, a `while` there runs from the host, a trip at a time)."""
     config = eval_config(kind, overrides)
     validate(config)
-    programs = eval_programs(config, beside_chunks)
+    programs = eval_programs(config)
     timed = Phases()  # silent: compile_all's per-program seconds
     compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in programs.items()}, timed)
     row = {"kind": kind, "env": config.env, "episode_length": config.episode_length,
            "eval_episodes": config.eval_episodes}
     for name, (_, a) in programs.items():
-        seconds = time_fn(compiled[name], *a, repeats=3)
-        row.update({f"{name}_s": seconds} if name in BESIDE else {f"{name}_ms": 1e3 * seconds / config.episode_length})
-    if beside_chunks:
-        row["beside_chunks"] = beside_chunks
-        row["saved_beside_s"] = (row["chunks_s"] + row["evaluation_ms"] * config.episode_length / 1e3
-                                 - row["chunks_beside_evaluation_s"])
+        row[f"{name}_ms"] = 1e3 * time_fn(compiled[name], *a, repeats=3) / config.episode_length
     row.update({f"compile_{name}_s": timed.seconds[f"compiling {name}"] for name in programs})
     row["evaluation_entry_ops"] = dict(entry_ops(compiled["evaluation"]))
     return row
@@ -272,20 +249,14 @@ def mode_eval(args) -> dict:
     overrides, kinds = dict(args.overrides), kind_list(args.kinds)
     rows = []
     for kind in kinds:  # saved per kind, so a time limit keeps the first
-        rows.append(eval_parts(kind, overrides, args.beside_chunks))
+        rows.append(eval_parts(kind, overrides))
         write_json(args, {"eval": rows, "overrides": overrides})
-    parts = ["evaluation_ms", "evaluation_xla_defaults_ms", "evaluation_hidden_xla_defaults_ms", "env_steps_ms",
-             "policy_ms"]
-    if args.beside_chunks:
-        parts += ["chunks_s", "chunks_beside_evaluation_s", "saved_beside_s"]
-    graphs = "concurrent CUDA graphs" if cuda_graphs.compiler_options() else "XLA's defaults"
-    print(f"\nevaluation, ms per env step of {rows[0]['eval_episodes']} envs, {rows[0]['env']} ({device_name()}, {graphs})"
-          + (f"; seconds of {args.beside_chunks} chunks, alone and beside an evaluation" if args.beside_chunks else ""))
-    print(f"{'part':<36}" + "".join(f"{r['kind']:>14}" for r in rows))
-    for k in parts + ["compile_evaluation_s"]:
-        print(f"{k:<36}" + "".join(f"{r[k]:>14.3f}" for r in rows))
-    print(f"{'entry while loops (GPU: host)':<36}" + "".join(f"{r['evaluation_entry_ops'].get('while', 0):>14d}"
-                                                              for r in rows), flush=True)
+    print(f"\nevaluation, ms per env step of {rows[0]['eval_episodes']} envs, {rows[0]['env']} ({device_name()})")
+    print(f"{'part':<24}" + "".join(f"{r['kind']:>14}" for r in rows))
+    for k in ["evaluation_ms", "env_steps_ms", "policy_ms", "compile_evaluation_s"]:
+        print(f"{k:<24}" + "".join(f"{r[k]:>14.3f}" for r in rows))
+    print(f"{'entry while loops':<24}" + "".join(f"{r['evaluation_entry_ops'].get('while', 0):>14d}"
+                                                 for r in rows), flush=True)
     return {"eval": rows, "overrides": overrides}
 
 
@@ -441,9 +412,6 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"profile: comma list of {', '.join(KINDS)} (shots: 1000; depolarizing: 1e-3 per gate; "
                              "parameter-shift: 1000 shots, gradients by the shift rule); eval: of "
                              f"{', '.join(EVAL_KINDS)} (quantum-xla: the circuit as XLA ops, not the Pallas kernel)")
-    parser.add_argument("--beside-chunks", type=count, default=0,
-                        help="eval: also time this many training chunks alone and in one program with an "
-                             "evaluation (0: not)")
     parser.add_argument("--out", type=output_file, default="bench_out/sac.json", help="JSON path")
     return parser
 
@@ -453,8 +421,6 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.mode != "brax" and args.baseline:
         parser.error("--baseline applies to brax mode only")
-    if args.mode != "eval" and args.beside_chunks:
-        parser.error("--beside-chunks applies to eval mode only")
     if args.mode == "brax" and args.overrides.get("env", "walker2d") != "walker2d":
         parser.error("brax mode compares walker2d only: brax's SAC trains its own walker2d")
     known = {"profile": KINDS, "eval": EVAL_KINDS}.get(args.mode)

@@ -160,7 +160,8 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             trainer = make_train(config)
         k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
         t_start = time.perf_counter()
-        options = cuda_graphs.compiler_options()
+        options = {"init": cuda_graphs.compiler_options(), "chunk": cuda_graphs.compiler_options(),
+                   "evaluation": cuda_graphs.compiler_options(program="evaluation")}
         # Every program compiles before the first env step, so that what follows is training alone
         # and the progress bar's ETA holds from its first line. Tracing holds the GIL; XLA's
         # compiles do not, and run side by side (or load from the persistent cache). The state's
@@ -189,7 +190,8 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                 arguments = {"init": (k_train,), "chunk": (like,), "evaluation": (like.sac, k_eval)}
                 for name, (_, fn, jit_args) in programs.items():
                     with phases.time(f"tracing {name}"):
-                        lowered[name] = jax.jit(fn, compiler_options=options, **jit_args).lower(*arguments[name])
+                        lowered[name] = jax.jit(fn, compiler_options=options[name], **jit_args).lower(
+                            *arguments[name])
         if resume:  # before minutes of compiling, which a refused resume would waste
             state = restore_newest(checkpoints, like, log)
             log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")

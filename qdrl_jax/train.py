@@ -91,7 +91,8 @@ def evaluation_count(config: Config, num_chunks: int, after: int = 0) -> int:
 
 def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
     """The trainer of `config`. ``hide_env_loops`` (default: on a GPU where the env step records
-    whole) runs the loops over env steps with their length hidden from XLA (cuda_graphs.py)."""
+    whole) runs the training loops over env steps with their length hidden from XLA; the
+    evaluation's stays a plain scan, compiled under XLA's defaults (cuda_graphs.py)."""
     env = make_env(config)
     obs_dim, act_dim = env.observation_size, env.action_size
     sac = make_sac(config, obs_dim, act_dim)
@@ -195,7 +196,8 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
             return ((env_state, alive, ret, vel, length), k_shots), None
 
         carry = ((env_state, jnp.ones(config.eval_episodes), zeros, zeros, zeros), k_shots)
-        ((_, _, ret, vel, length), _), _ = env_loop(step, carry, config.episode_length)
+        # A plain scan: the evaluation compiles under XLA's defaults, which unroll nothing (cuda_graphs.py).
+        ((_, _, ret, vel, length), _), _ = jax.lax.scan(step, carry, None, length=config.episode_length)
         return {"return": ret, "forward_velocity": vel, "length": length}
 
     def train(rng, hparams=None):

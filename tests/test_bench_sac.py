@@ -46,7 +46,8 @@ def test_eval_mode_times_the_clis_evaluation_program():
     programs = bench_sac.eval_programs(config)
     fn, (sac_state, key) = programs["evaluation"]
     like = jax.eval_shape(lambda: sac_state)
-    cli_program = jax.jit(train.make_train(config).evaluate_policy, compiler_options=cuda_graphs.compiler_options())
+    cli_program = jax.jit(train.make_train(config).evaluate_policy,
+                          compiler_options=cuda_graphs.compiler_options(program="evaluation"))
     assert fn.lower(*programs["evaluation"][1]).as_text() == cli_program.lower(like, key).as_text()
     policy, (state, obs) = programs["policy"]
     expected, sac = obs, train.make_train(config).sac
@@ -55,24 +56,6 @@ def test_eval_mode_times_the_clis_evaluation_program():
         expected = expected.at[:, :action.shape[1]].add(1e-3 * action)
     assert not jnp.array_equal(expected, obs)
     np.testing.assert_allclose(policy(state, obs), expected, rtol=1e-5, atol=1e-7)
-
-
-def test_chunks_beside_an_evaluation_compute_what_each_computes_alone():
-    """The one program --beside-chunks times trains the same chunks and evaluates the same policy
-    as the chunks alone and the CLI's evaluation: running them together changes no result."""
-    config = bench_sac.eval_config("classical", {"env": "point", "episode_length": 6, "eval_episodes": 2,
-                                                 "num_envs": 4, "batch_size": 8, "learning_starts": 8,
-                                                 "buffer_size": 64, "steps_per_chunk": 2, "updates_per_step": 2})
-    programs = bench_sac.eval_programs(config, 3)
-    chunks, (state,) = programs["chunks"]
-    together, (_, key) = programs["chunks_beside_evaluation"]
-    trained, returns = together(state, key)
-    assert int(trained.chunk) == 3 and int(trained.env_steps) > int(state.env_steps)
-    for a, b in zip(jax.tree_util.tree_leaves(trained), jax.tree_util.tree_leaves(chunks(state))):
-        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
-    alone = jax.jit(train.make_train(config).evaluate)(state, key)
-    for name in ("return", "length"):
-        np.testing.assert_allclose(returns[name], alone[name], rtol=1e-6, atol=1e-7)
 
 
 def test_baseline_runs_the_product_defaults_before_the_overrides(tmp_path, monkeypatch):
@@ -128,10 +111,6 @@ def test_baseline_is_refused_outside_brax_mode(capsys):
     with pytest.raises(SystemExit):
         bench_sac.main(["profile", "--baseline"])
     assert "--baseline applies to brax mode only" in capsys.readouterr().err
-
-
-def test_beside_chunks_is_refused_outside_eval_mode(refusal):
-    assert "--beside-chunks applies to eval mode only" in refusal(lambda: bench_sac.main(["profile", "--beside-chunks", "2"]))
 
 
 def test_brax_mode_refuses_another_env(refusal, monkeypatch):

@@ -1,4 +1,5 @@
-"""The GPU graph options: chosen only on a GPU, and the very settings the benchmarks set as flags."""
+"""The GPU graph options: chosen only on a GPU for the training programs, and the very settings the
+benchmarks set as flags."""
 
 import dataclasses
 import glob
@@ -102,6 +103,28 @@ def test_hidden_length_scan_reads_and_writes_rows_exactly():
                                    jax.lax.bitcast_convert_type(b, jnp.uint32) if b.dtype == jnp.float32 else b)
     with pytest.raises(ValueError, match="do not match length"):
         cuda_graphs.scan(body, jnp.int32(0), 3, True, xs)
+
+
+def test_the_evaluation_compiles_under_xla_defaults_with_its_loop_shown(monkeypatch):
+    """On a GPU too the evaluation gets no graph options, and its loop over an episode's steps is a
+    plain scan where the training loops hide their length."""
+    from qdrl_jax.config import Config
+    from qdrl_jax.train import make_train, with_env_defaults
+
+    assert cuda_graphs.compiler_options(backend="gpu", program="evaluation") == {}
+    assert cuda_graphs.compiler_options(backend="gpu", program="training") == cuda_graphs.CONCURRENT_GRAPHS
+    with pytest.raises(ValueError, match="not one of"):
+        cuda_graphs.compiler_options(program="eval")
+    config = with_env_defaults(Config(), {"env": "point", "num_envs": 2, "eval_episodes": 2, "hidden": (8,),
+                                          "buffer_size": 64, "learning_starts": 8, "episode_length": 5})
+    trainer, key, hidden = make_train(config, hide_env_loops=True), jax.random.PRNGKey(0), []
+    real_scan = cuda_graphs.scan
+    monkeypatch.setattr(cuda_graphs, "scan", lambda body, init, length, hide, xs=None:
+                        hidden.append(hide) or real_scan(body, init, length, hide, xs))
+    jax.jit(trainer.evaluate_policy).lower(trainer.sac.init(key), key)
+    assert hidden == []
+    jax.eval_shape(trainer.init, key)
+    assert hidden == [True]
 
 
 def test_env_loops_hide_their_length_on_a_gpu_where_the_env_step_records_whole(monkeypatch):
