@@ -196,3 +196,24 @@ def test_segments_must_line_up_with_evaluations():
     with pytest.raises(sweep.SweepError, match="must divide"):
         sweep.make_sweep(config, {}, [0], segment_chunks=4)
     assert sweep.make_sweep(config, {}, [0]).segment_chunks == 2
+
+
+def test_the_sweep_compiles_training_and_evaluation_with_their_own_options(monkeypatch):
+    """On a GPU (faked here) the segments and init get the training programs' graph options and
+    the evaluation XLA's defaults, each with the caller's options after them."""
+    from qdrl_jax import cuda_graphs
+
+    seen, real_jit = [], jax.jit
+
+    def recording_jit(fn, compiler_options=None, **kw):  # make_train's env jits pass none
+        if compiler_options is not None:
+            seen.append(compiler_options)
+        return real_jit(fn, compiler_options=compiler_options, **kw)
+
+    monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None, program="training":
+                        {"training": {"graphs": 1}, "evaluation": {}}[program])
+    monkeypatch.setattr(sweep.jax, "jit", recording_jit)
+    sweep.make_sweep(point(), {}, [0], compiler_options=FAST_COMPILE)
+    init, segment, evaluate = seen
+    assert init == segment == {"graphs": 1, **FAST_COMPILE}
+    assert evaluate == FAST_COMPILE
