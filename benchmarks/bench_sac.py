@@ -72,7 +72,7 @@ def train_ours(config: Config, eval_every_steps: int, seconds: float = float("in
     prefill_s = time.perf_counter() - t0
     print(f"  {name} {config.kind}: init and prefill {prefill_s:.1f} s", flush=True)  # where a cut came
     chunk = jit(trainer.chunk, donate_argnums=0).lower(state).compile()
-    evaluate = jit(trainer.evaluate)
+    evaluate = jax.jit(trainer.evaluate, compiler_options=cuda_graphs.compiler_options(program="evaluation"))
     compile_s = time.perf_counter() - t0 - prefill_s
     print(f"  {name} {config.kind}: chunk compiled in {compile_s:.1f} s", flush=True)
     curve, train_s, next_eval = [], 0.0, eval_every_steps

@@ -26,7 +26,7 @@ from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.stats import eval_figures
 from qdrl_jax.train import evaluates, evaluation_count, make_train, with_env_defaults
 from qdrl_jax.trained import load_config
-from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
+from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate, validate_given
 
 
 class NonFiniteError(FloatingPointError):
@@ -406,6 +406,7 @@ def main(argv=None) -> int:
         else:
             config = with_env_defaults(Config(), overrides)
         validate(config)
+        validate_given(config, overrides)
         prepare_runtime(args)
         use_training_precision()
         summary = run(config, resume=args.resume, program_cache=not getattr(args, "no_compile_cache", False))

@@ -32,6 +32,7 @@ from qdrl_jax.runlog import RunLog, json_safe
 from qdrl_jax.sac import METRICS
 from qdrl_jax.sweep import Member, Sweep, SweepError, make_sweep, member_slice, plan, shardable_circuits
 from qdrl_jax.train import evaluates, with_env_defaults
+from qdrl_jax.validate import ConfigError, validate_given
 
 PROG = "qdrl-sweep"
 SUMMARY_METRICS = ("final_eval_return", "best_eval_return", "last3_eval_return", "avg_return", "max_return",
@@ -343,7 +344,12 @@ def parse_args(argv=None) -> tuple[Config, dict, list[int], argparse.Namespace]:
         raise SweepError(f"--seeds {args.seeds}: give a count or a comma list of integers") from None
     if not seeds:
         raise SweepError(f"--seeds {args.seeds}: give a positive count or a comma list of integers")
-    return with_env_defaults(Config(), overrides), grid, seeds, args
+    config = with_env_defaults(Config(), overrides)
+    try:
+        validate_given(config, overrides)
+    except ConfigError as err:
+        raise SweepError(str(err)) from None
+    return config, grid, seeds, args
 
 
 def main(argv=None) -> int:

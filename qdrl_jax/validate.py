@@ -67,6 +67,26 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
         _validate_circuits(config, memory_bytes)
 
 
+# The actor's learning rates (sac.make_sac): the MLP actor trains with actor_lr alone, the quantum
+# actor's three parameter groups with theirs.
+ACTOR_RATES = {"classical": ("actor_lr",), "quantum": ("circuit_lr", "input_scale_lr", "head_lr")}
+
+
+def validate_given(config: Config, given) -> None:
+    """Raises ConfigError where a flag given (the Config field names in `given`) is a learning rate
+    that config's actor never reads: it would change nothing, and a sweep over it would train
+    the same runs at every grid point."""
+    def flags(names):
+        return ", ".join("--" + n.replace("_", "-") for n in names)
+
+    other = "classical" if config.quantum else "quantum"
+    unused = [n for n in ACTOR_RATES[other] if n in given]
+    if unused:
+        raise ConfigError(f"{flags(unused)}: a learning rate of the {other} actor, which this {config.kind} actor "
+                          f"does not use; it trains with {flags(ACTOR_RATES[config.kind])}"
+                          + ("" if config.quantum else " (add --quantum to train the circuit)"))
+
+
 def _validate_noise(config: Config) -> None:
     """--shots and --readout-error: what a QPU does to the actor's readout (quantum.noise)."""
     if config.shots < 0:

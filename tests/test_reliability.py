@@ -67,6 +67,10 @@ def assert_same_state(a, b):
     (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be a positive finite"),  # a value, not a flag
     (["--env", "point", "--critic-lr", "nan"], "--critic-lr must be a positive finite"),
     (["--env", "point", "--circuit-lr", "inf"], "--circuit-lr must be a positive finite"),
+    (["--env", "point", "--quantum", "--actor-lr", "1e-3"], "which this quantum actor does not use; it trains "
+                                                            "with --circuit-lr, --input-scale-lr, --head-lr"),
+    (["--env", "point", "--head-lr", "1e-3", "--circuit-lr", "1e-2"], "--circuit-lr, --head-lr: a learning rate of "
+                                                                      "the quantum actor"),
     (["--env", "point", "--eval-every", "-1"], "--eval-every must be positive (or 0"),
     (["--env", "point", "--quantum", "--n-qubits", "3", "--qubits-per-obs"], "drop --n-qubits 3"),
     (["--env", "point", "--actor-ema", "1.5"], "--actor-ema must lie in [0, 1]"),
@@ -119,6 +123,7 @@ def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
     (["--devices", "64"], "--devices 64: jax sees"),
     (["--actor-lr", "3e-3,,1e-3"], "is not a comma list of numbers"),
     (["--actor-lr", "3e-3,3e-3"], "repeats a value"),
+    (["--quantum", "--actor-lr", "3e-4,1e-3"], "--actor-lr: a learning rate of the classical actor"),
     (["--hidden", "64,x"], "is not a comma list of integers"),
     (["--eval-every", "2", "--segment-chunks", "4"], "must divide --eval-every 2"),  # refused by make_sweep
 ])

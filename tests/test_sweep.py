@@ -172,12 +172,12 @@ def test_averaged_actor_rates_share_one_training(tmp_path):
 
 def test_cli_parses_grids_and_rejects_static_sweeps(capsys):
     config, grid, seeds, _ = sweep_cli.parse_args(
-        ["--env", "point", "--seeds", "3", "--seed", "4", "--actor-lr", "3e-4,1e-3", "--tau", "0.01,0.02",
+        ["--env", "point", "--seeds", "3", "--seed", "4", "--circuit-lr", "3e-4,1e-3", "--tau", "0.01,0.02",
          "--num-envs", "8", "--quantum"])
-    assert grid == {"actor_lr": [3e-4, 1e-3], "tau": [0.01, 0.02]} and seeds == [4, 5, 6]
-    assert config.quantum and config.num_envs == 8 and config.actor_lr == 3e-4 and config.gamma == 0.95
+    assert grid == {"circuit_lr": [3e-4, 1e-3], "tau": [0.01, 0.02]} and seeds == [4, 5, 6]
+    assert config.quantum and config.num_envs == 8 and config.circuit_lr == 3e-4 and config.gamma == 0.95
     members = sweep.plan(config, grid, seeds)
-    assert len(members) == 12 and len({(m.config.actor_lr, m.config.tau, m.seed) for m in members}) == 12
+    assert len(members) == 12 and len({(m.config.circuit_lr, m.config.tau, m.seed) for m in members}) == 12
     assert sweep_cli.parse_args(["--seeds", "2,7"])[2] == [2, 7]
     with pytest.raises(SystemExit) as stop:
         sweep_cli.main(["--env", "point", "--num-envs", "8,16"])
