@@ -286,22 +286,28 @@ def _checkpoint_circuit(directory: str):
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, UsageError, refuse
+    from qdrl_jax.flags import Parser, UsageError, positive_int, refuse
 
     parser = Parser(prog="python -m qdrl_jax.circuit_diagram", description=__doc__.split("\n")[0])
-    parser.add_argument("--n-qubits", type=int, default=4)
-    parser.add_argument("--n-layers", type=int, default=2)
-    parser.add_argument("--entangler", choices=ENTANGLERS, default="cz")
-    parser.add_argument("--readout", choices=READOUTS, default="z")
+    drawn = {"n_qubits": 4, "n_layers": 2, "entangler": "cz", "readout": "z"}  # without --run
+    parser.add_argument("--n-qubits", type=positive_int, default=None, help="(default: 4)")
+    parser.add_argument("--n-layers", type=positive_int, default=None, help="(default: 2)")
+    parser.add_argument("--entangler", choices=ENTANGLERS, default=None, help="(default: cz)")
+    parser.add_argument("--readout", choices=READOUTS, default=None, help="(default: z)")
     parser.add_argument("--run", default=None, help="run directory: draw its circuit and trained angles")
     args = parser.parse_args(argv)
+    given = [name for name in drawn if getattr(args, name) is not None]
     if args.run:
+        if given:
+            return refuse(parser.prog, f"--run draws the run's own circuit; drop "
+                                       + ", ".join("--" + n.replace("_", "-") for n in given))
         try:
             n, L, entangler, readout, params = _run_params(args.run)
         except (UsageError, FileNotFoundError, ValueError) as err:
             return refuse(parser.prog, err)
     else:
-        n, L, entangler, readout, params = args.n_qubits, args.n_layers, args.entangler, args.readout, None
+        n, L, entangler, readout = (drawn[k] if getattr(args, k) is None else getattr(args, k) for k in drawn)
+        params = None
     print(describe(n, L, entangler, params, readout, "the run's latest" if args.run else ""), end="")
     return 0
 

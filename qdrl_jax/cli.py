@@ -240,7 +240,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                                        for m, c in counts.items()))
 
         # Signal handlers can only be installed from the main thread (tests may call run() elsewhere).
-        stop = _StopFlag() if threading.current_thread() is threading.main_thread() else None
+        stop = StopFlag() if threading.current_thread() is threading.main_thread() else None
         progress = Progress(planned)
         logged = read_jsonl(runlog.metrics_path)
         summary = logged[-1] if logged else {}
@@ -347,11 +347,12 @@ def _set_best_aside(run_dir: str, chunk: int, log) -> None:
         f"moved aside as {os.path.basename(aside)}")
 
 
-class _StopFlag:
-    """First SIGINT asks the loop to stop after the current chunk; a second one interrupts at once."""
+class StopFlag:
+    """First SIGINT asks the loop to stop after its current step (`after`: what it then does); a
+    second one interrupts at once."""
 
-    def __init__(self):
-        self.requested = False
+    def __init__(self, after: str = "finishing the current chunk and writing a checkpoint"):
+        self.requested, self.after = False, after
 
     def install(self) -> None:
         self._previous = signal.signal(signal.SIGINT, self._handle)
@@ -360,8 +361,7 @@ class _StopFlag:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        print("\ninterrupt: finishing the current chunk and writing a checkpoint (Ctrl-C again to abort)",
-              file=sys.stderr, flush=True)
+        print(f"\ninterrupt: {self.after} (Ctrl-C again to abort)", file=sys.stderr, flush=True)
 
     def uninstall(self) -> None:
         signal.signal(signal.SIGINT, self._previous)
@@ -391,6 +391,10 @@ def load_for_resume(run_dir: str, overrides: dict) -> Config:
         if name not in ("total_steps", "out") and getattr(saved, name) != value:
             raise UsageError(f"--resume: the run in {run_dir} has {name}={getattr(saved, name)!r}, "
                              f"not {value!r}; only --total-steps may change on resume")
+    try:  # read again after the checkpoint is restored: refused here, before minutes of compiling
+        read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
+    except ValueError as err:
+        raise UsageError(f"--resume: {err}; mend or delete that line to continue the run") from None
     return dataclasses.replace(saved, out=run_dir, total_steps=overrides.get("total_steps", saved.total_steps))
 
 
@@ -418,6 +422,9 @@ def main(argv=None) -> int:
         return refuse(parser.prog, err, 1)
     except Interrupted as err:
         print(f"interrupted: {err}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:  # before training started (tracing, compiling) or a second Ctrl-C
+        print("interrupted", file=sys.stderr)
         return 130
     print(f"done: {summary.get('env_steps', 0):,} env steps, {summary.get('episodes', 0)} episodes, "
           + eval_line(summary))

@@ -75,6 +75,9 @@ def plan(config: Config, grid: dict[str, list[float]], seeds: list[int]) -> list
                          "compiled program; run one sweep per value of a static field")
     if len(set(seeds)) != len(seeds) or not seeds:
         raise SweepError(f"seeds must be distinct and non-empty, got {seeds}")
+    if not all(0 <= s < 2**32 for s in seeds):  # validate's bound: jax's keys take 32 bits of a seed
+        raise SweepError(f"seeds must lie in [0, 2^32), got {seeds[0]}..{seeds[-1]}" if len(seeds) > 3
+                         else f"seeds must lie in [0, 2^32), got {seeds}")
     if "actor_ema" in grid and 0 in grid["actor_ema"] and any(grid["actor_ema"]):
         # Whether the averaged actor exists at all is static; rate 1 keeps it equal to the latest actor.
         raise SweepError("--actor-ema 0 (no averaged actor) cannot share a program with other rates: "

@@ -15,6 +15,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 
 import jax
@@ -23,7 +24,7 @@ import numpy as np
 
 from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
-from qdrl_jax.cli import SUMMARY_KEYS, chunk_row, circuit_methods, holds_sweep, writable_dir
+from qdrl_jax.cli import SUMMARY_KEYS, Interrupted, StopFlag, chunk_row, circuit_methods, holds_sweep, writable_dir
 from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags, positive_int,
                             prepare_runtime, refuse)
 from qdrl_jax.config import VMAPPABLE, Config
@@ -160,7 +161,12 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
     per_chunk = config.steps_per_chunk * config.num_envs
     total_steps = trainer.prefill_steps * config.num_envs + trainer.num_chunks * per_chunk
     train_s = eval_s = 0.0
+    stopped_at = None
+    stop = (StopFlag("finishing the current segment and writing the members' checkpoints")
+            if threading.current_thread() is threading.main_thread() else None)
     try:
+        if stop is not None:
+            stop.install()
         for seg in range(sweep.num_segments):
             start = seg * sweep.segment_chunks
             n_active = min(sweep.segment_chunks, trainer.num_chunks - start)
@@ -193,9 +199,19 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
                                        row["eval_return"])
                     ml.add(row, rows, bool(out["params_finite"]))
             progress(_progress_line(seg, sweep, end, logs, total_steps, sps * m_count))
+            if stop is not None and stop.requested and end < trainer.num_chunks:
+                stopped_at = end
+                break
     finally:
+        if stop is not None:
+            stop.uninstall()
         for ml in logs:
             ml.log.close()
+    if stopped_at is not None:  # each member's logs and state as a qdrl-train run interrupted there leaves them
+        save_members(state, logs, stopped_at, checkpoints, log)
+        then = (f"each member continues alone with qdrl-train --resume --out {out_dir}/members/<name>" if checkpoints
+                else "without checkpoints (--no-checkpoints) no member can resume; their policy files are written")
+        raise Interrupted(f"stopped after chunk {stopped_at} of {trainer.num_chunks}; {then}")
 
     member_summaries = [ml.summary() for ml in logs]
     for ml, ms in zip(logs, member_summaries):  # each member's, as qdrl-train writes a run's
@@ -337,6 +353,8 @@ def parse_args(argv=None) -> tuple[Config, dict, list[int], argparse.Namespace]:
             if len(values) > 1:
                 grid[name] = values
             overrides[name] = values[0]
+    if "," in args.seeds and args.seed is not None:
+        raise SweepError(f"--seed sets the first of --seeds N; with the list --seeds {args.seeds}, drop --seed")
     base = args.seed or 0
     try:
         seeds = [int(s) for s in args.seeds.split(",")] if "," in args.seeds else list(range(base, base + int(args.seeds)))
@@ -365,4 +383,10 @@ def main(argv=None) -> int:
                   command=[PROG, *argv], devices=devices)
     except SweepError as err:
         return refuse(PROG, err)
+    except Interrupted as err:
+        print(f"interrupted: {err}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:  # before training started (tracing, compiling) or a second Ctrl-C
+        print("interrupted", file=sys.stderr)
+        return 130
     return 0

@@ -29,6 +29,8 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
                  "learning_starts", "episode_length", "n_layers", "eval_episodes", "checkpoint_every"):
         if getattr(config, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
+    if not 0 <= config.seed < 2**32:  # jax's keys take 32 bits of a seed: others would repeat a run
+        raise ConfigError(f"--seed must lie in [0, 2^32), got {config.seed}")
     if config.eval_every < 0:
         raise ConfigError(f"--eval-every must be positive (or 0: only at the end), got {config.eval_every}")
     if config.n_qubits < 0:
@@ -44,6 +46,7 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
                  "reward_scale"):
         if not 0 < getattr(config, name) < math.inf:
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive finite number, got {getattr(config, name)}")
+    _validate_replay_memory(config, memory_bytes)
     if not 0 < config.gamma <= 1 or not 0 < config.tau <= 1:
         raise ConfigError(f"--gamma and --tau must lie in (0, 1], got {config.gamma} and {config.tau}")
     if not 0 <= config.actor_ema <= 1:
@@ -72,12 +75,23 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
 ACTOR_RATES = {"classical": ("actor_lr",), "quantum": ("circuit_lr", "input_scale_lr", "head_lr")}
 
 
+# The circuits' flags, which only a quantum actor or quantum critics read.
+CIRCUIT_FIELDS = ("n_qubits", "n_layers", "qubits_per_obs", "entangler", "readout", "circuit_method")
+
+
 def validate_given(config: Config, given) -> None:
-    """Raises ConfigError where a flag given (the Config field names in `given`) is a learning rate
-    that config's actor never reads: it would change nothing, and a sweep over it would train
-    the same runs at every grid point."""
+    """Raises ConfigError where a flag given (`given`: Config field names to the values given) is
+    one that config never reads: a circuit's without a circuit, or a learning rate of the other
+    kind of actor. It would change nothing, and a sweep over it would train the same runs at
+    every grid point."""
     def flags(names):
         return ", ".join("--" + n.replace("_", "-") for n in names)
+
+    if not (config.quantum or config.quantum_critic):
+        circuit = [n for n in CIRCUIT_FIELDS if n in given and given[n] is not False]  # --no-qubits-per-obs: none
+        if circuit:
+            raise ConfigError(f"{flags(circuit)}: the circuit's, and this run has none; add --quantum (the actor) "
+                              "or --quantum-critic")
 
     other = "classical" if config.quantum else "quantum"
     unused = [n for n in ACTOR_RATES[other] if n in given]
@@ -85,6 +99,17 @@ def validate_given(config: Config, given) -> None:
         raise ConfigError(f"{flags(unused)}: a learning rate of the {other} actor, which this {config.kind} actor "
                           f"does not use; it trains with {flags(ACTOR_RATES[config.kind])}"
                           + ("" if config.quantum else " (add --quantum to train the circuit)"))
+
+
+def _validate_replay_memory(config: Config, memory_bytes: int | None) -> None:
+    """The replay alone must fit in the device's memory: float32 observations, next observations,
+    actions, rewards, termination and validity flags (replay.Transition) per slot."""
+    spec = ENVS[config.env]
+    need = 4 * config.buffer_size * (2 * spec.obs_dim + spec.act_dim + 3)
+    have = memory_bytes if memory_bytes is not None else device_memory_bytes()
+    if need > have:
+        raise ConfigError(f"--buffer-size {config.buffer_size:,}: its replay needs {need / 2**30:,.1f} GiB, more than "
+                          f"this device's {have / 2**30:,.1f} GiB")
 
 
 def _validate_noise(config: Config) -> None:

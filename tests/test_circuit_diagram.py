@@ -75,3 +75,13 @@ def test_cli_reads_trained_circuit_from_checkpoint(tmp_path, capsys, layout):
     out = capsys.readouterr().out
     assert "5 qubit(s), 2 re-uploading layer(s)" in out and f"{theta[0, 4, 1]:+.3f}" in out
     assert f"{theta[2, 3, 1]:+.3f}" in out  # the final RY
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--n-qubits", "-3"], "--n-qubits: must be a positive integer"),
+    (["--n-layers", "0"], "--n-layers: must be a positive integer"),
+    (["--run", "anywhere", "--n-qubits", "7", "--readout", "zz"], "--run draws the run's own circuit; drop "
+                                                                  "--n-qubits, --readout"),
+])
+def test_a_circuit_that_cannot_be_drawn_is_refused(flags, message, refusal):
+    assert message in refusal(lambda: cd.main(flags))

@@ -67,11 +67,17 @@ def assert_same_state(a, b):
     (["--env", "point", "--actor-lr", "-1e-3"], "--actor-lr must be a positive finite"),  # a value, not a flag
     (["--env", "point", "--critic-lr", "nan"], "--critic-lr must be a positive finite"),
     (["--env", "point", "--circuit-lr", "inf"], "--circuit-lr must be a positive finite"),
+    (["--env", "point", "--n-layers", "3", "--entangler", "none"], "--n-layers, --entangler: the circuit's, and "
+                                                                  "this run has none; add --quantum"),
+    (["--env", "point", "--qubits-per-obs"], "--qubits-per-obs: the circuit's"),
     (["--env", "point", "--quantum", "--actor-lr", "1e-3"], "which this quantum actor does not use; it trains "
                                                             "with --circuit-lr, --input-scale-lr, --head-lr"),
     (["--env", "point", "--head-lr", "1e-3", "--circuit-lr", "1e-2"], "--circuit-lr, --head-lr: a learning rate of "
                                                                       "the quantum actor"),
     (["--env", "point", "--eval-every", "-1"], "--eval-every must be positive (or 0"),
+    (["--env", "point", "--seed", "4294967296"], "--seed must lie in [0, 2^32)"),  # its key would be seed 0's
+    (["--env", "point", "--seed", "99999999999999999999"], "--seed must lie in [0, 2^32)"),
+    (["--env", "point", "--buffer-size", "1000000000000"], "its replay needs"),
     (["--env", "point", "--quantum", "--n-qubits", "3", "--qubits-per-obs"], "drop --n-qubits 3"),
     (["--env", "point", "--actor-ema", "1.5"], "--actor-ema must lie in [0, 1]"),
     (["--env", "point", "--quantum", "--depolarizing", "1.0"], "--depolarizing is a probability in [0, 1)"),
@@ -124,6 +130,8 @@ def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
     (["--actor-lr", "3e-3,,1e-3"], "is not a comma list of numbers"),
     (["--actor-lr", "3e-3,3e-3"], "repeats a value"),
     (["--quantum", "--actor-lr", "3e-4,1e-3"], "--actor-lr: a learning rate of the classical actor"),
+    (["--seeds", "4294967295,4294967296"], "seeds must lie in [0, 2^32)"),
+    (["--seed", "5", "--seeds", "1,2"], "drop --seed"),
     (["--hidden", "64,x"], "is not a comma list of integers"),
     (["--eval-every", "2", "--segment-chunks", "4"], "must divide --eval-every 2"),  # refused by make_sweep
 ])
@@ -210,6 +218,14 @@ def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys, refusa
     assert cli.main(["--resume", "--out", run_dir, "--env", "walker2d"]) == 2
     assert "env='point'" in capsys.readouterr().err
     assert cli.main(["--resume", "--out", run_dir, "--batch-size", "7"]) == 2
+    metrics = os.path.join(run_dir, "metrics.jsonl")
+    capsys.readouterr()
+    with open(metrics, "w") as f:  # a log line damaged by hand: refused before compiling, the log kept
+        f.write("{not json\n" + metrics_before)
+    assert "line 1 is not JSON; mend or delete" in refusal(lambda: cli.main(["--resume", "--out", run_dir]))
+    assert open(metrics).read() == "{not json\n" + metrics_before
+    with open(metrics, "w") as f:
+        f.write(metrics_before)
     # Corrupt every array file of every checkpoint.
     damage(os.path.join(run_dir, "checkpoints"))
     capsys.readouterr()

@@ -217,3 +217,31 @@ def test_the_sweep_compiles_training_and_evaluation_with_their_own_options(monke
     init, segment, evaluate = seen
     assert init == segment == {"graphs": 1, **FAST_COMPILE}
     assert evaluate == FAST_COMPILE
+
+
+def test_ctrl_c_stops_a_sweep_after_its_segment_and_each_member_resumes_as_a_run(tmp_path):
+    """The first SIGINT lets the segment finish, writes every member's checkpoint and policy at
+    that chunk (no sweep summary: the sweep did not finish), and exits as interrupted; a member
+    then trains on alone as a qdrl-train run, to the sweep's length."""
+    import os
+    import signal
+
+    from qdrl_jax import cli
+
+    config = point(out=str(tmp_path / "sweep"))  # 3 chunks in segments of 2
+
+    def progress(line):  # after the first segment, as a user's Ctrl-C
+        if not sent:
+            sent.append(line)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    sent: list = []
+    with pytest.raises(cli.Interrupted, match="stopped after chunk 2 of 3; each member continues alone"):
+        sweep_cli.run_sweep(config, {}, [0, 1], progress=progress)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert not (tmp_path / "sweep" / "summary.json").exists()
+    member = tmp_path / "sweep" / "members" / "c0-s1"
+    assert sorted(os.listdir(member / "checkpoints")) == ["2"] and (member / "policy.msgpack").exists()
+    assert [r["chunk"] for r in read_jsonl(str(member / "metrics.jsonl"))] == [1, 2]
+    assert cli.main(["--resume", "--out", str(member)]) == 0
+    assert [r["chunk"] for r in read_jsonl(str(member / "metrics.jsonl"))] == [1, 2, 3]
