@@ -37,6 +37,13 @@ class Interrupted(Exception):
     """Ctrl-C: the current chunk finished and a checkpoint was written."""
 
 
+def interrupted(err: BaseException) -> int:
+    """The exit of a Ctrl-C: what was kept (Interrupted), else none, as before training started
+    (tracing, compiling) or after a second Ctrl-C (KeyboardInterrupt)."""
+    print(f"interrupted: {err}" if isinstance(err, Interrupted) else "interrupted", file=sys.stderr)
+    return 130
+
+
 # summary.json: the run's end, its evaluations' three figures and where the best one came from.
 SUMMARY_KEYS = ("env_steps", "episodes", "evaluations", "final_eval_return", "best_eval_return",
                 "best_eval_env_steps", "last3_eval_return")
@@ -420,12 +427,8 @@ def main(argv=None) -> int:
         return refuse(parser.prog, err, 3)
     except CheckpointError as err:
         return refuse(parser.prog, err, 1)
-    except Interrupted as err:
-        print(f"interrupted: {err}", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:  # before training started (tracing, compiling) or a second Ctrl-C
-        print("interrupted", file=sys.stderr)
-        return 130
+    except (Interrupted, KeyboardInterrupt) as err:
+        return interrupted(err)
     print(f"done: {summary.get('env_steps', 0):,} env steps, {summary.get('episodes', 0)} episodes, "
           + eval_line(summary))
     return 0

@@ -24,7 +24,8 @@ import numpy as np
 
 from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
-from qdrl_jax.cli import SUMMARY_KEYS, Interrupted, StopFlag, chunk_row, circuit_methods, holds_sweep, writable_dir
+from qdrl_jax.cli import (SUMMARY_KEYS, Interrupted, StopFlag, chunk_row, circuit_methods, holds_sweep, interrupted,
+                          writable_dir)
 from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags, positive_int,
                             prepare_runtime, refuse)
 from qdrl_jax.config import VMAPPABLE, Config
@@ -383,10 +384,6 @@ def main(argv=None) -> int:
                   command=[PROG, *argv], devices=devices)
     except SweepError as err:
         return refuse(PROG, err)
-    except Interrupted as err:
-        print(f"interrupted: {err}", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:  # before training started (tracing, compiling) or a second Ctrl-C
-        print("interrupted", file=sys.stderr)
-        return 130
+    except (Interrupted, KeyboardInterrupt) as err:
+        return interrupted(err)
     return 0
