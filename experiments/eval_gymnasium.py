@@ -115,6 +115,8 @@ def main(argv=None) -> int:
     run_dirs = [os.path.join(members, d) for d in sorted(os.listdir(members))] if os.path.isdir(members) else [args.path]
     mjx_episodes = args.episodes if args.mjx_episodes is None else args.mjx_episodes
     try:
+        if not run_dirs:
+            raise UsageError(f"{members} holds no member: nothing to evaluate")
         for run_dir in run_dirs:
             check_run(run_dir)
         print(f"{'run':<48} {'Gymnasium return':>18} {'MJX return':>12} {'logged MJX eval':>16}")

@@ -240,8 +240,13 @@ def load_policy(run_dir: str, sac_like, which: str = "latest") -> tuple:
     its critics, optimisers and alpha are not in the file."""
     import flax.serialization
 
-    with open(os.path.join(run_dir, POLICY_FILES[which]), "rb") as f:
-        stored = flax.serialization.msgpack_restore(f.read())
+    path = os.path.join(run_dir, POLICY_FILES[which])
+    with open(path, "rb") as f:
+        data = f.read()
+    try:
+        stored = flax.serialization.msgpack_restore(data)
+    except Exception as err:  # noqa: BLE001 - msgpack's errors for a cut-off or foreign file
+        raise ValueError(f"{path} is no policy file ({type(err).__name__}: {err})") from None
     like = {"actor_params": sac_like.actor_params, "obs_stats": sac_like.obs_stats}
     stored["policy"]["actor_params"] = upgrade_circuit_params(stored["policy"]["actor_params"])
     policy = flax.serialization.from_state_dict(like, stored["policy"])

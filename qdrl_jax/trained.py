@@ -33,6 +33,9 @@ def load_config(run_dir: str) -> Config:
     in one line, where there is none or it is not a qdrl-jax config."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.isfile(path):
+        members = os.path.join(run_dir, "members")
+        if os.path.isdir(members):  # a sweep's: each member is a run
+            raise UsageError(f"{run_dir} holds a sweep, not a run; pass one of its members, {members}/<name>")
         raise UsageError(f"{run_dir} holds no run (no config.json)")
     try:
         with open(path) as f:

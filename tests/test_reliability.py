@@ -261,15 +261,19 @@ def test_every_command_that_reads_a_run_refuses_a_missing_or_corrupt_one_alike(t
         **{script: (lambda name: lambda d: experiment_scripts.load(name).main([d]))(script)
            for script in ("eval_gymnasium", "hardware_eval", "qpu_cost")},
     }
-    empty, corrupt = tmp_path / "empty", tmp_path / "corrupt"
+    empty, corrupt, swept = tmp_path / "empty", tmp_path / "corrupt", tmp_path / "sweep"
     empty.mkdir()
     corrupt.mkdir()
+    (swept / "members").mkdir(parents=True)
     (corrupt / "config.json").write_text('{"env": "walker2d", "no_such_field": 1}')
     for name, command in commands.items():
         assert f"{empty} holds no run (no config.json)" in refusal(lambda: command(str(empty))), name
         line = refusal(lambda: command(str(corrupt)))
         assert "config.json is not a qdrl-jax config" in line and "no_such_field" in line, (name, line)
-    assert os.listdir(empty) == [] and os.listdir(corrupt) == ["config.json"]
+        line = refusal(lambda: command(str(swept)))  # eval_gymnasium evaluates a sweep's members, here none
+        assert (f"{swept}/members holds no member" if name == "eval_gymnasium" else
+                f"holds a sweep, not a run; pass one of its members, {swept}/members/<name>") in line, (name, line)
+    assert os.listdir(empty) == [] and os.listdir(corrupt) == ["config.json"] and os.listdir(swept) == ["members"]
 
 
 def damage(directory: str, step: int | None = None) -> None:
@@ -499,3 +503,13 @@ def test_a_log_line_cut_off_by_a_kill_is_left_out_and_a_damaged_one_named(tmp_pa
     path.write_text('{"chunk": 1}\n{"chu\n{"chunk": 3}\n')
     with pytest.raises(ValueError, match="metrics.jsonl: line 2 is not JSON"):
         read_jsonl(str(path))
+
+
+def test_a_cut_off_policy_file_is_refused_by_name(tmp_path):
+    """A policy file cut short (a copy that stopped) is named in the error the commands report."""
+    from qdrl_jax.checkpoint import POLICY_FILES, load_policy
+
+    path = tmp_path / POLICY_FILES["best"]
+    path.write_bytes(b"\x82\xa6policy\x81")  # a msgpack map cut off inside its first value
+    with pytest.raises(ValueError, match=f"{path} is no policy file"):
+        load_policy(str(tmp_path), None, "best")
