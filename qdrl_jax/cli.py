@@ -188,7 +188,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             with phases(f"loading compiled programs ({', '.join(programs)})"):
                 stored = compile_cache.load_programs(key, programs)
         if stored:
-            compiled, like = stored
+            like = stored[1]
         else:
             lowered = {}
             with phases(f"tracing ({', '.join(programs)})"):
@@ -202,14 +202,19 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         if resume:  # before minutes of compiling, which a refused resume would waste
             state = restore_newest(checkpoints, like, log)
             log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
-        if not stored:
+        finished = resume and int(state.chunk) >= trainer.num_chunks  # nothing to train: nothing to compile
+        if stored:
+            compiled = stored[0]
+        elif finished:
+            compiled = {}
+        else:
             with phases("compiling (" + "; ".join(f"{name}: {p[0]}" for name, p in programs.items()) + ")"):
                 with compile_cache.CacheHits() as hits:
                     compiled = compile_cache.compile_all(lowered, phases)
             if key:  # those compiled here, not loaded from jax's cache (CacheHits)
                 with phases.time("storing compiled programs"):
                     compile_cache.save_programs(key, {n: c for n, c in compiled.items() if n not in hits.names}, like)
-        init_fn, chunk_fn, eval_fn = compiled.get("init"), compiled["chunk"], compiled["evaluation"]
+        init_fn, chunk_fn, eval_fn = compiled.get("init"), compiled.get("chunk"), compiled.get("evaluation")
         if not resume:
             with phases("prefill"):
                 state = jax.block_until_ready(init_fn(k_train))

@@ -513,3 +513,16 @@ def test_a_cut_off_policy_file_is_refused_by_name(tmp_path):
     path.write_bytes(b"\x82\xa6policy\x81")  # a msgpack map cut off inside its first value
     with pytest.raises(ValueError, match=f"{path} is no policy file"):
         load_policy(str(tmp_path), None, "best")
+
+
+def test_resuming_a_finished_run_compiles_nothing_and_changes_no_log(tmp_path, capsys):
+    """A run trained to its --total-steps, resumed with no larger budget, says so and exits 0
+    without compiling its programs, its logs as they were."""
+    run_dir = str(tmp_path / "run")
+    assert cli.main(POINT + ["--total-steps", "1000", "--out", run_dir, "--no-compile-cache"]) == 0
+    metrics = open(os.path.join(run_dir, "metrics.jsonl")).read()
+    capsys.readouterr()
+    assert cli.main(["--resume", "--out", run_dir, "--no-compile-cache"]) == 0
+    out = capsys.readouterr().out
+    assert "pass a larger --total-steps to train on" in out and "compiling" not in out, out
+    assert open(os.path.join(run_dir, "metrics.jsonl")).read() == metrics
