@@ -79,6 +79,17 @@ def holds_sweep(path: str) -> bool:
     return any(os.path.exists(os.path.join(path, p)) for p in ("sweep.json", "members"))
 
 
+def run_holding(path: str) -> str | None:
+    """The run directory (a config.json beside checkpoints/) that `path` lies inside, if any: a run
+    written there could be moved aside or pruned with its holder's checkpoints."""
+    parent = os.path.dirname(os.path.abspath(path))
+    while parent != os.path.dirname(parent):
+        if os.path.isfile(os.path.join(parent, "config.json")) and os.path.isdir(os.path.join(parent, "checkpoints")):
+            return parent
+        parent = os.path.dirname(parent)
+    return None
+
+
 def writable_dir(path: str, flag: str = "--out") -> None:
     """Create `path` and check that files can be written there, before anything compiles."""
     if os.path.isfile(path):
@@ -151,6 +162,11 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         raise UsageError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
     if holds_sweep(run_dir):
         raise UsageError(f"{run_dir} holds a sweep; choose another --out (its members/<name> resume as runs)")
+    if not resume and (holder := run_holding(run_dir)):
+        raise UsageError(f"--out {run_dir} lies inside the run in {holder}; choose a directory outside it")
+    if resume and not os.path.isdir(os.path.join(run_dir, "checkpoints")):  # before Checkpointer makes it
+        raise UsageError(f"--resume: no checkpoint in {os.path.join(run_dir, 'checkpoints')} to resume from; "
+                         "to start over, train into a new --out")
     writable_dir(run_dir)
     try:
         checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
@@ -415,6 +431,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     overrides = explicit_flags(args)
     try:
+        if overrides.get("out") == "":
+            raise UsageError("--out is empty; give a directory (without --out, runs go under runs/)")
         if args.resume:
             if "out" not in overrides:
                 raise UsageError("--resume needs --out RUN_DIR, the run to continue")

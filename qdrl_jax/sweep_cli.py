@@ -354,6 +354,8 @@ def parse_args(argv=None) -> tuple[Config, dict, list[int], argparse.Namespace]:
             if len(values) > 1:
                 grid[name] = values
             overrides[name] = values[0]
+    if overrides.get("out") == "":
+        raise SweepError("--out is empty; give a directory (without --out, sweeps go under runs/)")
     if "," in args.seeds and args.seed is not None:
         raise SweepError(f"--seed sets the first of --seeds N; with the list --seeds {args.seeds}, drop --seed")
     base = args.seed or 0

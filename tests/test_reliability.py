@@ -132,6 +132,7 @@ def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
     (["--quantum", "--actor-lr", "3e-4,1e-3"], "--actor-lr: a learning rate of the classical actor"),
     (["--seeds", "4294967295,4294967296"], "seeds must lie in [0, 2^32)"),
     (["--seed", "5", "--seeds", "1,2"], "drop --seed"),
+    (["--out", ""], "--out is empty"),
     (["--hidden", "64,x"], "is not a comma list of integers"),
     (["--eval-every", "2", "--segment-chunks", "4"], "must divide --eval-every 2"),  # refused by make_sweep
 ])
@@ -209,6 +210,18 @@ def test_nan_stops_training_and_keeps_last_good_checkpoint(tmp_path, monkeypatch
     assert [r["chunk"] for r in read_jsonl(os.path.join(config.out, "metrics.jsonl"))] == list(range(1, bad_chunk))
 
 
+def test_a_run_is_refused_inside_another_and_an_empty_out(tmp_path, refusal):
+    """An --out inside a run (its checkpoints/, say) would be moved aside or pruned with that run's
+    checkpoints; an empty --out, as from an unset shell variable, is not the default."""
+    holder = tmp_path / "run"
+    (holder / "checkpoints").mkdir(parents=True)
+    (holder / "config.json").write_text(point().to_json())
+    inner = holder / "checkpoints" / "5"
+    assert f"lies inside the run in {holder}" in refusal(lambda: cli.main(POINT + ["--out", str(inner)]))
+    assert not inner.exists()
+    assert "--out is empty" in refusal(lambda: cli.main(POINT + ["--out", ""]))
+
+
 def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys, refusal):
     assert cli.main(["--resume", "--out", str(tmp_path / "nothing")]) == 2
     assert "--resume: " in (err := capsys.readouterr().err) and "holds no run (no config.json)" in err
@@ -237,6 +250,8 @@ def test_resume_refuses_missing_foreign_or_corrupt_runs(tmp_path, capsys, refusa
     # With no checkpoint at all (an empty checkpoints/), or a config.json that is no config, the
     # resume is refused and the logs stay as they are: a run never starts over in place.
     shutil.rmtree(os.path.join(run_dir, "checkpoints"))
+    assert "no checkpoint in" in refusal(lambda: cli.main(["--resume", "--out", run_dir]))
+    assert not os.path.exists(os.path.join(run_dir, "checkpoints"))  # the refusal made none
     os.makedirs(os.path.join(run_dir, "checkpoints"))
     assert "no checkpoint in" in refusal(lambda: cli.main(["--resume", "--out", run_dir]))  # before tracing
     assert open(os.path.join(run_dir, "metrics.jsonl")).read() == metrics_before
