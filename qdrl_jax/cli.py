@@ -419,7 +419,7 @@ def load_for_resume(run_dir: str, overrides: dict) -> Config:
         if name not in ("total_steps", "out") and getattr(saved, name) != value:
             raise UsageError(f"--resume: the run in {run_dir} has {name}={getattr(saved, name)!r}, "
                              f"not {value!r}; only --total-steps may change on resume")
-    try:  # read again after the checkpoint is restored: refused here, before minutes of compiling
+    try:  # run() reads the log after tracing: a damaged line is refused here, before any compiling
         read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
     except ValueError as err:
         raise UsageError(f"--resume: {err}; mend or delete that line to continue the run") from None
