@@ -273,7 +273,8 @@ def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
         if os.path.exists(os.path.join(run_dir, BEST_POLICY_FILE)):
             sac_state, info = load_policy(run_dir, zeros(), "best")
             return sac_state, {"policy": "best", **info}
-        if log is not None:
+        if log is not None and (os.path.isdir(os.path.join(run_dir, "checkpoints"))
+                                or os.path.exists(os.path.join(run_dir, POLICY_FILE))):  # else the error below alone
             log(f"{run_dir} has no {BEST_POLICY_FILE}: using its latest policy")
     directory = os.path.abspath(os.path.join(run_dir, "checkpoints"))
     manager = fields_manager(directory) if os.path.isdir(directory) else None

@@ -541,3 +541,14 @@ def test_resuming_a_finished_run_compiles_nothing_and_changes_no_log(tmp_path, c
     out = capsys.readouterr().out
     assert "pass a larger --total-steps to train on" in out and "compiling" not in out, out
     assert open(os.path.join(run_dir, "metrics.jsonl")).read() == metrics
+
+
+def test_a_run_with_no_policy_at_all_says_only_that(tmp_path):
+    """No best file, no checkpoint, no policy.msgpack: the error alone, with no line before it
+    promising the latest policy."""
+    from qdrl_jax.checkpoint import restore_sac
+
+    said = []
+    with pytest.raises(FileNotFoundError, match="no checkpoint under checkpoints/ and no policy.msgpack"):
+        restore_sac(str(tmp_path), None, "best", said.append)
+    assert said == []
