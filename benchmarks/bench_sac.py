@@ -64,6 +64,11 @@ def jit(fn, **kw):
     return jax.jit(fn, compiler_options=cuda_graphs.compiler_options(), **kw)
 
 
+def jit_evaluation(fn):
+    """jax.jit with the compiler options the CLI compiles the evaluation with."""
+    return jax.jit(fn, compiler_options=cuda_graphs.compiler_options(program="evaluation"))
+
+
 def train_ours(config: Config, eval_every_steps: int, seconds: float = float("inf"), name: str = "ours") -> dict:
     trainer = make_train(config)
     key = jax.random.PRNGKey(config.seed)
@@ -72,7 +77,7 @@ def train_ours(config: Config, eval_every_steps: int, seconds: float = float("in
     prefill_s = time.perf_counter() - t0
     print(f"  {name} {config.kind}: init and prefill {prefill_s:.1f} s", flush=True)  # where a cut came
     chunk = jit(trainer.chunk, donate_argnums=0).lower(state).compile()
-    evaluate = jax.jit(trainer.evaluate, compiler_options=cuda_graphs.compiler_options(program="evaluation"))
+    evaluate = jit_evaluation(trainer.evaluate)
     compile_s = time.perf_counter() - t0 - prefill_s
     print(f"  {name} {config.kind}: chunk compiled in {compile_s:.1f} s", flush=True)
     curve, train_s, next_eval = [], 0.0, eval_every_steps
@@ -207,10 +212,6 @@ def eval_programs(config: Config) -> dict:
     env_state = jax.jit(jax.vmap(trainer.env.reset))(jax.random.split(key, n))
     zeros = jnp.zeros((n, trainer.env.action_size))
     shot_key = jax.random.PRNGKey(1) if config.shots else None
-    options = cuda_graphs.compiler_options(program="evaluation")
-
-    def jit_eval(fn):
-        return jax.jit(fn, compiler_options=options)
 
     def loop(body, init, length):  # the evaluation's loop (train.py)
         return jax.lax.scan(body, init, None, length=length)
@@ -222,9 +223,9 @@ def eval_programs(config: Config) -> dict:
         return loop(trip, obs, length)[0]
 
     return {
-        "evaluation": (jit_eval(trainer.evaluate_policy), (sac_state, key)),
-        "env_steps": (env_steps_alone(trainer, length, loop, jit_eval), (env_state, zeros)),
-        "policy": (jit_eval(policy_loop), (sac_state, env_state.obs)),
+        "evaluation": (jit_evaluation(trainer.evaluate_policy), (sac_state, key)),
+        "env_steps": (env_steps_alone(trainer, length, loop, jit_evaluation), (env_state, zeros)),
+        "policy": (jit_evaluation(policy_loop), (sac_state, env_state.obs)),
     }
 
 

@@ -266,16 +266,25 @@ def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
     written) gives its latest, saying so through `log`. `sac_like` may be abstract (jax.eval_shape).
     The state's actor_params are the evaluated actor (the average, under --actor-ema): a state to
     evaluate, not to train on."""
-    zeros = lambda: jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), sac_like)  # noqa: E731
     if which not in POLICY_FILES:
         raise ValueError(f"policy {which!r}: choose best or latest")
-    if which == "best":
-        if os.path.exists(os.path.join(run_dir, BEST_POLICY_FILE)):
-            sac_state, info = load_policy(run_dir, zeros(), "best")
-            return sac_state, {"policy": "best", **info}
-        if log is not None and (os.path.isdir(os.path.join(run_dir, "checkpoints"))
-                                or os.path.exists(os.path.join(run_dir, POLICY_FILE))):  # else the error below alone
-            log(f"{run_dir} has no {BEST_POLICY_FILE}: using its latest policy")
+    if which == "latest":
+        return _restore_latest(run_dir, sac_like, log)
+    if os.path.exists(os.path.join(run_dir, BEST_POLICY_FILE)):
+        sac_state, info = load_policy(run_dir, _zeros(sac_like), "best")
+        return sac_state, {"policy": "best", **info}
+    restored = _restore_latest(run_dir, sac_like, log)  # a run with neither refused by its error alone
+    if log is not None:
+        log(f"{run_dir} has no {BEST_POLICY_FILE}: using its latest policy")
+    return restored
+
+
+def _zeros(sac_like):
+    return jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), sac_like)
+
+
+def _restore_latest(run_dir: str, sac_like, log) -> tuple:
+    """restore_sac's "latest": the newest checkpoint's policy, else policy.msgpack."""
     directory = os.path.abspath(os.path.join(run_dir, "checkpoints"))
     manager = fields_manager(directory) if os.path.isdir(directory) else None
     step = manager.latest_step() if manager else None
@@ -286,7 +295,7 @@ def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
         if os.path.exists(os.path.join(run_dir, POLICY_FILE)):
             if stale and log is not None:  # e.g. a quantum actor saved before the final RZ angles went
                 log(f"{run_dir}: checkpoint {step} holds an actor of another layout; using its {POLICY_FILE}")
-            sac_state, info = load_policy(run_dir, zeros(), "latest")
+            sac_state, info = load_policy(run_dir, _zeros(sac_like), "latest")
             return sac_state, {"policy": "latest", **info}
         if stale:
             raise ValueError(f"{run_dir}: checkpoint {step} holds an actor of another layout than this version's, "

@@ -25,7 +25,7 @@ from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_s
 from qdrl_jax.sac import METRICS, resolve_qubits
 from qdrl_jax.stats import eval_figures
 from qdrl_jax.train import evaluates, evaluation_count, make_train, with_env_defaults
-from qdrl_jax.trained import load_config
+from qdrl_jax.trained import holds_sweep, load_config
 from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate, validate_given
 
 
@@ -72,11 +72,6 @@ def circuit_methods(config: Config) -> str:
 def param_counts(sac_state) -> dict:
     return {"actor": networks.count_params(sac_state.actor_params),
             "critic": networks.count_params(sac_state.critic_params)}
-
-
-def holds_sweep(path: str) -> bool:
-    """Whether `path` is a sweep's directory (qdrl-sweep's sweep.json or members/)."""
-    return any(os.path.exists(os.path.join(path, p)) for p in ("sweep.json", "members"))
 
 
 def run_holding(path: str) -> str | None:
@@ -151,6 +146,10 @@ def restore_newest(checkpoints: Checkpointer, like, log=print):
                      "to start over, train into a new --out")
 
 
+def nothing_to_resume(directory: str) -> UsageError:
+    return UsageError(f"--resume: no checkpoint in {directory} to resume from; to start over, train into a new --out")
+
+
 def run(config: Config, resume: bool = False, log=print, program_cache: bool = False) -> dict:
     """Train (or resume) into config.out; returns the last metrics row. `program_cache` (the CLI's
     default): load the compiled programs stored under their key, or store them (compile_cache.py);
@@ -165,8 +164,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
     if not resume and (holder := run_holding(run_dir)):
         raise UsageError(f"--out {run_dir} lies inside the run in {holder}; choose a directory outside it")
     if resume and not os.path.isdir(os.path.join(run_dir, "checkpoints")):  # before Checkpointer makes it
-        raise UsageError(f"--resume: no checkpoint in {os.path.join(run_dir, 'checkpoints')} to resume from; "
-                         "to start over, train into a new --out")
+        raise nothing_to_resume(os.path.join(run_dir, "checkpoints"))
     writable_dir(run_dir)
     try:
         checkpoints = Checkpointer(os.path.join(run_dir, "checkpoints"))
@@ -175,8 +173,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
     runlog = progress = stop = None
     try:  # every exit, refused or not, closes the checkpointer: no orbax thread outlives the run
         if resume and not checkpoints.all_steps():  # refused before tracing; one that none restores, after it
-            raise UsageError(f"--resume: no checkpoint in {checkpoints.directory} to resume from; "
-                             "to start over, train into a new --out")
+            raise nothing_to_resume(checkpoints.directory)
         log(precision_line())
         phases = Phases(sys.stdout if log is print else None)
         with phases("building envs and networks"):

@@ -25,7 +25,7 @@ from qdrl_jax import cuda_graphs, quantum, sharding
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.sac import default_hparams
 from qdrl_jax.train import make_train
-from qdrl_jax.validate import ConfigError, circuit_method, named_circuit_qubits, validate
+from qdrl_jax.validate import SEEDS, ConfigError, circuit_method, named_circuit_qubits, validate
 
 
 class SweepError(Exception):
@@ -75,7 +75,7 @@ def plan(config: Config, grid: dict[str, list[float]], seeds: list[int]) -> list
                          "compiled program; run one sweep per value of a static field")
     if len(set(seeds)) != len(seeds) or not seeds:
         raise SweepError(f"seeds must be distinct and non-empty, got {seeds}")
-    if not all(0 <= s < 2**32 for s in seeds):  # validate's bound: jax's keys take 32 bits of a seed
+    if not all(s in SEEDS for s in seeds):  # plan validates one member per grid point, not each seed
         raise SweepError(f"seeds must lie in [0, 2^32), got {seeds[0]}..{seeds[-1]}" if len(seeds) > 3
                          else f"seeds must lie in [0, 2^32), got {seeds}")
     if "actor_ema" in grid and 0 in grid["actor_ema"] and any(grid["actor_ema"]):
@@ -89,7 +89,7 @@ def plan(config: Config, grid: dict[str, list[float]], seeds: list[int]) -> list
         for seed in seeds:
             cfg = dataclasses.replace(config, seed=int(seed), **swept)
             members.append(Member(len(members), h, int(seed), swept, cfg))
-    for m in members[::len(seeds)]:  # seeds do not change validity
+    for m in members[::len(seeds)]:  # a seed changes nothing else validate checks
         try:
             validate(m.config)
         except ConfigError as err:

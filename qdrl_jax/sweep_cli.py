@@ -24,8 +24,7 @@ import numpy as np
 
 from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
-from qdrl_jax.cli import (SUMMARY_KEYS, Interrupted, StopFlag, chunk_row, circuit_methods, holds_sweep, interrupted,
-                          writable_dir)
+from qdrl_jax.cli import SUMMARY_KEYS, Interrupted, StopFlag, chunk_row, circuit_methods, interrupted, writable_dir
 from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags, positive_int,
                             prepare_runtime, refuse)
 from qdrl_jax.config import VMAPPABLE, Config
@@ -34,6 +33,7 @@ from qdrl_jax.runlog import RunLog, json_safe
 from qdrl_jax.sac import METRICS
 from qdrl_jax.sweep import Member, Sweep, SweepError, make_sweep, member_slice, plan, shardable_circuits
 from qdrl_jax.train import evaluates, with_env_defaults
+from qdrl_jax.trained import holds_sweep
 from qdrl_jax.validate import ConfigError, validate_given
 
 PROG = "qdrl-sweep"

@@ -28,14 +28,19 @@ class TrainedRun(NamedTuple):
     info: dict  # checkpoint.restore_sac's: policy, chunk, env_steps, eval_return
 
 
+def holds_sweep(path: str) -> bool:
+    """Whether `path` is a sweep's directory (qdrl-sweep's sweep.json or members/)."""
+    return any(os.path.exists(os.path.join(path, p)) for p in ("sweep.json", "members"))
+
+
 def load_config(run_dir: str) -> Config:
     """The Config of the run in `run_dir` (its config.json); UsageError, for the command to refuse
     in one line, where there is none or it is not a qdrl-jax config."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.isfile(path):
-        members = os.path.join(run_dir, "members")
-        if os.path.isdir(members):  # a sweep's: each member is a run
-            raise UsageError(f"{run_dir} holds a sweep, not a run; pass one of its members, {members}/<name>")
+        if holds_sweep(run_dir):  # each member is a run
+            raise UsageError(f"{run_dir} holds a sweep, not a run; pass one of its members, "
+                             f"{os.path.join(run_dir, 'members')}/<name>")
         raise UsageError(f"{run_dir} holds no run (no config.json)")
     try:
         with open(path) as f:

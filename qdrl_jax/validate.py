@@ -21,6 +21,10 @@ def device_memory_bytes() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")  # CPU: the host's memory
 
 
+# The seeds that give distinct runs: jax's keys take 32 bits of a seed, so others would repeat one.
+SEEDS = range(2**32)
+
+
 def validate(config: Config, memory_bytes: int | None = None) -> None:
     """Raises ConfigError for a config that cannot run."""
     if config.env not in ENVS:
@@ -29,7 +33,7 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
                  "learning_starts", "episode_length", "n_layers", "eval_episodes", "checkpoint_every"):
         if getattr(config, name) <= 0:
             raise ConfigError(f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}")
-    if not 0 <= config.seed < 2**32:  # jax's keys take 32 bits of a seed: others would repeat a run
+    if config.seed not in SEEDS:
         raise ConfigError(f"--seed must lie in [0, 2^32), got {config.seed}")
     if config.eval_every < 0:
         raise ConfigError(f"--eval-every must be positive (or 0: only at the end), got {config.eval_every}")
@@ -46,6 +50,8 @@ def validate(config: Config, memory_bytes: int | None = None) -> None:
                  "reward_scale"):
         if not 0 < getattr(config, name) < math.inf:
             raise ConfigError(f"--{name.replace('_', '-')} must be a positive finite number, got {getattr(config, name)}")
+    if memory_bytes is None:
+        memory_bytes = device_memory_bytes()
     _validate_replay_memory(config, memory_bytes)
     if not 0 < config.gamma <= 1 or not 0 < config.tau <= 1:
         raise ConfigError(f"--gamma and --tau must lie in (0, 1], got {config.gamma} and {config.tau}")
@@ -101,15 +107,14 @@ def validate_given(config: Config, given) -> None:
                           + ("" if config.quantum else " (add --quantum to train the circuit)"))
 
 
-def _validate_replay_memory(config: Config, memory_bytes: int | None) -> None:
+def _validate_replay_memory(config: Config, memory_bytes: int) -> None:
     """The replay alone must fit in the device's memory: float32 observations, next observations,
     actions, rewards, termination and validity flags (replay.Transition) per slot."""
     spec = ENVS[config.env]
     need = 4 * config.buffer_size * (2 * spec.obs_dim + spec.act_dim + 3)
-    have = memory_bytes if memory_bytes is not None else device_memory_bytes()
-    if need > have:
+    if need > memory_bytes:
         raise ConfigError(f"--buffer-size {config.buffer_size:,}: its replay needs {need / 2**30:,.1f} GiB, more than "
-                          f"this device's {have / 2**30:,.1f} GiB")
+                          f"this device's {memory_bytes / 2**30:,.1f} GiB")
 
 
 def _validate_noise(config: Config) -> None:
@@ -202,7 +207,7 @@ def circuit_method(config: Config, n: int) -> str:
     return config.circuit_method
 
 
-def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
+def _validate_circuits(config: Config, memory_bytes: int) -> None:
     from qdrl_jax import quantum
 
     for n in circuit_qubits(config):
@@ -234,8 +239,7 @@ def _validate_circuits(config: Config, memory_bytes: int | None) -> None:
         # acting use at most max(batch, envs) more, without a backward pass).
         batch = max(config.batch_size, config.num_envs)
         need = quantum.statevector_bytes(batch, n, with_backward=True)
-        have = memory_bytes if memory_bytes is not None else device_memory_bytes()
-        if need > have:
+        if need > memory_bytes:
             raise ConfigError(f"a batch of {batch} {n}-qubit statevectors with its backward pass needs about "
-                              f"{need / 2**30:.1f} GiB but the device has {have / 2**30:.1f} GiB; lower "
+                              f"{need / 2**30:.1f} GiB but the device has {memory_bytes / 2**30:.1f} GiB; lower "
                               f"--batch-size/--num-envs or --n-qubits")
