@@ -19,7 +19,7 @@ from qdrl_jax.checkpoint import (POLICY_FILES, CheckpointError, Checkpointer, er
                                  save_policy)
 from qdrl_jax.config import Config
 from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags,
-                            prepare_runtime, refuse)
+                            file_in_the_way, prepare_runtime, refuse)
 from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import Phases, Progress, RunLog, completed_episodes, json_safe, read_jsonl, rewrite
 from qdrl_jax.sac import METRICS, resolve_qubits
@@ -87,8 +87,10 @@ def run_holding(path: str) -> str | None:
 
 def writable_dir(path: str, flag: str = "--out") -> None:
     """Create `path` and check that files can be written there, before anything compiles."""
-    if os.path.isfile(path):
+    if (blocker := file_in_the_way(path)) == os.path.abspath(path):
         raise UsageError(f"{flag} {path} is a file; give a directory")
+    if blocker is not None:
+        raise UsageError(f"{flag} {path}: {blocker} is a file, not a directory")
     probe = os.path.join(path, f".write-check-{os.getpid()}")
     try:
         os.makedirs(path, exist_ok=True)

@@ -24,6 +24,7 @@ import numpy as np
 
 from qdrl_jax import circuit_diagram, normalization, quantum
 from qdrl_jax.config import ENVS
+from qdrl_jax.flags import file_in_the_way
 from qdrl_jax.networks import full_theta
 from qdrl_jax.trained import load_config, load_run
 
@@ -77,6 +78,8 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
     if obs is not None and not np.all(np.isfinite(obs)):
         raise ValueError("--obs holds a non-finite value")
     if out:  # before the policy's restore
+        if (blocker := file_in_the_way(os.path.dirname(os.path.abspath(out)))) is not None:
+            raise ValueError(f"--out {out}: {blocker} is a file, not a directory")
         os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     _, env, _, sac_state, info = load_run(run_dir, config, policy, log)
     if obs is None:

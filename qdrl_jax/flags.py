@@ -133,10 +133,21 @@ def finite_float(text: str) -> float:
     return value
 
 
+def file_in_the_way(path: str) -> str | None:
+    """The file at `path` or at the nearest of its existing parents, if that is a file: it keeps a
+    directory from being made there (os.makedirs would say only "File exists" or "Not a directory")."""
+    path = os.path.abspath(path)
+    while not os.path.lexists(path):
+        path = os.path.dirname(path)
+    return None if os.path.isdir(path) else path
+
+
 def output_file(text: str) -> str:
     """argparse type of a file a script writes when it ends: its directory is made and the path
     checked now, so that a bad --out is refused before the work, not after it."""
     directory = os.path.dirname(os.path.abspath(text))
+    if (blocker := file_in_the_way(directory)) is not None:
+        raise argparse.ArgumentTypeError(f"{blocker} is a file, so {text} cannot be written")
     try:
         os.makedirs(directory, exist_ok=True)
     except OSError as err:

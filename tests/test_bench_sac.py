@@ -98,6 +98,7 @@ def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch, cap
     (["--overrides", "{bad"], "not JSON"), (["--overrides", "[1]"], "a JSON object"),
     (["--overrides", '{"bogus": 1}'], "no Config field bogus"), (["--evals", "0"], "must be a positive integer"),
     (["--seconds", "nan"], "must be positive"),
+    (["--out", os.path.join(os.path.abspath(__file__), "sac.json")], "test_bench_sac.py is a file, so"),
 ])
 def test_bad_arguments_are_one_line_before_anything_trains(flags, message, capsys, monkeypatch):
     monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))

@@ -85,7 +85,7 @@ def test_cli_refuses_bad_input_in_one_line(tmp_path, capsys, monkeypatch):
     (tmp_path / "file").write_text("")
     assert export.main([str(tmp_path / "run"), "--out", str(tmp_path / "file" / "circuit")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "File exists" in err[0], err
+    assert len(err) == 1 and f"{tmp_path / 'file'} is a file, not a directory" in err[0], err
     classical = tmp_path / "classical"
     classical.mkdir()
     (classical / "config.json").write_text(with_env_defaults(Config(), {"env": "point"}).to_json())

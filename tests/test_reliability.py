@@ -152,7 +152,7 @@ def test_unwritable_out_is_refused_before_compiling(main, tmp_path, capsys, monk
         monkeypatch.setattr(module, "make_train", lambda *a, **k: pytest.fail("built before checking --out"))
     assert main(["--env", "point", "--out", str(tmp_path / "file" / "run")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "cannot write there" in err[0] and "Not a directory" in err[0], err
+    assert len(err) == 1 and f"{tmp_path / 'file'} is a file, not a directory" in err[0], err
     assert main(["--env", "point", "--out", str(tmp_path / "file")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is a file; give a directory" in err[0], err
