@@ -128,8 +128,8 @@ def main(argv=None) -> int:
                                       f"{','.join(TIMED)}) and the physics part (default: all): {', '.join(VARIANTS)}")
     args = p.parse_args(argv)
     names = args.envs.split(",")
-    if set(names) - set(envs.ENVS):
-        p.error(f"--envs takes a comma list of {', '.join(envs.ENVS)}")
+    if set(names) - set(envs.NAMES):  # the MJX envs make builds (config.ENVS also holds the point task)
+        p.error(f"--envs takes a comma list of {', '.join(envs.NAMES)}")
     counts = args.num_envs
     steps, repeats, phys = args.steps, args.repeats, (256, 200)
     timed, checked = TIMED, tuple(VARIANTS)

@@ -44,7 +44,7 @@ from hlo import entry_ops, kernel_count  # noqa: E402  (benchmarks/, the script'
 from qdrl_jax import cuda_graphs, envs, replay  # noqa: E402
 from qdrl_jax.compile_cache import compile_all  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
-from qdrl_jax.flags import Parser, output_file, positive_int  # noqa: E402
+from qdrl_jax.flags import Parser, field_default, output_file, positive_int  # noqa: E402
 from qdrl_jax.precision import use_training_precision  # noqa: E402
 from qdrl_jax.runlog import Phases  # noqa: E402
 from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
@@ -386,10 +386,29 @@ def _overrides(text: str) -> dict:
         raise argparse.ArgumentTypeError(f"not JSON ({err.msg})") from None
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError("give a JSON object of Config fields, e.g. '{\"batch_size\": 256}'")
-    unknown = sorted(set(value) - {f.name for f in dataclasses.fields(Config)})
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    unknown = sorted(set(value) - set(fields))
     if unknown:
         raise argparse.ArgumentTypeError(f"no Config field {', '.join(unknown)}")
-    return value
+    # Typed here, as the CLI's flags are: validate compares numbers, and a string there is a TypeError.
+    for name, v in value.items():
+        default = field_default(fields[name])
+        ok, what = _JSON_TYPES[next(t for t in _JSON_TYPES if isinstance(default, t))]
+        if not ok(v):
+            raise argparse.ArgumentTypeError(f"{name} takes {what}, got {json.dumps(v)}")
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+
+
+def _integer(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+# A Config field's JSON value by its default's type (bool before int: a bool is an int).
+_JSON_TYPES = {bool: (lambda v: isinstance(v, bool), "true or false"),
+               int: (_integer, "an integer"),
+               float: (lambda v: _integer(v) or isinstance(v, float), "a number"),
+               str: (lambda v: isinstance(v, str), "a string"),
+               tuple: (lambda v: isinstance(v, list) and all(map(_integer, v)), "a list of integers")}
 
 
 def _seconds(text: str) -> float:
@@ -409,10 +428,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--baseline", action="store_true",
                         help="brax mode: also train ours at the product's defaults first (no --overrides), "
                              "for both ratios from one command")
-    parser.add_argument("--kinds", default="classical,quantum",
+    parser.add_argument("--kinds", default=None,  # None: not given (brax and quantum modes refuse it)
                         help=f"profile: comma list of {', '.join(KINDS)} (shots: 1000; depolarizing: 1e-3 per gate; "
                              "parameter-shift: 1000 shots, gradients by the shift rule); eval: of "
-                             f"{', '.join(EVAL_KINDS)} (quantum-xla: the circuit as XLA ops, not the Pallas kernel)")
+                             f"{', '.join(EVAL_KINDS)} (quantum-xla: the circuit as XLA ops, not the Pallas kernel); "
+                             "default: classical,quantum")
     parser.add_argument("--out", type=output_file, default="bench_out/sac.json", help="JSON path")
     return parser
 
@@ -425,6 +445,10 @@ def main(argv=None) -> int:
     if args.mode == "brax" and args.overrides.get("env", "walker2d") != "walker2d":
         parser.error("brax mode compares walker2d only: brax's SAC trains its own walker2d")
     known = {"profile": KINDS, "eval": EVAL_KINDS}.get(args.mode)
+    if known is None and args.kinds is not None:
+        parser.error("--kinds applies to profile and eval modes only")
+    if args.kinds is None:
+        args.kinds = "classical,quantum"
     if known is not None and (not kind_list(args.kinds) or set(kind_list(args.kinds)) - set(known)):
         parser.error(f"{args.mode}: --kinds takes a comma list of {', '.join(known)}")
     use_training_precision()  # the float32 matmul precision qdrl-train runs at

@@ -132,6 +132,7 @@ def main(argv=None) -> int:
         if len(results) == 2:
             speedup = results[0]["sps_total"] / results[1]["sps_total"]
             print(f"one program / sequential: {speedup:.2f}x aggregate env steps/s")
+        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
         with open(out, "w") as f:
             json.dump({"device": device, "config": json.loads(config.to_json()), "seeds": args.seeds,
                        "chunks_per_segment": args.chunks, "timed_segments": args.reps, "results": results,

@@ -25,23 +25,42 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from qdrl_jax.checkpoint import BEST_POLICY_FILE, POLICY_FILE, has_policy  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
-from qdrl_jax.flags import Parser, UsageError, add_policy_flag, count, positive_int, refuse  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, add_policy_flag, count, positive_int, refuse, seed  # noqa: E402
+from qdrl_jax.runlog import read_jsonl  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
 
-def check_run(run_dir: str) -> Config:
-    """The Config of a walker2d run, or UsageError; before anything is restored or printed."""
+def check_run(run_dir: str, which: str = "best") -> Config:
+    """The Config of a walker2d run with a policy to evaluate and a readable log, or UsageError;
+    before anything is restored or printed, so that a sweep's bad member is refused before the
+    first member's evaluation."""
     config = load_config(run_dir)
     if config.env != "walker2d":
         raise UsageError(f"{run_dir}: env {config.env!r}; Gymnasium evaluation is for walker2d runs only")
+    if not has_policy(run_dir, which):
+        files = (POLICY_FILE, BEST_POLICY_FILE) if which == "best" else (POLICY_FILE,)
+        raise UsageError(f"{run_dir}: no checkpoint under checkpoints/ and no {' or '.join(files)}: "
+                         "nothing to evaluate")
+    logged_evals(run_dir)
     return config
+
+
+def logged_evals(run_dir: str) -> dict[int, float]:
+    """The run's logged evaluation returns by chunk; none where it has no metrics.jsonl (a run
+    copied without it)."""
+    try:
+        rows = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
+    except ValueError as err:  # a damaged line
+        raise UsageError(err) from None
+    return {row["chunk"]: row["eval_return"] for row in rows if row.get("eval_return") is not None}
 
 
 def restore(run_dir: str, which: str = "best"):
     """The run's `which` policy (trained.load_run's TrainedRun), for a walker2d run."""
-    config = check_run(run_dir)
+    config = check_run(run_dir, which)
     try:
         return load_run(run_dir, config, which, log=print)
     except FileNotFoundError as err:
@@ -79,14 +98,9 @@ def mjx_returns(run, episodes: int, seed: int) -> dict:
 def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int, which: str = "best") -> dict:
     run = restore(run_dir, which)
     step, env_steps = run.info["chunk"], run.info["env_steps"]
+    logged = logged_evals(run_dir).get(step)  # the policy's own evaluation
     gym_eps = gymnasium_returns(run, episodes, seed)
     rets = np.array([e["return"] for e in gym_eps])
-    logged = None
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        for line in f:
-            row = json.loads(line)
-            if row.get("eval_return") is not None and row["chunk"] == step:  # the policy's own evaluation
-                logged = row["eval_return"]
     result = {
         "run_dir": run_dir, "policy": run.info["policy"], "chunk": step, "env_steps": env_steps, "episodes": episodes,
         "gymnasium_return_mean": float(rets.mean()), "gymnasium_return_std": float(rets.std()),
@@ -108,7 +122,7 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=positive_int, default=10, help="Gymnasium episodes (default: 10)")
     parser.add_argument("--mjx-episodes", type=count, default=None,
                         help="fresh MJX evaluation episodes (default: --episodes; 0 to skip and use the logged one)")
-    parser.add_argument("--seed", type=int, default=0, help="Gymnasium reset seeds are seed, seed+1, ...")
+    parser.add_argument("--seed", type=seed, default=0, help="Gymnasium reset seeds are seed, seed+1, ...")
     add_policy_flag(parser)
     args = parser.parse_args(argv)
     members = os.path.join(args.path, "members")
@@ -118,7 +132,7 @@ def main(argv=None) -> int:
         if not run_dirs:
             raise UsageError(f"{members} holds no member: nothing to evaluate")
         for run_dir in run_dirs:
-            check_run(run_dir)
+            check_run(run_dir, args.policy)
         print(f"{'run':<48} {'Gymnasium return':>18} {'MJX return':>12} {'logged MJX eval':>16}")
         for run_dir in run_dirs:
             r = evaluate_run(run_dir, args.episodes, mjx_episodes, args.seed, args.policy)

@@ -25,9 +25,8 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import compile_cache  # noqa: E402
-from qdrl_jax.cli import writable_dir  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
-from qdrl_jax.flags import Parser, UsageError, add_policy_flag, positive_int, refuse  # noqa: E402
+from qdrl_jax.flags import Parser, UsageError, add_policy_flag, positive_int, refuse, seed, writable_parent  # noqa: E402
 from qdrl_jax.runlog import json_safe  # noqa: E402
 from qdrl_jax.train import make_train  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
@@ -66,13 +65,13 @@ def grid_configs(config: Config, shots: list[int], ps: list[float], episodes: in
 def evaluate_grid(run_dir: str, shots: list[int], ps: list[float], episodes: int, seed: int, which: str,
                   out: str | None = None) -> dict:
     """The grid's evaluations of the run's `which` policy. `out`, the directory its files will go
-    to, is made once the run and the grid are checked: before the grid's compiles, not after them."""
+    to, is checked with the run and the grid: before the grid's compiles, not after them."""
     config = load_config(run_dir)
     if not config.quantum:
         raise ConfigError(f"{run_dir} trained a classical actor: hardware conditions act on a quantum one")
     configs = grid_configs(config, shots, ps, episodes)
-    if out:
-        writable_dir(out)
+    if out and (problem := writable_parent(os.path.join(out, "hardware_eval.json"))) is not None:
+        raise UsageError(f"--out {out}: {problem}")  # checked, not made: the run may still be refused
     run = load_run(run_dir, config, which, log=print)
     sac_state, info = run.state, run.info
     key = jax.random.PRNGKey(seed)
@@ -146,7 +145,7 @@ def main(argv=None) -> int:
     parser.add_argument("--depolarizing", type=lambda t: _numbers(t, float), default=[0.0, 1e-3, 1e-2],
                         help="comma list of depolarizing probabilities per gate (default: 0,0.001,0.01)")
     parser.add_argument("--episodes", type=positive_int, default=16, help="evaluation episodes per grid point (default: 16)")
-    parser.add_argument("--seed", type=int, default=0, help="the episodes' initial states and the shots' key")
+    parser.add_argument("--seed", type=seed, default=0, help="the episodes' initial states and the shots' key")
     parser.add_argument("--out", default=None, help="where to write hardware_eval.json and .png (default: the run)")
     add_policy_flag(parser)
     args = parser.parse_args(argv)
@@ -155,6 +154,7 @@ def main(argv=None) -> int:
         result = evaluate_grid(args.run_dir, args.shots, args.depolarizing, args.episodes, args.seed, args.policy, out)
     except (ConfigError, UsageError, FileNotFoundError, ValueError) as err:
         return refuse(parser.prog, err)
+    os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "hardware_eval.json"), "w") as f:
         json.dump(json_safe(result), f, indent=2)
     heat_map(result, os.path.join(out, "hardware_eval.png"))

@@ -59,6 +59,23 @@ def check_args(args, methods: dict) -> list[str]:
     return chosen
 
 
+def check_sweeps(env: str, chosen: list[str], methods: dict, args, extra: list[str], rel: str) -> dict:
+    """{method: its sweep's argv}, each parsed and its grid validated as the sweep does before it
+    compiles, so that flags one method refuses stop the study before any method trains."""
+    from qdrl_jax import sweep_cli
+    from qdrl_jax.sweep import SweepError, plan
+
+    argvs = {}
+    for method in chosen:
+        argvs[method] = sweep_argv(env, methods[method], args, extra, os.path.join(rel, "raw", method))
+        try:
+            config, grid, seeds, _ = sweep_cli.parse_args(argvs[method])  # argparse's errors exit 2 in one line
+            plan(config, grid, seeds)
+        except SweepError as err:
+            raise UsageError(f"{method}: {err}") from None
+    return argvs
+
+
 def sweep_argv(env: str, flags: list[str], args, extra: list[str], out: str) -> list[str]:
     argv = ["--env", env, *flags, "--seeds", str(args.seeds),
             "--seed", str(args.first_seed), "--total-steps", str(args.steps), "--eval-every", str(args.eval_every),
@@ -99,26 +116,31 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
         if getattr(args, key) is None:
             setattr(args, key, value if args.quick else {"steps": default_steps, "seeds": 5}[key])
     os.chdir(ROOT)  # paths in the logged commands are relative to the repository root
+    rel = os.path.join("experiments", "results", args.name)
     try:
         chosen = check_args(args, methods)
+        if args.report_only and extra:
+            raise UsageError(f"--report-only trains nothing: drop the sweep flags after -- ({shlex.join(extra)})")
+        sweeps = {} if args.report_only else check_sweeps(env, chosen, methods, args, extra, rel)
     except UsageError as err:
         return refuse(parser.prog, err)
-    rel = os.path.join("experiments", "results", args.name)
     os.makedirs(rel, exist_ok=True)
-    commands = []
-    if not args.report_only:
+    if sweeps:
         from qdrl_jax import sweep_cli
 
-        for method in chosen:
-            s_argv = sweep_argv(env, methods[method], args, extra, os.path.join(rel, "raw", method))
-            commands.append("python -m qdrl_jax.sweep " + shlex.join(s_argv))
-            print(f"== {method}: {commands[-1]}", flush=True)
+        header = f"python experiments/{script} " + shlex.join(argv + (["--", *extra] if extra else [])) + "\n"
+        for i, (method, s_argv) in enumerate(sweeps.items()):
+            command = "python -m qdrl_jax.sweep " + shlex.join(s_argv)
+            print(f"== {method}: {command}", flush=True)
             code = sweep_cli.main(s_argv)
             if code:
+                for path in (os.path.join(rel, "raw"), rel):  # refused by its own late checks (--devices)
+                    if os.path.isdir(path) and not os.listdir(path):
+                        os.rmdir(path)
                 return code
-        with open(os.path.join(rel, "commands.txt"), "a") as f:
-            f.write(f"python experiments/{script} " + shlex.join(argv + (["--", *extra] if extra else [])) + "\n")
-            f.writelines(c + "\n" for c in commands)
+            # Each sweep's command as it ends, so that a later method's failure loses no record of this one.
+            with open(os.path.join(rel, "commands.txt"), "a") as f:
+                f.write((header if i == 0 else "") + command + "\n")
     if not args.report_only or args.gifs:
         for method in chosen:
             render_best_seed(rel, method)

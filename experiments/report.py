@@ -78,28 +78,57 @@ def find_runs(paths) -> list[str]:
 
 
 def load_run(run_dir: str) -> dict:
-    with open(os.path.join(run_dir, "config.json")) as f:
-        config = json.load(f)
+    """A run's logs, or UsageError naming the file that is damaged."""
+    path = os.path.join(run_dir, "config.json")
+    config = _read_json(path)
+    if not isinstance(config, dict):
+        raise UsageError(f"{path} is not a qdrl-jax config (not a JSON object)")
+    try:
+        params = counted_params(config) if config else None
+    except (KeyError, TypeError, ValueError) as err:
+        raise UsageError(f"{path} is not a qdrl-jax config ({err})") from None
     rows = read_jsonl(os.path.join(run_dir, "metrics.jsonl"))
-    episodes = {"return": [], "env_steps": [], "length": [], "forward_velocity": []}
-    path = os.path.join(run_dir, "episodes.csv")
-    if os.path.exists(path):
-        with open(path, newline="") as f:
-            for rec in csv.DictReader(f):
-                for key in episodes:
-                    episodes[key].append(float(rec[key]))
-    episodes = {k: np.asarray(v, dtype=np.float64) for k, v in episodes.items()}
-    params = counted_params(config) if config else None
+    episodes = read_episodes(os.path.join(run_dir, "episodes.csv"))
     gym_eval = _read_json(os.path.join(run_dir, "gymnasium_eval.json"))
     return {"dir": run_dir, "config": config, "rows": rows, "episodes": episodes, "params": params,
             "gymnasium": gym_eval, "summary": summarize_run(rows, episodes)}
 
 
+def read_episodes(path: str) -> dict[str, np.ndarray]:
+    """episodes.csv's columns (empty where there is none). Every row is written with its newline,
+    so a last line without one is a row a kill cut short: it is left out (as read_jsonl leaves
+    out a cut-off last line)."""
+    columns = {"return": [], "env_steps": [], "length": [], "forward_velocity": []}
+    if os.path.exists(path):
+        try:
+            with open(path, newline="") as f:
+                text = f.read()
+        except (OSError, ValueError) as err:  # ValueError: not text
+            raise UsageError(f"{path}: cannot be read ({err})") from None
+        lines = text.splitlines()
+        if text and not text.endswith("\n"):
+            lines.pop()
+        reader = csv.DictReader(lines)
+        if lines and (missing := [k for k in columns if k not in reader.fieldnames]):
+            raise UsageError(f"{path}: no {missing[0]} column in its header")
+        for rec in reader:
+            try:
+                values = {k: float(rec[k]) for k in columns}
+            except (TypeError, ValueError):  # TypeError: a field missing (None)
+                raise UsageError(f"{path}: line {reader.line_num} is not an episode row") from None
+            for k, v in values.items():
+                columns[k].append(v)
+    return {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()}
+
+
 def _read_json(path):
     if not os.path.exists(path):
         return None
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as err:
+        raise UsageError(f"{path} is not JSON ({err})") from None
 
 
 def _num(value) -> float:

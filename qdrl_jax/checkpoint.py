@@ -234,19 +234,26 @@ def policy_info(run_dir: str, which: str = "latest") -> dict | None:
             "eval_return": float(stored.get("eval_return", np.nan))}
 
 
+def read_policy_file(path: str) -> dict:
+    """A policy file's contents as stored: {"policy": {"actor_params", "obs_stats"}, "env_steps",
+    "chunk", "eval_return"}, numpy leaves, the actor's layout as it was saved."""
+    import flax.serialization
+
+    with open(path, "rb") as f:
+        data = f.read()
+    try:
+        return flax.serialization.msgpack_restore(data)
+    except Exception as err:  # noqa: BLE001 - msgpack's errors for a cut-off or foreign file
+        raise ValueError(f"{path} is no policy file ({type(err).__name__}: {err})") from None
+
+
 def load_policy(run_dir: str, sac_like, which: str = "latest") -> tuple:
     """(SACState, policy_info's dict): `sac_like` (e.g. a fresh init) with save_policy's actor
     params (also as its averaged actor, where it keeps one) and observation statistics put in;
     its critics, optimisers and alpha are not in the file."""
     import flax.serialization
 
-    path = os.path.join(run_dir, POLICY_FILES[which])
-    with open(path, "rb") as f:
-        data = f.read()
-    try:
-        stored = flax.serialization.msgpack_restore(data)
-    except Exception as err:  # noqa: BLE001 - msgpack's errors for a cut-off or foreign file
-        raise ValueError(f"{path} is no policy file ({type(err).__name__}: {err})") from None
+    stored = read_policy_file(os.path.join(run_dir, POLICY_FILES[which]))
     like = {"actor_params": sac_like.actor_params, "obs_stats": sac_like.obs_stats}
     stored["policy"]["actor_params"] = upgrade_circuit_params(stored["policy"]["actor_params"])
     policy = flax.serialization.from_state_dict(like, stored["policy"])
@@ -255,6 +262,15 @@ def load_policy(run_dir: str, sac_like, which: str = "latest") -> tuple:
     if sac_like.ema_actor_params is not None:  # the file's actor is the one evaluation runs
         policy["ema_actor_params"] = policy["actor_params"]
     return sac_like.replace(**policy), info
+
+
+def has_policy(run_dir: str, which: str = "best") -> bool:
+    """Whether restore_sac(run_dir, ..., which) finds a policy, by the files alone (nothing restored):
+    a checkpoint or policy.msgpack, or for "best" also policy_best.msgpack."""
+    checkpoints = os.path.join(run_dir, "checkpoints")
+    files = (POLICY_FILE, BEST_POLICY_FILE) if which == "best" else (POLICY_FILE,)
+    return any(os.path.exists(os.path.join(run_dir, f)) for f in files) or (
+        os.path.isdir(checkpoints) and bool(os.listdir(checkpoints)))
 
 
 def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:

@@ -11,6 +11,7 @@ against an independent implementation: PennyLane's default.qubit.
 from __future__ import annotations
 
 import os
+import sys
 from typing import NamedTuple
 
 import numpy as np
@@ -238,28 +239,45 @@ def _gate_applier(n: int, L: int, entangler: str):
     return apply
 
 
-def _run_params(run_dir: str):
-    """(n, L, entangler, readout, {"theta", "lam"} or None) of a run: from its latest checkpoint if any."""
+def _run_params(run_dir: str, which: str = "best"):
+    """(n, L, entangler, readout, {"theta", "lam"} or None, whose they are) of a run: the circuit
+    of its `which` policy as checkpoint.restore_sac picks it (best: policy_best.msgpack, else the
+    latest; latest: its newest checkpoint, else policy.msgpack), read alone; None before any."""
+    from qdrl_jax.checkpoint import POLICY_FILES
     from qdrl_jax.trained import load_config
 
     config = load_config(run_dir)
     if not config.quantum:
         raise ValueError(f"{run_dir} trained a classical actor (no circuit)")
-    params = _checkpoint_circuit(os.path.join(run_dir, "checkpoints"))
-    if params is not None:
+    found = _policy_file_circuit(os.path.join(run_dir, POLICY_FILES["best"])) if which == "best" else None
+    found = found or _checkpoint_circuit(os.path.join(run_dir, "checkpoints")) \
+        or _policy_file_circuit(os.path.join(run_dir, POLICY_FILES["latest"]))
+    if found is not None:
+        params, chunk, kind = found
         L, n = params["lam"].shape
-        return n, L, config.entangler, config.readout, params
+        return n, L, config.entangler, config.readout, params, f"the run's {kind} policy, chunk {chunk}"
     from qdrl_jax.sac import resolve_qubits
     from qdrl_jax.train import make_env
 
     n, _ = resolve_qubits(config, make_env(config).observation_size)
-    return n, config.n_layers, config.entangler, config.readout, None
+    return n, config.n_layers, config.entangler, config.readout, None, ""
+
+
+def _policy_file_circuit(path: str):
+    """(circuit params, chunk, "best" or "latest") of a policy file (checkpoint.save_policy's), if any."""
+    if not os.path.exists(path):
+        return None
+    from qdrl_jax.checkpoint import read_policy_file
+
+    stored = read_policy_file(path)
+    kind = "best" if os.path.basename(path).endswith("_best.msgpack") else "latest"
+    return find_circuit_params(stored["policy"]["actor_params"]), int(stored["chunk"]), kind
 
 
 def _checkpoint_circuit(directory: str):
-    """find_circuit_params of the latest checkpoint's evaluated actor circuit (the averaged one
-    under --actor-ema), read alone: the checkpoint's metadata gives its shapes, so neither the
-    env nor the replay buffer is needed."""
+    """(find_circuit_params, chunk, "latest") of the latest checkpoint's evaluated actor circuit
+    (the averaged one under --actor-ema), read alone: the checkpoint's metadata gives its shapes,
+    so neither the env nor the replay buffer is needed."""
     if not os.path.isdir(directory):
         return None
     import jax
@@ -280,13 +298,14 @@ def _checkpoint_circuit(directory: str):
             k: jax.ShapeDtypeStruct(tuple(circuit[k].shape), circuit[k].dtype, sharding=cpu)
             for k in circuit}}}}}  # theta, lam and (since the final RZ went) theta_final
         restored = read_fields(manager, step, item)
-        return find_circuit_params({k: np.asarray(v) for k, v in restored["sac"][actor]["params"]["circuit"].items()})
+        circuit = {k: np.asarray(v) for k, v in restored["sac"][actor]["params"]["circuit"].items()}
+        return find_circuit_params(circuit), step, "latest"
     finally:
         manager.close()
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, UsageError, positive_int, refuse
+    from qdrl_jax.flags import Parser, UsageError, add_policy_flag, positive_int, refuse
 
     parser = Parser(prog="python -m qdrl_jax.circuit_diagram", description=__doc__.split("\n")[0])
     drawn = {"n_qubits": 4, "n_layers": 2, "entangler": "cz", "readout": "z"}  # without --run
@@ -295,6 +314,7 @@ def main(argv=None) -> int:
     parser.add_argument("--entangler", choices=ENTANGLERS, default=None, help="(default: cz)")
     parser.add_argument("--readout", choices=READOUTS, default=None, help="(default: z)")
     parser.add_argument("--run", default=None, help="run directory: draw its circuit and trained angles")
+    add_policy_flag(parser)
     args = parser.parse_args(argv)
     given = [name for name in drawn if getattr(args, name) is not None]
     if args.run:
@@ -302,13 +322,15 @@ def main(argv=None) -> int:
             return refuse(parser.prog, f"--run draws the run's own circuit; drop "
                                        + ", ".join("--" + n.replace("_", "-") for n in given))
         try:
-            n, L, entangler, readout, params = _run_params(args.run)
+            n, L, entangler, readout, params, whose = _run_params(args.run, args.policy)
         except (UsageError, FileNotFoundError, ValueError) as err:
             return refuse(parser.prog, err)
+        if params is None:
+            print(f"{args.run} has no policy yet: its circuit without angles", file=sys.stderr)
     else:
         n, L, entangler, readout = (drawn[k] if getattr(args, k) is None else getattr(args, k) for k in drawn)
-        params = None
-    print(describe(n, L, entangler, params, readout, "the run's latest" if args.run else ""), end="")
+        params, whose = None, ""
+    print(describe(n, L, entangler, params, readout, whose), end="")
     return 0
 
 

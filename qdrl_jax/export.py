@@ -14,7 +14,6 @@ action for that observation, to check a QPU's run against.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 
@@ -24,7 +23,7 @@ import numpy as np
 
 from qdrl_jax import circuit_diagram, normalization, quantum
 from qdrl_jax.config import ENVS
-from qdrl_jax.flags import file_in_the_way
+from qdrl_jax.flags import output_stem
 from qdrl_jax.networks import full_theta
 from qdrl_jax.trained import load_config, load_run
 
@@ -77,10 +76,9 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
         raise ValueError(f"--obs has {np.size(obs)} values; {config.env} observations have {obs_dim}")
     if obs is not None and not np.all(np.isfinite(obs)):
         raise ValueError("--obs holds a non-finite value")
-    if out:  # before the policy's restore
-        if (blocker := file_in_the_way(os.path.dirname(os.path.abspath(out)))) is not None:
-            raise ValueError(f"--out {out}: {blocker} is a file, not a directory")
-        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    if out:  # before the policy's restore; --out c.qasm writes c.qasm and c.json
+        out = out[:-len(".qasm")] if out.endswith(".qasm") else out
+        output_stem(out, (".qasm", ".json"), lambda record: {"run", "format", "n_qubits"} <= record.keys())
     _, env, _, sac_state, info = load_run(run_dir, config, policy, log)
     if obs is None:
         obs = np.asarray(env.reset(jax.random.PRNGKey(seed)).obs, np.float64)
@@ -93,7 +91,6 @@ def export_run(run_dir: str, fmt: str = "qasm3", obs=None, seed: int = 0, policy
     action = np.tanh(expvals @ circuit["head_kernel"] + circuit["head_bias"])[: env.action_size]
     L, n = circuit["lam"].shape
     stem = out or os.path.join(run_dir, "export", f"circuit-{info['policy']}-{info['chunk']}")
-    stem = stem[:-len(".qasm")] if stem.endswith(".qasm") else stem  # --out c.qasm: c.qasm and c.json
     os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
     header = (f"qdrl-jax {config.env} quantum actor, seed {config.seed}: {info['policy']} policy, chunk {info['chunk']} "
               f"({info['env_steps']:,} env steps)\n{n} qubits, {L} re-uploading layers, "
@@ -126,14 +123,15 @@ def _x64():
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import Parser, UsageError, add_policy_flag, add_runtime_flags, prepare_runtime, refuse
+    from qdrl_jax.flags import (DefaultsHelp, Parser, UsageError, add_policy_flag, add_runtime_flags, prepare_runtime,
+                                refuse, seed)
 
     parser = Parser(prog="qdrl-export", description=__doc__.split("\n")[0],
-                    formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                    formatter_class=DefaultsHelp)
     parser.add_argument("run_dir", help="run directory of a quantum actor (config.json, a policy)")
     parser.add_argument("--format", choices=FORMATS, default="qasm3", help="OpenQASM version")
     parser.add_argument("--obs", default=None, help="the observation, comma separated [the env's first, from --seed]")
-    parser.add_argument("--seed", type=int, default=0, help="reset seed of the default observation")
+    parser.add_argument("--seed", type=seed, default=0, help="reset seed of the default observation")
     add_policy_flag(parser)
     parser.add_argument("--out", default=None, help="path stem of the .qasm and .json (a .qasm suffix is dropped) "
                         "[RUN_DIR/export/circuit-<policy>-<chunk>]")

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import math
 import os
 import re
 import sys
 
 from qdrl_jax.config import ENVS, VMAPPABLE, Config
+from qdrl_jax.validate import SEEDS
 
 
 class UsageError(Exception):
@@ -46,6 +48,14 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message):
         self.exit(refuse(self.prog, f"{message} (see --help)"))
+
+
+class DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """Each flag's help ends with its default, except a default of None: that help names its
+    default itself, in brackets."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
 
 
 def field_default(field: dataclasses.Field):
@@ -110,6 +120,14 @@ positive_int = _int_at_least(1, "a positive integer")  # a count or a size
 count = _int_at_least(0, "0 or more")  # a count that may be 0
 
 
+def seed(text: str) -> int:
+    """argparse type of a seed: what a run's --seed accepts (validate.SEEDS)."""
+    value = _int_at_least(0, "0 or more")(text)
+    if value not in SEEDS:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 2^32), got {value}")
+    return value
+
+
 def _number(text: str) -> float:
     try:
         return float(text)
@@ -133,30 +151,63 @@ def finite_float(text: str) -> float:
     return value
 
 
-def file_in_the_way(path: str) -> str | None:
-    """The file at `path` or at the nearest of its existing parents, if that is a file: it keeps a
-    directory from being made there (os.makedirs would say only "File exists" or "Not a directory")."""
+def _nearest_existing(path: str) -> str:
     path = os.path.abspath(path)
     while not os.path.lexists(path):
         path = os.path.dirname(path)
-    return None if os.path.isdir(path) else path
+    return path
+
+
+def file_in_the_way(path: str) -> str | None:
+    """The file at `path` or at the nearest of its existing parents, if that is a file: it keeps a
+    directory from being made there (os.makedirs would say only "File exists" or "Not a directory")."""
+    nearest = _nearest_existing(path)
+    return None if os.path.isdir(nearest) else nearest
+
+
+def writable_parent(path: str) -> str | None:
+    """Why a file at `path` could not be written, or None. Makes nothing: a refusal must leave no
+    directory behind, so the writer makes its directory when it writes."""
+    directory = os.path.dirname(os.path.abspath(path))
+    if (blocker := file_in_the_way(directory)) is not None:
+        return f"{blocker} is a file, not a directory"
+    if not os.access(_nearest_existing(directory), os.W_OK | os.X_OK):
+        return f"cannot write in {_nearest_existing(directory)}"
+    return None
 
 
 def output_file(text: str) -> str:
-    """argparse type of a file a script writes when it ends: its directory is made and the path
-    checked now, so that a bad --out is refused before the work, not after it."""
-    directory = os.path.dirname(os.path.abspath(text))
-    if (blocker := file_in_the_way(directory)) is not None:
-        raise argparse.ArgumentTypeError(f"{blocker} is a file, so {text} cannot be written")
-    try:
-        os.makedirs(directory, exist_ok=True)
-    except OSError as err:
-        raise argparse.ArgumentTypeError(f"cannot make {directory} ({err.strerror or err})") from None
-    if os.path.isdir(text):
+    """argparse type of a file a script writes when it ends, checked now so that a bad --out is
+    refused before the work, not after it."""
+    if os.path.isdir(text) or text.endswith(os.sep):
         raise argparse.ArgumentTypeError(f"{text} is a directory; give a file path")
-    if not os.access(directory, os.W_OK):
-        raise argparse.ArgumentTypeError(f"cannot write in {directory}")
+    if (problem := writable_parent(text)) is not None:
+        raise argparse.ArgumentTypeError(f"{text}: {problem}")
     return text
+
+
+def output_stem(stem: str, suffixes: tuple[str, ...], is_record) -> None:
+    """Refuses (ValueError), before any work, an --out path stem whose files (stem + each suffix)
+    cannot be written, or would replace files this tool did not write. Its own, from an earlier
+    run with the same --out, may be replaced: those whose stem.json `is_record` accepts."""
+    if os.path.isdir(stem) or stem.endswith(os.sep):
+        raise ValueError(f"--out {stem} is a directory; give a path stem in it, such as "
+                         f"{os.path.join(stem, 'name')}")
+    if (problem := writable_parent(stem)) is not None:
+        raise ValueError(f"--out {stem}: {problem}")
+    present = [stem + suffix for suffix in suffixes if os.path.lexists(stem + suffix)]
+    if present and not _holds_record(stem + ".json", is_record):
+        raise ValueError(f"--out {stem}: {present[0]} exists and this tool did not write it; move it or "
+                         f"choose another --out")
+
+
+def _holds_record(path: str, is_record) -> bool:
+    try:
+        with open(path) as f:
+            record = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(record, dict) and is_record(record)
 
 
 def positive_ints(text: str) -> list[int]:

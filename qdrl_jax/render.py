@@ -14,7 +14,6 @@ module picks the backend itself -- ``MUJOCO_GL`` if set, else EGL when libEGL is
 
 from __future__ import annotations
 
-import argparse
 import ctypes.util
 import dataclasses
 import importlib
@@ -48,6 +47,7 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from qdrl_jax.flags import output_stem  # noqa: E402
 from qdrl_jax.runlog import json_safe  # noqa: E402
 from qdrl_jax.trained import load_config, load_run  # noqa: E402
 
@@ -75,6 +75,17 @@ def gl_unavailable_reason() -> str | None:
         return str(err)
 
 
+def _largest_frame_side() -> int | None:
+    """The current GL context's largest offscreen buffer side, where PyOpenGL (which MuJoCo's EGL and
+    OSMesa backends use) can ask."""
+    try:
+        from OpenGL import GL
+
+        return int(GL.glGetIntegerv(GL.GL_MAX_RENDERBUFFER_SIZE))
+    except Exception:  # no PyOpenGL (glfw), or a context that cannot answer: MjrContext still checks
+        return None
+
+
 class Offscreen:
     """Offscreen frames of `model` from its tracking camera (or one tracking the torso)."""
 
@@ -84,6 +95,11 @@ class Offscreen:
         self.model, self.data = model, mujoco.MjData(model)
         self.ctx = _gl_context(width, height)
         self.ctx.make_current()
+        side = _largest_frame_side()
+        if side is not None and max(width, height) > side:  # MjrContext would blame the GL library
+            self.ctx.free()
+            raise ValueError(f"a {width}x{height} frame is larger than this OpenGL allows ({side} pixels a side); "
+                             f"give a smaller --width and --height")
         scales = mujoco.mjtFontScale  # text about 1/20 of the frame height
         scale = scales.mjFONTSCALE_50 if height < 200 else scales.mjFONTSCALE_100 if height < 400 \
             else scales.mjFONTSCALE_150
@@ -197,6 +213,11 @@ def _frames(renderer: Offscreen, traj: dict, lengths: list[int], stride: int, dt
             yield renderer.frame(traj["qpos"][k, t], traj["qvel"][k, t], labels, values, footer)
 
 
+def _stem(out: str) -> tuple[str, str]:
+    """--out's path stem and format: x.mp4 or x.gif writes only that format, x both."""
+    return os.path.splitext(out) if out.endswith((".mp4", ".gif")) else (out, "")
+
+
 def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_steps: int | None = None,
                width: int = 640, height: int = 480, stride: int | None = None, gif_downsample: int = 2,
                seed: int = 0, policy: str = "best", log=print) -> list[str]:
@@ -213,38 +234,42 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
         raise ValueError("the point task has no MuJoCo model to render")
     max_steps = max_steps or config.episode_length
     if out:  # before minutes of restoring and simulating
-        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+        stem, ext = _stem(out)
+        output_stem(stem, (".json",) + ((".mp4", ".gif") if ext == "" else (ext,)),
+                    lambda record: str(record.get("command", "")).startswith("qdrl-render "))
     _, env, sac, sac_state, info = load_run(run_dir, dataclasses.replace(config, episode_length=max_steps), policy, log)
     step, env_steps = info["chunk"], info["env_steps"]
-    traj = rollout(env, sac, sac_state, episodes, max_steps, seed)
-    lengths = [episode_length(traj, k) for k in range(episodes)]
-    summary = [{"episode": k, "return": float(traj["reward"][k, : n + 1].sum()), "length": n,
-                "forward_velocity": float((traj["x"][k, n] - traj["x"][k, 0]) / (n * env.dt)) if n else 0.0}
-               for k, n in enumerate(lengths)]
-
-    stride = stride or max(1, round(1.0 / (30.0 * env.dt)))
-    fps = 1.0 / (env.dt * stride)
-    stem = out or os.path.join(run_dir, "videos", f"{info['policy']}-{step}")
-    stem, ext = os.path.splitext(stem) if stem.endswith((".mp4", ".gif")) else (stem, "")
-    os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
-    footer = f"{config.env} {config.kind} SAC, seed {config.seed}, {info['policy']} policy, {env_steps:,} env steps"
+    # Opened before the rollout: a frame size or an OpenGL it cannot have then costs no simulating.
     renderer = Offscreen(env.sys.mj_model.__copy__(), width, height)  # a copy: its buffers get resized
-    gif, frames = [], 0
-    # The ffmpeg subprocess trips JAX's os.fork warning; it execs at once, so nothing can deadlock.
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
-        mp4 = _mp4_writer(stem + ".mp4", fps, log) if ext in ("", ".mp4") else None
-        try:
-            for frame in _frames(renderer, traj, lengths, stride, env.dt, footer):
-                frames += 1
-                if mp4 is not None:  # streamed: a 640x480 frame is ~1 MB
-                    mp4.append_data(frame)
-                if ext in ("", ".gif"):
-                    gif.append(_downsample(frame, gif_downsample))
-        finally:
-            renderer.close()
-            if mp4 is not None:
-                mp4.close()
+    try:
+        traj = rollout(env, sac, sac_state, episodes, max_steps, seed)
+        lengths = [episode_length(traj, k) for k in range(episodes)]
+        summary = [{"episode": k, "return": float(traj["reward"][k, : n + 1].sum()), "length": n,
+                    "forward_velocity": float((traj["x"][k, n] - traj["x"][k, 0]) / (n * env.dt)) if n else 0.0}
+                   for k, n in enumerate(lengths)]
+
+        stride = stride or max(1, round(1.0 / (30.0 * env.dt)))
+        fps = 1.0 / (env.dt * stride)
+        stem, ext = _stem(out or os.path.join(run_dir, "videos", f"{info['policy']}-{step}"))
+        os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
+        footer = f"{config.env} {config.kind} SAC, seed {config.seed}, {info['policy']} policy, {env_steps:,} env steps"
+        gif, frames = [], 0
+        # The ffmpeg subprocess trips JAX's os.fork warning; it execs at once, so nothing can deadlock.
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+            mp4 = _mp4_writer(stem + ".mp4", fps, log) if ext in ("", ".mp4") else None
+            try:
+                for frame in _frames(renderer, traj, lengths, stride, env.dt, footer):
+                    frames += 1
+                    if mp4 is not None:  # streamed: a 640x480 frame is ~1 MB
+                        mp4.append_data(frame)
+                    if ext in ("", ".gif"):
+                        gif.append(_downsample(frame, gif_downsample))
+            finally:
+                if mp4 is not None:
+                    mp4.close()
+    finally:
+        renderer.close()
     written = [stem + ".mp4"] if mp4 is not None else []
     if ext in ("", ".gif"):
         imageio.mimsave(stem + ".gif", gif, duration=1000.0 / fps, loop=0)
@@ -267,12 +292,12 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
 
 
 def main(argv=None) -> int:
-    from qdrl_jax.flags import (Parser, UsageError, add_policy_flag, add_runtime_flags, positive_int, prepare_runtime,
-                                refuse)
+    from qdrl_jax.flags import (DefaultsHelp, Parser, UsageError, add_policy_flag, add_runtime_flags, positive_int,
+                                prepare_runtime, refuse, seed)
 
     parser = Parser(prog="qdrl-render", description=__doc__.split("\n")[0],
-                    formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("run_dir", help="run directory (config.json, checkpoints/)")
+                    formatter_class=DefaultsHelp)
+    parser.add_argument("run_dir", help="run directory (config.json, a policy)")
     parser.add_argument("--episodes", type=positive_int, default=1, help="episodes, rendered back to back")
     parser.add_argument("--out", default=None,
                         help="output path stem (.mp4/.gif: only that format) [RUN_DIR/videos/<policy>-<chunk>]")
@@ -283,7 +308,7 @@ def main(argv=None) -> int:
     parser.add_argument("--height", type=positive_int, default=480, help="frame height in pixels")
     parser.add_argument("--stride", type=positive_int, default=None, help="render every N-th step [~30 fps]")
     parser.add_argument("--gif-downsample", type=positive_int, default=2, help="GIF size divisor (file size)")
-    parser.add_argument("--seed", type=int, default=0, help="initial-state noise of the episodes")
+    parser.add_argument("--seed", type=seed, default=0, help="initial-state noise of the episodes")
     add_runtime_flags(parser)
     args = parser.parse_args(argv)
     prepare_runtime(args)

@@ -93,7 +93,7 @@ def plan(config: Config, grid: dict[str, list[float]], seeds: list[int]) -> list
         try:
             validate(m.config)
         except ConfigError as err:
-            raise SweepError(f"{m.label}: {err}") from None
+            raise SweepError(f"{m.label}: {err}" if m.swept else str(err)) from None  # a grid point, if any
     return members
 
 

@@ -98,7 +98,13 @@ def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch, cap
     (["--overrides", "{bad"], "not JSON"), (["--overrides", "[1]"], "a JSON object"),
     (["--overrides", '{"bogus": 1}'], "no Config field bogus"), (["--evals", "0"], "must be a positive integer"),
     (["--seconds", "nan"], "must be positive"),
-    (["--out", os.path.join(os.path.abspath(__file__), "sac.json")], "test_bench_sac.py is a file, so"),
+    (["--overrides", '{"batch_size": "abc"}'], 'batch_size takes an integer, got "abc"'),
+    (["--overrides", '{"batch_size": 1.5}'], "batch_size takes an integer, got 1.5"),
+    (["--overrides", '{"quantum": 1}'], "quantum takes true or false, got 1"),
+    (["--overrides", '{"gamma": "0.99"}'], 'gamma takes a number, got "0.99"'),
+    (["--overrides", '{"hidden": [32, "a"]}'], 'hidden takes a list of integers, got [32, "a"]'),
+    (["--kinds", "foo"], "--kinds applies to profile and eval modes only"),
+    (["--out", os.path.join(os.path.abspath(__file__), "sac.json")], "test_bench_sac.py is a file"),
 ])
 def test_bad_arguments_are_one_line_before_anything_trains(flags, message, capsys, monkeypatch):
     monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
@@ -106,6 +112,30 @@ def test_bad_arguments_are_one_line_before_anything_trains(flags, message, capsy
         bench_sac.main(["quantum", *flags])
     err = capsys.readouterr().err.strip().splitlines()
     assert stop.value.code == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_overrides_of_the_right_types_make_the_clis_config():
+    overrides = bench_sac._overrides('{"hidden": [32, 32], "gamma": 1, "quantum": true, "batch_size": 64}')
+    assert bench_sac.profile_config(False, overrides) == cli_config(
+        "--env", "walker2d", "--hidden", "32,32", "--gamma", "1", "--quantum", "--batch-size", "64")
+
+
+def test_kinds_is_refused_in_brax_mode_which_ignores_it(refusal, monkeypatch):
+    monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr(bench_sac, "train_brax", lambda *a, **k: pytest.fail("trained"))
+    assert "--kinds applies to profile and eval modes only" in refusal(
+        lambda: bench_sac.main(["brax", "--kinds", "classical"]))
+
+
+def test_bench_envs_refuses_an_env_it_cannot_build(refusal, monkeypatch, tmp_path):
+    """config.ENVS holds the point task, which envs.make does not build."""
+    import bench_envs
+
+    monkeypatch.setattr(bench_envs, "prepare", lambda *a, **k: pytest.fail("compiled"))
+    line = refusal(lambda: bench_envs.main(["--quick", "--envs", "point", "--parts", "throughput",
+                                            "--out", str(tmp_path / "e.json")]))
+    assert "--envs takes a comma list of walker2d, humanoid" in line
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_baseline_is_refused_outside_brax_mode(capsys):

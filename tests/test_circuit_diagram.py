@@ -85,3 +85,27 @@ def test_cli_reads_trained_circuit_from_checkpoint(tmp_path, capsys, layout):
 ])
 def test_a_circuit_that_cannot_be_drawn_is_refused(flags, message, refusal):
     assert message in refusal(lambda: cd.main(flags))
+
+
+def test_cli_reads_the_policy_files_of_a_run_without_checkpoints(tmp_path, capsys):
+    """A run copied without checkpoints/ (every committed study member): its best policy by default,
+    policy.msgpack with --policy latest, as qdrl-export reads them; before any, no angles, said so."""
+    from qdrl_jax.checkpoint import save_policy
+
+    (tmp_path / "config.json").write_text(Config(quantum=True, n_layers=2).to_json())
+    assert cd.main(["--run", str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    assert "Values" not in captured.out and "has no policy yet" in captured.err
+    policies = {}
+    for which, chunk, seed in (("latest", 7, 1), ("best", 5, 2)):
+        theta, lam = random_params(5, 2, seed)
+        circuit = {"theta": theta[:2], "theta_final": np.ascontiguousarray(theta[2, :, :2]), "lam": lam}
+        policy = {"actor_params": {"params": {"circuit": circuit, "head": {"kernel": np.zeros((5, 4), np.float32)}}},
+                  "obs_stats": {}}
+        save_policy(str(tmp_path), policy, env_steps=chunk * 1000, chunk=chunk, which=which)
+        policies[which] = theta
+    for flags, which, chunk in (([], "best", 5), (["--policy", "latest"], "latest", 7)):
+        assert cd.main(["--run", str(tmp_path), *flags]) == 0
+        out = capsys.readouterr().out
+        assert f"the run's {which} policy, chunk {chunk}" in out
+        assert f"{policies[which][1, 3, 2]:+.3f}" in out and f"{policies[which][2, 4, 1]:+.3f}" in out

@@ -4,9 +4,11 @@ nothing written (no results directory made, no report or JSON replaced)."""
 from __future__ import annotations
 
 import os
+import shlex
 
 import pytest
 
+from qdrl_jax import sweep_cli
 from qdrl_jax.config import Config
 from qdrl_jax.train import with_env_defaults
 
@@ -27,14 +29,72 @@ RESULTS = os.path.join(ROOT, "experiments", "results")
     (["--seeds", "0"], "must be a positive integer"),
     (["--steps", "-5"], "must be a positive integer"),
     (["--eval-every", "-1"], "must be 0 or more"),
+    (["--name", "no-such-study", "--", "--bogus-flag", "1"], "unrecognized arguments: --bogus-flag 1"),
+    (["--name", "no-such-study", "--", "--seeds", "-3"], "--seeds -3"),
 ])
 def test_paper_scripts_refuse_before_making_a_directory(argv, message, refusal, monkeypatch):
     monkeypatch.chdir(ROOT)  # run_paper works from the repository root
     monkeypatch.syspath_prepend(experiment_scripts.EXPERIMENTS)  # paper_walker2d imports report from there
     before = sorted(os.listdir(RESULTS))
     paper = experiment_scripts.load("paper_walker2d")
+    monkeypatch.setattr(sweep_cli, "main", lambda argv: pytest.fail("a sweep ran"))
     assert message in refusal(lambda: paper.run_paper("walker2d", argv))
     assert sorted(os.listdir(RESULTS)) == before
+
+
+def test_a_later_methods_bad_flags_stop_the_study_before_any_sweep(refusal, monkeypatch):
+    """quantum would train for hours before quantum-critic's sweep refused --shots."""
+    monkeypatch.chdir(ROOT)
+    monkeypatch.syspath_prepend(experiment_scripts.EXPERIMENTS)
+    monkeypatch.setattr(sweep_cli, "main", lambda argv: pytest.fail("a sweep ran"))
+    before = sorted(os.listdir(RESULTS))
+    design = experiment_scripts.load("walker2d_design")
+    paper = experiment_scripts.load("paper_walker2d")
+    argv = ["--name", "no-such-study", "--methods", "quantum,quantum-critic", "--", "--shots", "100"]
+    line = refusal(lambda: paper.run_paper("walker2d", argv, methods=design.ROWS))
+    assert ": error: quantum-critic: " in line and "--shots" in line, line
+    assert sorted(os.listdir(RESULTS)) == before
+
+
+def _study_in(tmp_path, monkeypatch):
+    """paper_walker2d with its results under tmp_path, not the repository's."""
+    monkeypatch.chdir(ROOT)  # run_paper's chdir is undone after the test
+    monkeypatch.syspath_prepend(experiment_scripts.EXPERIMENTS)
+    paper = experiment_scripts.load("paper_walker2d")
+    monkeypatch.setattr(paper, "ROOT", str(tmp_path))
+    (tmp_path / "experiments" / "results").mkdir(parents=True)
+    return paper, tmp_path / "experiments" / "results"
+
+
+def test_report_only_refuses_sweep_flags_it_would_ignore(tmp_path, monkeypatch, refusal):
+    paper, results = _study_in(tmp_path, monkeypatch)  # not the committed study: a regression rewrites its report
+    (results / "s" / "raw").mkdir(parents=True)
+    line = refusal(lambda: paper.run_paper("walker2d", ["--report-only", "--name", "s", "--", "--shots", "1"]))
+    assert "drop the sweep flags after -- (--shots 1)" in line
+    assert list((results / "s").iterdir()) == [results / "s" / "raw"]
+
+
+def test_a_sweep_refused_when_it_starts_leaves_no_empty_directory(tmp_path, monkeypatch):
+    paper, results = _study_in(tmp_path, monkeypatch)
+    monkeypatch.setattr(sweep_cli, "main", lambda argv: 2)  # e.g. --devices more than jax sees
+    assert paper.run_paper("walker2d", ["--name", "s", "--steps", "10", "--seeds", "1"]) == 2
+    assert list(results.iterdir()) == []
+
+
+def test_commands_txt_keeps_each_finished_sweep_when_a_later_one_fails(tmp_path, monkeypatch):
+    paper, results = _study_in(tmp_path, monkeypatch)
+    ran = []
+
+    def sweep(argv):
+        ran.append(argv)
+        os.makedirs(argv[argv.index("--out") + 1])
+        return 0 if len(ran) == 1 else 130  # the second is interrupted
+
+    monkeypatch.setattr(sweep_cli, "main", sweep)
+    assert paper.run_paper("walker2d", ["--name", "s", "--steps", "10", "--seeds", "1"]) == 130
+    lines = (results / "s" / "commands.txt").read_text().splitlines()
+    assert lines == ["python experiments/paper_walker2d.py --name s --steps 10 --seeds 1",
+                     "python -m qdrl_jax.sweep " + shlex.join(ran[0])]
 
 
 def test_report_refuses_what_it_cannot_build(tmp_path, refusal):

@@ -117,3 +117,24 @@ def test_a_run_saved_with_the_final_rz_angles_exports_from_its_policy_file(tmp_p
     np.testing.assert_allclose(json.loads(open(json_path).read())["action"], want, atol=1e-5)
     angles = [ln.split("(")[1].split(")")[0] for ln in open(qasm_path).read().splitlines() if ln.startswith("r")]
     assert angles and all("." in a and "e" not in a for a in angles)  # OpenQASM 2's reals: a decimal point
+
+
+def test_out_replaces_its_own_files_only(tmp_path, refusal, capsys):
+    """--out may rewrite an earlier export's .qasm and .json, never a file it did not write, and a
+    refused --out makes no directory."""
+    quantum_run(tmp_path / "run")
+    run, stem = str(tmp_path / "run"), tmp_path / "out" / "c"
+    assert export.main([run, "--out", str(stem) + ".qasm"]) == 0
+    first = (tmp_path / "out" / "c.json").read_text()
+    assert export.main([run, "--out", str(stem), "--obs", "1,2,3,4"]) == 0  # its own: replaced
+    assert (tmp_path / "out" / "c.json").read_text() != first
+    capsys.readouterr()
+    (tmp_path / "out" / "mine.json").write_text('{"my": "notes"}')
+    assert "mine.json exists and this tool did not write it" in refusal(
+        lambda: export.main([run, "--out", str(tmp_path / "out" / "mine.qasm")]))
+    assert (tmp_path / "out" / "mine.json").read_text() == '{"my": "notes"}'
+    assert "is a directory; give a path stem in it" in refusal(lambda: export.main([run, "--out", str(tmp_path / "out")]))
+    assert "must lie in [0, 2^32)" in refusal(lambda: export.main([run, "--seed", str(2**32)]))
+    (tmp_path / "run" / "policy_best.msgpack").unlink()
+    assert "no policy.msgpack" in refusal(lambda: export.main([run, "--out", str(tmp_path / "new" / "c")]))
+    assert not (tmp_path / "new").exists()

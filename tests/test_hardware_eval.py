@@ -58,3 +58,30 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, overrides, mes
     err = capsys.readouterr().err.strip()
     assert ": error: " in err and message in err and "\n" not in err
     assert not (tmp_path / "run" / "hardware_eval.json").exists()
+
+
+@pytest.mark.parametrize("value", ["99999999999999999999", "4294967296", "-1"])
+def test_a_seed_outside_what_a_run_takes_is_refused(tmp_path, refusal, value):
+    write_run(tmp_path / "run")
+    script = experiment_scripts.load("hardware_eval")
+    assert "argument --seed: must" in refusal(lambda: script.main([str(tmp_path / "run"), "--seed", value]))
+    assert not (tmp_path / "run" / "hardware_eval.json").exists()
+
+
+def test_a_refused_run_leaves_no_out_directory_and_a_written_one_makes_it(tmp_path, refusal):
+    write_run(tmp_path / "run")
+    (tmp_path / "file").write_text("x")
+    os.remove(tmp_path / "run" / "policy_best.msgpack")  # nothing to evaluate
+    script = experiment_scripts.load("hardware_eval")
+    line = refusal(lambda: script.main([str(tmp_path / "run"), "--out", str(tmp_path / "new" / "dir")]))
+    assert "no checkpoint under checkpoints/ and no policy.msgpack" in line
+    write_run(tmp_path / "good")
+    line = refusal(lambda: script.main([str(tmp_path / "good"), "--out", str(tmp_path / "file" / "dir")]))
+    assert f"{tmp_path / 'file'} is a file, not a directory" in line
+    line = refusal(lambda: script.main([str(tmp_path / "good"), "--out", str(tmp_path / "file")]))
+    assert f"--out {tmp_path / 'file'}: {tmp_path / 'file'} is a file, not a directory" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "good", "run"]
+    # Made only when its files are written.
+    args = ["--shots", "0", "--depolarizing", "0", "--episodes", "1", "--out", str(tmp_path / "new" / "dir")]
+    assert script.main([str(tmp_path / "good"), *args]) == 0
+    assert sorted(os.listdir(tmp_path / "new" / "dir")) == ["hardware_eval.json", "hardware_eval.png"]

@@ -107,3 +107,16 @@ def test_render_from_the_policy_file_alone_matches_the_checkpoint(run_dir, tmp_p
     (bare / POLICY_FILE).unlink()
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         render.render_run(str(bare), log=lambda *_: None, **kwargs)
+
+
+def test_a_frame_or_out_it_cannot_write_is_refused_before_the_rollout(run_dir, tmp_path, refusal, monkeypatch):
+    """Refused before minutes of simulating, making no directory: a frame larger than the OpenGL
+    allows (not blamed on a missing library), an --out over a file this tool did not write."""
+    monkeypatch.setattr(render, "rollout", lambda *a, **k: pytest.fail("simulated before refusing"))
+    out = str(tmp_path / "new" / "x")
+    assert "larger than this OpenGL allows" in refusal(lambda: render.main([run_dir, "--width", "100000", "--out", out]))
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "mine.json").write_text("{}")
+    assert "mine.json exists and this tool did not write it" in refusal(
+        lambda: render.main([run_dir, "--out", str(tmp_path / "mine.gif")]))
+    assert "must lie in [0, 2^32)" in refusal(lambda: render.main([run_dir, "--seed", str(2**32)]))

@@ -296,6 +296,39 @@ def test_time_to_target_counts_each_seeds_first_evaluation_at_or_above_it(tmp_pa
     assert "Time to a deterministic evaluation" not in (results / "REPORT.md").read_text()
 
 
+def test_a_killed_runs_cut_off_last_episode_row_is_left_out(tmp_path):
+    run_dir = tmp_path / "results" / "run"
+    write_run(run_dir, False, 0, np.random.default_rng(5))
+    lines = (run_dir / "episodes.csv").read_text().splitlines()
+    (run_dir / "episodes.csv").write_text("\n".join(lines[:-1] + [lines[-1][:lines[-1].index(",") + 2]]))
+    report = experiment_scripts.load("report")
+    episodes = report.load_run(str(run_dir))["episodes"]
+    want = [float(line.split(",")[2]) for line in lines[1:-1]]
+    assert episodes["return"].tolist() == want and all(v.size == len(want) for v in episodes.values())
+    assert report.main([str(tmp_path / "results"), "--window", "5"]) == 0
+
+
+@pytest.mark.parametrize("name,text,message", [
+    ("config.json", "[1]", "config.json is not a qdrl-jax config (not a JSON object)"),
+    ("config.json", "{", "config.json is not JSON"),
+    ("config.json", '{"env": "nosuch"}', "config.json is not a qdrl-jax config ('nosuch')"),
+    ("episodes.csv", "episode,env_steps,return,length,forward_velocity\n0,10,1.5,10,0.1\n1,20\n2,30,1.0,10,0.1\n",
+     "episodes.csv: line 3 is not an episode row"),
+    ("episodes.csv", "episode,env_steps,return,length\n0,10,1.5,10\n", "episodes.csv: no forward_velocity column"),
+    ("gymnasium_eval.json", '{"gymnasium_return_mean": ', "gymnasium_eval.json is not JSON"),
+])
+def test_damaged_logs_are_refused_in_one_line_naming_the_file(tmp_path, refusal, name, text, message):
+    run_dir = tmp_path / "results" / "run"
+    write_run(run_dir, True, 0, np.random.default_rng(6))
+    (run_dir / name).write_text(text)
+    files = sorted(run_dir.iterdir())
+    report = experiment_scripts.load("report")
+    line = refusal(lambda: report.main([str(tmp_path / "results"), "--out", str(tmp_path / "report")]))
+    assert f"{run_dir}/{message}" in line, line
+    assert sorted(tmp_path.iterdir()) == [tmp_path / "results"] and sorted(run_dir.iterdir()) == files
+    assert (run_dir / name).read_text() == text
+
+
 def test_the_committed_study_report_regenerates_from_its_committed_files(tmp_path, monkeypatch):
     """experiments/results/walker2d-1m keeps what `paper_walker2d.py --report-only` reads: its
     REPORT.md and report.json come back the same from a copy without checkpoints or logs."""
