@@ -12,6 +12,7 @@ whose key is stored loads them without tracing.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 import time
@@ -43,31 +44,36 @@ def enable(off: bool = False) -> str | None:
 
 
 def compile_all(lowered: dict, phases=None) -> dict:
-    """Compile each of `lowered`'s programs (name -> jax Lowered) on its own thread: XLA releases
-    the GIL while it compiles, so the run waits for the slowest program, not for their sum. Each
-    program's seconds go to `phases` (runlog.Phases) as compiling_<name>. A failed compile raises
-    its error here. The threads are daemons: a Ctrl-C need not wait for XLA to finish."""
-    compiled, errors = {}, {}
+    """Compile each of `lowered`'s programs (name -> jax Lowered) on its own thread (side_by_side),
+    each program's seconds in `phases` (runlog.Phases) as compiling_<name>."""
+    return side_by_side({name: program.compile for name, program in lowered.items()}, phases, "compiling")
 
-    def one(name, program):
+
+def side_by_side(work: dict, phases=None, label: str = "compiling") -> dict:
+    """name -> the result of each of `work`'s calls (name -> a function of no argument), each on
+    its own thread: XLA releases the GIL while it compiles or loads a program, so the run waits
+    for the slowest, not for their sum. Each call's seconds go to `phases` as "<label> <name>". A
+    failed call raises its error here. The threads are daemons: a Ctrl-C need not wait for XLA."""
+    results, errors = {}, {}
+
+    def one(name, call):
         t0 = time.perf_counter()
         try:
-            compiled[name] = program.compile()
+            results[name] = call()
         except BaseException as err:  # noqa: BLE001 - re-raised on the calling thread
             errors[name] = err
         if phases is not None:
-            phases.seconds[f"compiling {name}"] = time.perf_counter() - t0
+            phases.seconds[f"{label} {name}"] = time.perf_counter() - t0
 
-    threads = [threading.Thread(target=one, args=item, daemon=True, name=f"compile {item[0]}")
-               for item in lowered.items()]
+    threads = [threading.Thread(target=one, args=item, daemon=True, name=f"{label} {item[0]}") for item in work.items()]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
-    for name in lowered:
+    for name in work:
         if name in errors:
             raise errors[name]
-    return {name: compiled[name] for name in lowered}
+    return {name: results[name] for name in work}
 
 
 # Whole compiled programs, kept beside jax's entries so that a run whose programs are already
@@ -164,7 +170,7 @@ class CacheHits:
 
     def _on_event(self, event: str, **_):
         if event == "/jax/compilation_cache/cache_hits":
-            self.names.add(threading.current_thread().name.removeprefix("compile "))
+            self.names.add(threading.current_thread().name.removeprefix("compiling "))  # side_by_side's names
 
     def __exit__(self, *exc):
         jax.monitoring.unregister_event_listener(self._on_event)
@@ -198,24 +204,40 @@ def has_programs(key: str, names) -> bool:
 
 def load_programs(key: str, names):
     """(name -> compiled program, extra) as save_programs stored them, or None where they cannot
-    be loaded; a file that cannot is deleted, so that the run's fresh compile may store it anew."""
+    be loaded; a file that cannot is deleted, so that the run's fresh compile may store it anew.
+    The programs load side by side, as they compile."""
     import pickle
 
-    from jax.experimental import serialize_executable
-
     _prepare_kernels()
-    compiled, extra = {}, None
+    stored, extra = {}, None
     for name in names:
         path = _programs_path(key, name)
         try:
             with open(path, "rb") as f:
-                stored = pickle.loads(zlib.decompress(f.read()))
-            compiled[name] = serialize_executable.deserialize_and_load(*stored["program"])
-            extra = stored["extra"]
-        except Exception:  # noqa: BLE001 - truncated, or from software that cannot load it
+                stored[name] = pickle.loads(zlib.decompress(f.read()))
+            extra = stored[name]["extra"]
+        except Exception:  # noqa: BLE001 - truncated, or not a pickle
             _discard(path)
             return None
-    return compiled, extra
+    loads = {name: functools.partial(_load, key, name, s["program"]) for name, s in stored.items()}
+    try:
+        return side_by_side(loads, label="loading"), extra
+    except _Unloadable:
+        return None
+
+
+class _Unloadable(Exception):
+    """A stored program that this software cannot load (its file is deleted)."""
+
+
+def _load(key: str, name: str, program):
+    from jax.experimental import serialize_executable
+
+    try:
+        return serialize_executable.deserialize_and_load(*program)
+    except Exception:  # noqa: BLE001 - from software that cannot load it
+        _discard(_programs_path(key, name))
+        raise _Unloadable(name) from None
 
 
 def save_programs(key: str, compiled: dict, extra=None) -> list[str]:

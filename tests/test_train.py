@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pickle
 import shutil
+import zlib
 from typing import Any
 
 import jax
@@ -351,6 +353,30 @@ def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_p
             f.write(b"not a program")
         assert compile_cache.has_programs("b", ["chunk"]) and not compile_cache.has_programs("b", ["chunk", "init"])
         assert compile_cache.load_programs("b", ["chunk"]) is None and not os.path.exists(path)
+        # One that unpickles but does not load (as from other software) is dropped alike.
+        assert compile_cache.save_programs("d", {"chunk": program, "init": program}) == ["chunk", "init"]
+        path = compile_cache._programs_path("d", "init")
+        with open(path, "wb") as f:
+            f.write(zlib.compress(pickle.dumps({"program": (b"not a program", None, None), "extra": None})))
+        assert compile_cache.load_programs("d", ["chunk", "init"]) is None and not os.path.exists(path)
     finally:
         jax.config.update("jax_enable_compilation_cache", before[0])
         jax.config.update("jax_compilation_cache_dir", before[1])
+
+
+def test_programs_compile_and_load_side_by_side():
+    """compile_cache.side_by_side runs its calls at once (each waits here for all of them), keeps
+    their order and seconds, and raises a failed call's error on the calling thread."""
+    import threading
+
+    from qdrl_jax import compile_cache
+    from qdrl_jax.runlog import Phases
+
+    barrier = threading.Barrier(3, timeout=30)  # broken, and so raising, were they run one by one
+    phases = Phases()
+    results = compile_cache.side_by_side({name: (lambda n=name: (barrier.wait(), n)[1]) for name in "abc"},
+                                         phases, "loading")
+    assert list(results.items()) == [("a", "a"), ("b", "b"), ("c", "c")]
+    assert {"loading a", "loading b", "loading c"} <= set(phases.seconds)
+    with pytest.raises(ZeroDivisionError):
+        compile_cache.side_by_side({"ok": lambda: 1, "bad": lambda: 1 / 0})
