@@ -504,6 +504,8 @@ def _spread(values: np.ndarray) -> str:
     """'median [min, max]', where inf is a seed that never reached the target (NaN: no wall_s logged)."""
     def show(x):
         return f"{x:,.0f}" if math.isfinite(x) else "not reached" if x == math.inf else "n/a"
+    if values.min() == math.inf:  # no seed reached it: one "not reached", not three
+        return show(math.inf)
     return f"{show(np.median(values))} [{show(values.min())}, {show(values.max())}]"
 
 

@@ -292,6 +292,8 @@ def test_time_to_target_counts_each_seeds_first_evaluation_at_or_above_it(tmp_pa
     data = json.loads((results / "report.json").read_text())
     assert data["quantum"]["time_to_target"] == {"target": 300.0, "env_steps": [None, 4000, None],
                                                  "wall_s": [None, 40.0, None]}
+    assert report.main([str(results), "--window", "5", "--target-return", "1000"]) == 0  # no seed reaches it
+    assert "| quantum | 0 of 3 | not reached | not reached | 0: —, 1: —, 2: — |" in (results / "REPORT.md").read_text()
     assert report.main([str(results), "--window", "5"]) == 0  # without it: no such table
     assert "Time to a deterministic evaluation" not in (results / "REPORT.md").read_text()
 
