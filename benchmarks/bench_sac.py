@@ -396,7 +396,9 @@ def _overrides(text: str) -> dict:
         ok, what = _JSON_TYPES[next(t for t in _JSON_TYPES if isinstance(default, t))]
         if not ok(v):
             raise argparse.ArgumentTypeError(f"{name} takes {what}, got {json.dumps(v)}")
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in value.items()}
+    # As the CLI's flags parse them: a float field's integer as a float, a list as a tuple.
+    return {k: tuple(v) if isinstance(v, list) else float(v) if isinstance(field_default(fields[k]), float) else v
+            for k, v in value.items()}
 
 
 def _integer(v) -> bool:

@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from qdrl_jax.checkpoint import BEST_POLICY_FILE, POLICY_FILE, has_policy  # noqa: E402
+from qdrl_jax.checkpoint import missing_policy  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.flags import Parser, UsageError, add_policy_flag, count, positive_int, refuse, seed  # noqa: E402
 from qdrl_jax.runlog import read_jsonl  # noqa: E402
@@ -40,10 +40,8 @@ def check_run(run_dir: str, which: str = "best") -> Config:
     config = load_config(run_dir)
     if config.env != "walker2d":
         raise UsageError(f"{run_dir}: env {config.env!r}; Gymnasium evaluation is for walker2d runs only")
-    if not has_policy(run_dir, which):
-        files = (POLICY_FILE, BEST_POLICY_FILE) if which == "best" else (POLICY_FILE,)
-        raise UsageError(f"{run_dir}: no checkpoint under checkpoints/ and no {' or '.join(files)}: "
-                         "nothing to evaluate")
+    if (missing := missing_policy(run_dir, which)) is not None:
+        raise UsageError(f"{missing}: nothing to evaluate")
     logged_evals(run_dir)
     return config
 

@@ -59,7 +59,7 @@ def check_args(args, methods: dict) -> list[str]:
     return chosen
 
 
-def check_sweeps(env: str, chosen: list[str], methods: dict, args, extra: list[str], rel: str) -> dict:
+def check_sweeps(env: str, chosen: list[str], methods: dict, args, extra: list[str], rel: str, prog: str) -> dict:
     """{method: its sweep's argv}, each parsed and its grid validated as the sweep does before it
     compiles, so that flags one method refuses stop the study before any method trains."""
     from qdrl_jax import sweep_cli
@@ -69,7 +69,8 @@ def check_sweeps(env: str, chosen: list[str], methods: dict, args, extra: list[s
     for method in chosen:
         argvs[method] = sweep_argv(env, methods[method], args, extra, os.path.join(rel, "raw", method))
         try:
-            config, grid, seeds, _ = sweep_cli.parse_args(argvs[method])  # argparse's errors exit 2 in one line
+            # argparse's errors exit 2 in one line, naming the script and the method
+            config, grid, seeds, _ = sweep_cli.parse_args(argvs[method], prog=f"{prog} ({method}'s sweep)")
             plan(config, grid, seeds)
         except SweepError as err:
             raise UsageError(f"{method}: {err}") from None
@@ -121,7 +122,7 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
         chosen = check_args(args, methods)
         if args.report_only and extra:
             raise UsageError(f"--report-only trains nothing: drop the sweep flags after -- ({shlex.join(extra)})")
-        sweeps = {} if args.report_only else check_sweeps(env, chosen, methods, args, extra, rel)
+        sweeps = {} if args.report_only else check_sweeps(env, chosen, methods, args, extra, rel, parser.prog)
     except UsageError as err:
         return refuse(parser.prog, err)
     os.makedirs(rel, exist_ok=True)

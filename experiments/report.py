@@ -38,7 +38,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from qdrl_jax import stats  # noqa: E402
 from qdrl_jax.flags import Parser, UsageError, finite_float, positive_int, refuse  # noqa: E402
-from qdrl_jax.runlog import json_safe, read_jsonl  # noqa: E402
+from qdrl_jax.runlog import json_safe, read_episode_lines, read_jsonl  # noqa: E402
 
 FIGURES = {
     "return_per_episode.png": "Return per training episode",
@@ -95,29 +95,23 @@ def load_run(run_dir: str) -> dict:
 
 
 def read_episodes(path: str) -> dict[str, np.ndarray]:
-    """episodes.csv's columns (empty where there is none). Every row is written with its newline,
-    so a last line without one is a row a kill cut short: it is left out (as read_jsonl leaves
-    out a cut-off last line)."""
+    """episodes.csv's columns (empty where there is none), a killed run's cut-off last row left
+    out (runlog.read_episode_lines); any other damage refused, naming the file."""
     columns = {"return": [], "env_steps": [], "length": [], "forward_velocity": []}
-    if os.path.exists(path):
+    try:
+        lines = read_episode_lines(path)
+    except (OSError, ValueError) as err:  # ValueError: not text
+        raise UsageError(f"{path}: cannot be read ({err})") from None
+    reader = csv.DictReader(lines)
+    if lines and (missing := [k for k in columns if k not in reader.fieldnames]):
+        raise UsageError(f"{path}: no {missing[0]} column in its header")
+    for rec in reader:
         try:
-            with open(path, newline="") as f:
-                text = f.read()
-        except (OSError, ValueError) as err:  # ValueError: not text
-            raise UsageError(f"{path}: cannot be read ({err})") from None
-        lines = text.splitlines()
-        if text and not text.endswith("\n"):
-            lines.pop()
-        reader = csv.DictReader(lines)
-        if lines and (missing := [k for k in columns if k not in reader.fieldnames]):
-            raise UsageError(f"{path}: no {missing[0]} column in its header")
-        for rec in reader:
-            try:
-                values = {k: float(rec[k]) for k in columns}
-            except (TypeError, ValueError):  # TypeError: a field missing (None)
-                raise UsageError(f"{path}: line {reader.line_num} is not an episode row") from None
-            for k, v in values.items():
-                columns[k].append(v)
+            values = {k: float(rec[k]) for k in columns}
+        except (TypeError, ValueError):  # TypeError: a field missing (None)
+            raise UsageError(f"{path}: line {reader.line_num} is not an episode row") from None
+        for k, v in values.items():
+            columns[k].append(v)
     return {k: np.asarray(v, dtype=np.float64) for k, v in columns.items()}
 
 
@@ -602,14 +596,22 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
     groups = group_runs(runs)
     if baseline is not None and baseline not in groups:
         raise UsageError(f"--baseline {baseline!r} is none of the groups: {', '.join(groups)}")
+    # Everything read (the sweeps' summary.json and sweep.json too) before anything is written: a
+    # damaged file is refused with no figure or directory left behind.
+    table, data = build_tables(groups, baseline, target)
+    commands = commands_text(paths, out_dir, argv)
+    rel = lambda p: os.path.relpath(p, out_dir)  # noqa: E731
+    # One <method>.gif per method, its best member whichever grid point that is (the caption names
+    # the run), so under the method's name, not under each of its configs' labels.
+    methods = dict.fromkeys(label.split(" ")[0] for label in groups)
+    gifs = [(m, path, gif_caption(path, out_dir)) for m in methods
+            if os.path.exists(path := os.path.join(out_dir, f"{m}.gif"))]
     try:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as err:
         raise UsageError(f"--out {out_dir}: cannot make it ({err.strerror or err})") from None
     figures = plot_all(groups, out_dir, window)
-    table, data = build_tables(groups, baseline, target)
     env = runs[0]["config"].get("env", "?")
-    rel = lambda p: os.path.relpath(p, out_dir)  # noqa: E731
     lines = [f"# {title or 'Classical vs quantum SAC'} on {env}", "",
              "Regenerated from the run logs by `experiments/report.py`. Training-episode metrics (the paper's: "
              "stochastic policy while training) are per seed, then mean and IQM across seeds with 95% "
@@ -622,19 +624,15 @@ def write_report(paths, out_dir: str, window: int, argv, title: str | None = Non
              "program's total is that times the number of members, listed below the tables). Bands in "
              "the figures are 95% bootstrap intervals of the mean across seeds. Parameter counts are "
              "exact (`qdrl_jax.networks.count_params`).", "",
-             *notes(out_dir), "## Commands", "", "```", *commands_text(paths, out_dir, argv), "```", "",
+             *notes(out_dir), "## Commands", "", "```", *commands, "```", "",
              "## Results", "", *table, ""]
     lines += ["## Figures", ""]
     for name in figures:
         lines += [f"### {FIGURES[name]}", "", f"![{FIGURES[name]}]({name})", ""]
-    # One <method>.gif per method, its best member whichever grid point that is (the caption names
-    # the run), so under the method's name, not under each of its configs' labels.
-    methods = dict.fromkeys(label.split(" ")[0] for label in groups)
-    gifs = [(m, path) for m in methods if os.path.exists(path := os.path.join(out_dir, f"{m}.gif"))]
     if gifs:
         lines += ["## Policies", ""]
-        for method, path in gifs:
-            lines += [f"**{method}**" + gif_caption(path, out_dir), "", f"![{method}]({rel(path)})", ""]
+        for method, path, caption in gifs:
+            lines += [f"**{method}**" + caption, "", f"![{method}]({rel(path)})", ""]
     lines += ["## Runs", "", *[f"- {label}: " + ", ".join(f"`{r['name']}`" for r in rs) for label, rs in groups.items()], ""]
     with open(os.path.join(out_dir, "REPORT.md"), "w") as f:
         f.write("\n".join(lines))
@@ -654,8 +652,13 @@ def notes(out_dir: str) -> list[str]:
 
 def gif_caption(gif_path: str, out_dir: str) -> str:
     """Which run the GIF shows and what its rendered episode scored, from the .json that
-    `qdrl_jax.render` writes beside it (absent for GIFs made by other means)."""
-    info = _read_json(os.path.splitext(gif_path)[0] + ".json")
+    `qdrl_jax.render` writes beside it (absent, or another file, for GIFs made by other means)."""
+    try:
+        info = _read_json(os.path.splitext(gif_path)[0] + ".json")
+    except UsageError:
+        return ""
+    if not isinstance(info, dict):
+        return ""
     if not info or not info.get("episodes"):
         return ""
     ep = info["episodes"][0]

@@ -223,13 +223,11 @@ def _actor_fits(manager, step: int, sac_like) -> bool:
 def policy_info(run_dir: str, which: str = "latest") -> dict | None:
     """{"env_steps", "chunk", "eval_return"} of a policy file, None where there is none. Files
     written before eval_return was stored give NaN."""
-    import flax.serialization
-
     path = os.path.join(run_dir, POLICY_FILES[which])
-    if not os.path.exists(path):
-        return None
-    with open(path, "rb") as f:
-        stored = flax.serialization.msgpack_restore(f.read())
+    return _file_info(read_policy_file(path)) if os.path.exists(path) else None
+
+
+def _file_info(stored: dict) -> dict:
     return {"env_steps": int(stored["env_steps"]), "chunk": int(stored["chunk"]),
             "eval_return": float(stored.get("eval_return", np.nan))}
 
@@ -257,20 +255,32 @@ def load_policy(run_dir: str, sac_like, which: str = "latest") -> tuple:
     like = {"actor_params": sac_like.actor_params, "obs_stats": sac_like.obs_stats}
     stored["policy"]["actor_params"] = upgrade_circuit_params(stored["policy"]["actor_params"])
     policy = flax.serialization.from_state_dict(like, stored["policy"])
-    info = {"env_steps": int(stored["env_steps"]), "chunk": int(stored["chunk"]),
-            "eval_return": float(stored.get("eval_return", np.nan))}
+    info = _file_info(stored)
     if sac_like.ema_actor_params is not None:  # the file's actor is the one evaluation runs
         policy["ema_actor_params"] = policy["actor_params"]
     return sac_like.replace(**policy), info
 
 
-def has_policy(run_dir: str, which: str = "best") -> bool:
-    """Whether restore_sac(run_dir, ..., which) finds a policy, by the files alone (nothing restored):
-    a checkpoint or policy.msgpack, or for "best" also policy_best.msgpack."""
-    checkpoints = os.path.join(run_dir, "checkpoints")
+def missing_policy(run_dir: str, which: str = "best") -> str | None:
+    """Why restore_sac(run_dir, ..., which) would find no policy to restore, or None where it finds
+    one: by its files and its checkpoints' steps, nothing restored (a sweep's members checked all
+    before the first is evaluated, say)."""
     files = (POLICY_FILE, BEST_POLICY_FILE) if which == "best" else (POLICY_FILE,)
-    return any(os.path.exists(os.path.join(run_dir, f)) for f in files) or (
-        os.path.isdir(checkpoints) and bool(os.listdir(checkpoints)))
+    if any(os.path.exists(os.path.join(run_dir, f)) for f in files):
+        return None
+    directory = os.path.abspath(os.path.join(run_dir, "checkpoints"))
+    if os.path.isdir(directory):
+        manager = fields_manager(directory)
+        try:
+            if manager.latest_step() is not None:
+                return None
+        finally:
+            manager.close()
+    return _no_policy(run_dir)
+
+
+def _no_policy(run_dir: str) -> str:
+    return f"{run_dir}: no checkpoint under checkpoints/ and no {POLICY_FILE}"
 
 
 def restore_sac(run_dir: str, sac_like, which: str = "best", log=None) -> tuple:
@@ -316,7 +326,7 @@ def _restore_latest(run_dir: str, sac_like, log) -> tuple:
         if stale:
             raise ValueError(f"{run_dir}: checkpoint {step} holds an actor of another layout than this version's, "
                              f"and there is no {POLICY_FILE}")
-        raise FileNotFoundError(f"{run_dir}: no checkpoint under checkpoints/ and no {POLICY_FILE}")
+        raise FileNotFoundError(_no_policy(run_dir))
     # An explicit device: the saved sharding names the training machine's (e.g. a GPU's).
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),

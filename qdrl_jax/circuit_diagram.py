@@ -252,7 +252,7 @@ def _run_params(run_dir: str, which: str = "best"):
     found = _policy_file_circuit(os.path.join(run_dir, POLICY_FILES["best"])) if which == "best" else None
     found = found or _checkpoint_circuit(os.path.join(run_dir, "checkpoints")) \
         or _policy_file_circuit(os.path.join(run_dir, POLICY_FILES["latest"]))
-    if found is not None:
+    if found is not None and found[0] is not None:  # a file without a circuit draws none
         params, chunk, kind = found
         L, n = params["lam"].shape
         return n, L, config.entangler, config.readout, params, f"the run's {kind} policy, chunk {chunk}"
@@ -315,14 +315,17 @@ def main(argv=None) -> int:
     parser.add_argument("--readout", choices=READOUTS, default=None, help="(default: z)")
     parser.add_argument("--run", default=None, help="run directory: draw its circuit and trained angles")
     add_policy_flag(parser)
+    parser.set_defaults(policy=None)  # best, with --run; without it, refused
     args = parser.parse_args(argv)
     given = [name for name in drawn if getattr(args, name) is not None]
+    if args.policy and not args.run:
+        return refuse(parser.prog, "--policy picks a run's policy: give --run too")
     if args.run:
         if given:
             return refuse(parser.prog, f"--run draws the run's own circuit; drop "
                                        + ", ".join("--" + n.replace("_", "-") for n in given))
         try:
-            n, L, entangler, readout, params, whose = _run_params(args.run, args.policy)
+            n, L, entangler, readout, params, whose = _run_params(args.run, args.policy or "best")
         except (UsageError, FileNotFoundError, ValueError) as err:
             return refuse(parser.prog, err)
         if params is None:

@@ -43,13 +43,16 @@ def enable(off: bool = False) -> str | None:
     return folder
 
 
+COMPILING = "compiling"  # compile_all's label: its threads' names, by which CacheHits tells the programs
+
+
 def compile_all(lowered: dict, phases=None) -> dict:
     """Compile each of `lowered`'s programs (name -> jax Lowered) on its own thread (side_by_side),
-    each program's seconds in `phases` (runlog.Phases) as compiling_<name>."""
-    return side_by_side({name: program.compile for name, program in lowered.items()}, phases, "compiling")
+    each program's seconds in `phases` (runlog.Phases) as "compiling <name>"."""
+    return side_by_side({name: program.compile for name, program in lowered.items()}, phases, COMPILING)
 
 
-def side_by_side(work: dict, phases=None, label: str = "compiling") -> dict:
+def side_by_side(work: dict, phases=None, label: str = COMPILING) -> dict:
     """name -> the result of each of `work`'s calls (name -> a function of no argument), each on
     its own thread: XLA releases the GIL while it compiles or loads a program, so the run waits
     for the slowest, not for their sum. Each call's seconds go to `phases` as "<label> <name>". A
@@ -170,7 +173,7 @@ class CacheHits:
 
     def _on_event(self, event: str, **_):
         if event == "/jax/compilation_cache/cache_hits":
-            self.names.add(threading.current_thread().name.removeprefix("compiling "))  # side_by_side's names
+            self.names.add(threading.current_thread().name.removeprefix(f"{COMPILING} "))
 
     def __exit__(self, *exc):
         jax.monitoring.unregister_event_listener(self._on_event)
@@ -214,12 +217,12 @@ def load_programs(key: str, names):
         path = _programs_path(key, name)
         try:
             with open(path, "rb") as f:
-                stored[name] = pickle.loads(zlib.decompress(f.read()))
-            extra = stored[name]["extra"]
-        except Exception:  # noqa: BLE001 - truncated, or not a pickle
+                record = pickle.loads(zlib.decompress(f.read()))
+            stored[name], extra = record["program"], record["extra"]
+        except Exception:  # noqa: BLE001 - truncated, or not one of ours
             _discard(path)
             return None
-    loads = {name: functools.partial(_load, key, name, s["program"]) for name, s in stored.items()}
+    loads = {name: functools.partial(_load, key, name, program) for name, program in stored.items()}
     try:
         return side_by_side(loads, label="loading"), extra
     except _Unloadable:

@@ -251,10 +251,11 @@ def add_runtime_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def add_policy_flag(parser: argparse.ArgumentParser) -> None:
-    """--policy of the commands that read a trained policy (render, export, eval_gymnasium.py,
-    hardware_eval.py)."""
+    """--policy of the commands that read a trained policy (render, export, circuit_diagram,
+    eval_gymnasium.py, hardware_eval.py), as checkpoint.restore_sac picks it."""
     parser.add_argument("--policy", choices=("best", "latest"), default="best",
-                        help="best: the best-evaluated policy (policy_best.msgpack); latest: the latest checkpoint")
+                        help="best: the best-evaluated policy (policy_best.msgpack); latest: the latest "
+                             "checkpoint, else policy.msgpack")
 
 
 def prepare_runtime(args) -> None:

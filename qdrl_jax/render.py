@@ -236,7 +236,7 @@ def render_run(run_dir: str, episodes: int = 1, out: str | None = None, max_step
     if out:  # before minutes of restoring and simulating
         stem, ext = _stem(out)
         output_stem(stem, (".json",) + ((".mp4", ".gif") if ext == "" else (ext,)),
-                    lambda record: str(record.get("command", "")).startswith("qdrl-render "))
+                    lambda record: {"run", "fps", "frames", "episodes"} <= record.keys())  # a rendering's record
     _, env, sac, sac_state, info = load_run(run_dir, dataclasses.replace(config, episode_length=max_steps), policy, log)
     step, env_steps = info["chunk"], info["env_steps"]
     # Opened before the rollout: a frame size or an OpenGL it cannot have then costs no simulating.

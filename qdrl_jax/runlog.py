@@ -107,12 +107,20 @@ class RunLog:
             self._tb.close()
 
 
-def _read_episodes(path: str) -> list[list[str]]:
+def read_episode_lines(path: str) -> list[str]:
+    """episodes.csv's lines, its header first (none where there is no file). Every row is written
+    with its newline, so a last line without one is a row a kill cut short: it is left out, as
+    read_jsonl leaves out a cut-off last line."""
     if not os.path.exists(path):
         return []
     with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    return rows[1:]
+        text = f.read()
+    lines = text.splitlines()
+    return lines[:-1] if text and not text.endswith("\n") else lines
+
+
+def _read_episodes(path: str) -> list[list[str]]:
+    return list(csv.reader(read_episode_lines(path)))[1:]
 
 
 def _episodes_text(rows) -> str:

@@ -322,9 +322,9 @@ def _duration(seconds: float) -> str:
 
 
 # -- command line -----------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser = Parser(
-        prog=PROG,
+        prog=prog,
         description="Train S seeds x H hyper-parameter settings of classical or quantum SAC as one compiled "
                     "program. Vmappable fields (" + ", ".join(VMAPPABLE) + ") take comma lists; their "
                     "cartesian product is the grid. Other flags are those of qdrl-train.",
@@ -344,9 +344,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def parse_args(argv=None) -> tuple[Config, dict, list[int], argparse.Namespace]:
-    """(base config, grid of vmappable lists, seeds, args); the base config holds each list's first value."""
-    args = build_parser().parse_args(argv)
+def parse_args(argv=None, prog: str = PROG) -> tuple[Config, dict, list[int], argparse.Namespace]:
+    """(base config, grid of vmappable lists, seeds, args); the base config holds each list's first
+    value. `prog` names the command in argparse's refusals (a script that runs sweeps, say)."""
+    args = build_parser(prog).parse_args(argv)
     overrides, grid = explicit_flags(args), {}
     for name in VMAPPABLE:
         if name in overrides:

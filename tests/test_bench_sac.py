@@ -116,8 +116,9 @@ def test_bad_arguments_are_one_line_before_anything_trains(flags, message, capsy
 
 def test_overrides_of_the_right_types_make_the_clis_config():
     overrides = bench_sac._overrides('{"hidden": [32, 32], "gamma": 1, "quantum": true, "batch_size": 64}')
-    assert bench_sac.profile_config(False, overrides) == cli_config(
-        "--env", "walker2d", "--hidden", "32,32", "--gamma", "1", "--quantum", "--batch-size", "64")
+    ours = bench_sac.profile_config(False, overrides)
+    assert ours.to_json() == cli_config(  # the same JSON: gamma 1.0, not 1
+        "--env", "walker2d", "--hidden", "32,32", "--gamma", "1", "--quantum", "--batch-size", "64").to_json()
 
 
 def test_kinds_is_refused_in_brax_mode_which_ignores_it(refusal, monkeypatch):

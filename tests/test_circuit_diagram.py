@@ -82,6 +82,7 @@ def test_cli_reads_trained_circuit_from_checkpoint(tmp_path, capsys, layout):
     (["--n-layers", "0"], "--n-layers: must be a positive integer"),
     (["--run", "anywhere", "--n-qubits", "7", "--readout", "zz"], "--run draws the run's own circuit; drop "
                                                                   "--n-qubits, --readout"),
+    (["--policy", "latest"], "--policy picks a run's policy: give --run too"),
 ])
 def test_a_circuit_that_cannot_be_drawn_is_refused(flags, message, refusal):
     assert message in refusal(lambda: cd.main(flags))

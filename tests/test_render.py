@@ -120,3 +120,20 @@ def test_a_frame_or_out_it_cannot_write_is_refused_before_the_rollout(run_dir, t
     assert "mine.json exists and this tool did not write it" in refusal(
         lambda: render.main([run_dir, "--out", str(tmp_path / "mine.gif")]))
     assert "must lie in [0, 2^32)" in refusal(lambda: render.main([run_dir, "--seed", str(2**32)]))
+
+
+def test_out_may_replace_an_earlier_renderings_files(run_dir, tmp_path, monkeypatch):
+    """A rendering's own .json (as the committed studies' GIFs have, written by `python -m
+    qdrl_jax.render` or qdrl-render) lets the same --out be rendered again."""
+    class RolledOut(Exception):
+        pass
+
+    def rollout(*a, **k):
+        raise RolledOut
+
+    monkeypatch.setattr(render, "rollout", rollout)
+    committed = Path(__file__).parent.parent / "experiments" / "results" / "walker2d-1m" / "classical.json"
+    (tmp_path / "classical.json").write_text(committed.read_text())
+    (tmp_path / "classical.gif").write_bytes(b"GIF89a")
+    with pytest.raises(RolledOut):  # past the --out check
+        render.main([run_dir, "--out", str(tmp_path / "classical.gif")])

@@ -364,9 +364,10 @@ def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_p
         jax.config.update("jax_compilation_cache_dir", before[1])
 
 
-def test_programs_compile_and_load_side_by_side():
-    """compile_cache.side_by_side runs its calls at once (each waits here for all of them), keeps
-    their order and seconds, and raises a failed call's error on the calling thread."""
+def test_side_by_side_runs_its_calls_at_once_and_keeps_their_order():
+    """compile_cache.side_by_side, which compile_all and load_programs run through, runs its calls at
+    once (each waits here for all of them), keeps their order and seconds, and raises a failed
+    call's error on the calling thread."""
     import threading
 
     from qdrl_jax import compile_cache
