@@ -243,15 +243,13 @@ def _run_params(run_dir: str, which: str = "best"):
     """(n, L, entangler, readout, {"theta", "lam"} or None, whose they are) of a run: the circuit
     of its `which` policy as checkpoint.restore_sac picks it (best: policy_best.msgpack, else the
     latest; latest: its newest checkpoint, else policy.msgpack), read alone; None before any."""
-    from qdrl_jax.checkpoint import POLICY_FILES
     from qdrl_jax.trained import load_config
 
     config = load_config(run_dir)
     if not config.quantum:
         raise ValueError(f"{run_dir} trained a classical actor (no circuit)")
-    found = _policy_file_circuit(os.path.join(run_dir, POLICY_FILES["best"])) if which == "best" else None
-    found = found or _checkpoint_circuit(os.path.join(run_dir, "checkpoints")) \
-        or _policy_file_circuit(os.path.join(run_dir, POLICY_FILES["latest"]))
+    found = _policy_file_circuit(run_dir, "best") if which == "best" else None
+    found = found or _checkpoint_circuit(os.path.join(run_dir, "checkpoints")) or _policy_file_circuit(run_dir, "latest")
     if found is not None and found[0] is not None:  # a file without a circuit draws none
         params, chunk, kind = found
         L, n = params["lam"].shape
@@ -263,15 +261,15 @@ def _run_params(run_dir: str, which: str = "best"):
     return n, config.n_layers, config.entangler, config.readout, None, ""
 
 
-def _policy_file_circuit(path: str):
-    """(circuit params, chunk, "best" or "latest") of a policy file (checkpoint.save_policy's), if any."""
+def _policy_file_circuit(run_dir: str, which: str):
+    """(circuit params, chunk, `which`) of the run's `which` policy file (checkpoint.POLICY_FILES), if any."""
+    from qdrl_jax.checkpoint import POLICY_FILES, read_policy_file
+
+    path = os.path.join(run_dir, POLICY_FILES[which])
     if not os.path.exists(path):
         return None
-    from qdrl_jax.checkpoint import read_policy_file
-
     stored = read_policy_file(path)
-    kind = "best" if os.path.basename(path).endswith("_best.msgpack") else "latest"
-    return find_circuit_params(stored["policy"]["actor_params"]), int(stored["chunk"]), kind
+    return find_circuit_params(stored["policy"]["actor_params"]), int(stored["chunk"]), which
 
 
 def _checkpoint_circuit(directory: str):

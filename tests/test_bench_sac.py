@@ -86,12 +86,10 @@ def test_baseline_runs_the_product_defaults_before_the_overrides(tmp_path, monke
     assert final["brax"]["complete"]
 
 
-def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch, capsys):
+def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch, refusal):
     monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
     monkeypatch.setattr(bench_sac, "train_brax", lambda *a, **k: pytest.fail("trained"))
-    with pytest.raises(SystemExit) as stop:
-        bench_sac.main(["brax", "--overrides", '{"batch_size": 0}'])
-    assert stop.value.code == 2 and "--batch-size must be positive" in capsys.readouterr().err
+    assert "--batch-size must be positive" in refusal(lambda: bench_sac.main(["brax", "--overrides", '{"batch_size": 0}']))
 
 
 @pytest.mark.parametrize("flags, message", [
@@ -106,12 +104,9 @@ def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch, cap
     (["--kinds", "foo"], "--kinds applies to profile and eval modes only"),
     (["--out", os.path.join(os.path.abspath(__file__), "sac.json")], "test_bench_sac.py is a file"),
 ])
-def test_bad_arguments_are_one_line_before_anything_trains(flags, message, capsys, monkeypatch):
+def test_bad_arguments_are_one_line_before_anything_trains(flags, message, refusal, monkeypatch):
     monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
-    with pytest.raises(SystemExit) as stop:
-        bench_sac.main(["quantum", *flags])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert stop.value.code == 2 and len(err) == 1 and message in err[0], err
+    assert message in refusal(lambda: bench_sac.main(["quantum", *flags]))
 
 
 def test_overrides_of_the_right_types_make_the_clis_config():
