@@ -423,14 +423,17 @@ def _seconds(text: str) -> float:
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("mode", choices=["brax", "quantum", "profile", "eval"])
-    parser.add_argument("--steps", type=positive_int, default=1_000_000, help="env steps to train (brax, quantum)")
-    parser.add_argument("--evals", type=positive_int, default=10, help="evaluations over the run (brax, quantum)")
-    parser.add_argument("--seconds", type=_seconds, default=float("inf"), help="training-time budget (quantum)")
+    # None: not given, so that a mode which ignores a flag refuses it (MODE_FLAGS, DEFAULTS)
+    parser.add_argument("--steps", type=positive_int, default=None,
+                        help="env steps to train (brax, quantum; default: 1,000,000)")
+    parser.add_argument("--evals", type=positive_int, default=None,
+                        help="evaluations over the run (brax, quantum; default: 10)")
+    parser.add_argument("--seconds", type=_seconds, default=None, help="training-time budget (quantum; default: none)")
     parser.add_argument("--overrides", type=_overrides, default={}, help="JSON dict of Config overrides for our trainer")
     parser.add_argument("--baseline", action="store_true",
                         help="brax mode: also train ours at the product's defaults first (no --overrides), "
                              "for both ratios from one command")
-    parser.add_argument("--kinds", default=None,  # None: not given (brax and quantum modes refuse it)
+    parser.add_argument("--kinds", default=None,
                         help=f"profile: comma list of {', '.join(KINDS)} (shots: 1000; depolarizing: 1e-3 per gate; "
                              "parameter-shift: 1000 shots, gradients by the shift rule); eval: of "
                              f"{', '.join(EVAL_KINDS)} (quantum-xla: the circuit as XLA ops, not the Pallas kernel); "
@@ -439,18 +442,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# The modes that read each flag, and the defaults of those left unset.
+MODE_FLAGS = {"steps": ("brax", "quantum"), "evals": ("brax", "quantum"), "seconds": ("quantum",),
+              "baseline": ("brax",), "kinds": ("profile", "eval")}
+DEFAULTS = {"steps": 1_000_000, "evals": 10, "seconds": float("inf"), "kinds": "classical,quantum"}
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.mode != "brax" and args.baseline:
-        parser.error("--baseline applies to brax mode only")
+    for name, modes in MODE_FLAGS.items():
+        if getattr(args, name) not in (None, False) and args.mode not in modes:
+            parser.error(f"--{name} applies to {' and '.join(modes)} mode{'s' if len(modes) > 1 else ''} only")
+        if getattr(args, name) is None:
+            setattr(args, name, DEFAULTS[name])
     if args.mode == "brax" and args.overrides.get("env", "walker2d") != "walker2d":
         parser.error("brax mode compares walker2d only: brax's SAC trains its own walker2d")
     known = {"profile": KINDS, "eval": EVAL_KINDS}.get(args.mode)
-    if known is None and args.kinds is not None:
-        parser.error("--kinds applies to profile and eval modes only")
-    if args.kinds is None:
-        args.kinds = "classical,quantum"
     if known is not None and (not kind_list(args.kinds) or set(kind_list(args.kinds)) - set(known)):
         parser.error(f"{args.mode}: --kinds takes a comma list of {', '.join(known)}")
     use_training_precision()  # the float32 matmul precision qdrl-train runs at

@@ -135,7 +135,7 @@ def run_paper(env: str, argv=None, script: str = "paper_walker2d.py", default_st
             print(f"== {method}: {command}", flush=True)
             code = sweep_cli.main(s_argv)
             if code:
-                for path in (os.path.join(rel, "raw"), rel):  # refused by its own late checks (--devices)
+                for path in (os.path.join(rel, "raw"), rel):  # refused before it wrote a file
                     if os.path.isdir(path) and not os.listdir(path):
                         os.rmdir(path)
                 return code

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from qdrl_jax import cuda_graphs, quantum, sharding
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.sac import default_hparams
-from qdrl_jax.train import make_train
+from qdrl_jax.train import make_train, schedule
 from qdrl_jax.validate import SEEDS, ConfigError, circuit_method, named_circuit_qubits, validate
 
 
@@ -119,6 +119,20 @@ def segment_fn(trainer, length: int, masked: bool = True):
     return segment
 
 
+def segment_length(config: Config, segment_chunks: int | None = None) -> int:
+    """Chunks per compiled call: --segment-chunks, else --eval-every, else about 20 segments per
+    run; SweepError where evaluations would fall inside a segment (they run between segments)."""
+    n = schedule(config)[1]
+    if segment_chunks is None:
+        segment_chunks = config.eval_every if config.eval_every else math.ceil(n / 20)
+    segment_chunks = max(1, min(segment_chunks, n))
+    ends = set(range(segment_chunks, n + 1, segment_chunks)) | {n}
+    if config.eval_every and not set(range(config.eval_every, n + 1, config.eval_every)) <= ends:
+        raise SweepError(f"--segment-chunks {segment_chunks} must divide --eval-every {config.eval_every}: "
+                         "evaluations run between segments")
+    return segment_chunks
+
+
 def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,
                compiler_options: dict | None = None) -> Sweep:
     """The members' compiled functions; ``compiler_options`` go to every jax.jit after the options
@@ -130,13 +144,7 @@ def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chu
     # The trainer of grid point 0: where the grid turns an averaged actor on, its state holds one.
     trainer = make_train(dataclasses.replace(config, **members[0].swept))
     n = trainer.num_chunks
-    if segment_chunks is None:
-        segment_chunks = config.eval_every if config.eval_every else math.ceil(n / 20)
-    segment_chunks = max(1, min(segment_chunks, n))
-    ends = set(range(segment_chunks, n + 1, segment_chunks)) | {n}
-    if config.eval_every and not set(range(config.eval_every, n + 1, config.eval_every)) <= ends:
-        raise SweepError(f"--segment-chunks {segment_chunks} must divide --eval-every {config.eval_every}: "
-                         "evaluations run between segments")
+    segment_chunks = segment_length(config, segment_chunks)
     keys = jnp.stack([jnp.stack(jax.random.split(jax.random.PRNGKey(m.seed))) for m in members])
     per_member = [default_hparams(m.config) for m in members]
     hparams = {k: jnp.stack([hp[k] for hp in per_member]) for k in per_member[0]}

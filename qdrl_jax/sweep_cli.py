@@ -31,7 +31,8 @@ from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import RunLog, json_safe
 from qdrl_jax.sac import METRICS
-from qdrl_jax.sweep import Member, Sweep, SweepError, make_sweep, member_slice, plan, shardable_circuits
+from qdrl_jax.sweep import (Member, Sweep, SweepError, make_sweep, member_slice, plan, segment_length,
+                            shardable_circuits)
 from qdrl_jax.train import evaluates, with_env_defaults
 from qdrl_jax.trained import holds_sweep
 from qdrl_jax.validate import ConfigError, validate_given
@@ -346,7 +347,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 def parse_args(argv=None, prog: str = PROG) -> tuple[Config, dict, list[int], argparse.Namespace]:
     """(base config, grid of vmappable lists, seeds, args); the base config holds each list's first
-    value. `prog` names the command in argparse's refusals (a script that runs sweeps, say)."""
+    value. SweepError for what the flags alone decide the sweep would refuse (a grid point is
+    validated by `plan`). `prog` names the command in argparse's refusals (a script that runs
+    sweeps, say)."""
     args = build_parser(prog).parse_args(argv)
     overrides, grid = explicit_flags(args), {}
     for name in VMAPPABLE:
@@ -371,6 +374,10 @@ def parse_args(argv=None, prog: str = PROG) -> tuple[Config, dict, list[int], ar
         validate_given(config, overrides)
     except ConfigError as err:
         raise SweepError(str(err)) from None
+    segment_length(config, args.segment_chunks)
+    if args.devices and len(jax.devices()) < args.devices:
+        raise SweepError(f"--devices {args.devices}: jax sees {len(jax.devices())} {jax.default_backend()} "
+                         "device(s) here")
     return config, grid, seeds, args
 
 
@@ -379,12 +386,9 @@ def main(argv=None) -> int:
     try:
         config, grid, seeds, args = parse_args(argv)
         prepare_runtime(args)
-        devices = jax.devices()[:args.devices] if args.devices else None
-        if devices is not None and len(devices) < args.devices:
-            raise SweepError(f"--devices {args.devices}: jax sees {len(devices)} {jax.default_backend()} device(s) here")
         use_training_precision()
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
-                  command=[PROG, *argv], devices=devices)
+                  command=[PROG, *argv], devices=jax.devices()[:args.devices] if args.devices else None)
     except SweepError as err:
         return refuse(PROG, err)
     except (Interrupted, KeyboardInterrupt) as err:

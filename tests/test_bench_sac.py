@@ -116,11 +116,16 @@ def test_overrides_of_the_right_types_make_the_clis_config():
         "--env", "walker2d", "--hidden", "32,32", "--gamma", "1", "--quantum", "--batch-size", "64").to_json()
 
 
-def test_kinds_is_refused_in_brax_mode_which_ignores_it(refusal, monkeypatch):
-    monkeypatch.setattr(bench_sac, "train_ours", lambda *a, **k: pytest.fail("trained"))
-    monkeypatch.setattr(bench_sac, "train_brax", lambda *a, **k: pytest.fail("trained"))
-    assert "--kinds applies to profile and eval modes only" in refusal(
-        lambda: bench_sac.main(["brax", "--kinds", "classical"]))
+@pytest.mark.parametrize("argv, message", [
+    (["brax", "--kinds", "classical"], "--kinds applies to profile and eval modes only"),
+    (["profile", "--steps", "1000"], "--steps applies to brax and quantum modes only"),
+    (["eval", "--evals", "3"], "--evals applies to brax and quantum modes only"),
+    (["brax", "--seconds", "60"], "--seconds applies to quantum mode only"),
+])
+def test_a_flag_is_refused_in_a_mode_which_ignores_it(argv, message, refusal, monkeypatch):
+    for name in ("train_ours", "train_brax", "mode_profile", "mode_eval"):
+        monkeypatch.setattr(bench_sac, name, lambda *a, **k: pytest.fail("ran"))
+    assert message in refusal(lambda: bench_sac.main(argv))
 
 
 def test_bench_envs_refuses_an_env_it_cannot_build(refusal, monkeypatch, tmp_path):

@@ -31,6 +31,8 @@ RESULTS = os.path.join(ROOT, "experiments", "results")
     (["--eval-every", "-1"], "must be 0 or more"),
     (["--name", "no-such-study", "--", "--bogus-flag", "1"], "unrecognized arguments: --bogus-flag 1"),
     (["--name", "no-such-study", "--", "--seeds", "-3"], "--seeds -3"),
+    (["--name", "no-such-study", "--", "--segment-chunks", "5"], "must divide --eval-every 12"),
+    (["--name", "no-such-study", "--", "--devices", "64"], "--devices 64: jax sees"),
 ])
 def test_paper_scripts_refuse_before_making_a_directory(argv, message, refusal, monkeypatch):
     monkeypatch.chdir(ROOT)  # run_paper works from the repository root
@@ -76,7 +78,7 @@ def test_report_only_refuses_sweep_flags_it_would_ignore(tmp_path, monkeypatch, 
 
 def test_a_sweep_refused_when_it_starts_leaves_no_empty_directory(tmp_path, monkeypatch):
     paper, results = _study_in(tmp_path, monkeypatch)
-    monkeypatch.setattr(sweep_cli, "main", lambda argv: 2)  # e.g. --devices more than jax sees
+    monkeypatch.setattr(sweep_cli, "main", lambda argv: 2)  # e.g. an --out it cannot write
     assert paper.run_paper("walker2d", ["--name", "s", "--steps", "10", "--seeds", "1"]) == 2
     assert list(results.iterdir()) == []
 

@@ -134,7 +134,7 @@ def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
     (["--seed", "5", "--seeds", "1,2"], "drop --seed"),
     (["--out", ""], "--out is empty"),
     (["--hidden", "64,x"], "is not a comma list of integers"),
-    (["--eval-every", "2", "--segment-chunks", "4"], "must divide --eval-every 2"),  # refused by make_sweep
+    (["--eval-every", "2", "--segment-chunks", "4"], "must divide --eval-every 2"),
 ])
 def test_bad_sweep_flags_are_one_line_and_exit_2(flags, message, tmp_path, refusal):
     out = tmp_path / "sweep"
