@@ -63,15 +63,14 @@ def check_sweeps(env: str, chosen: list[str], methods: dict, args, extra: list[s
     """{method: its sweep's argv}, each parsed and its grid validated as the sweep does before it
     compiles, so that flags one method refuses stop the study before any method trains."""
     from qdrl_jax import sweep_cli
-    from qdrl_jax.sweep import SweepError, plan
+    from qdrl_jax.sweep import SweepError
 
     argvs = {}
     for method in chosen:
         argvs[method] = sweep_argv(env, methods[method], args, extra, os.path.join(rel, "raw", method))
         try:
             # argparse's errors exit 2 in one line, naming the script and the method
-            config, grid, seeds, _ = sweep_cli.parse_args(argvs[method], prog=f"{prog} ({method}'s sweep)")
-            plan(config, grid, seeds)
+            sweep_cli.parse_args(argvs[method], prog=f"{prog} ({method}'s sweep)")
         except SweepError as err:
             raise UsageError(f"{method}: {err}") from None
     return argvs

@@ -123,14 +123,14 @@ def segment_length(config: Config, segment_chunks: int | None = None) -> int:
     """Chunks per compiled call: --segment-chunks, else --eval-every, else about 20 segments per
     run; SweepError where evaluations would fall inside a segment (they run between segments)."""
     n = schedule(config)[1]
-    if segment_chunks is None:
-        segment_chunks = config.eval_every if config.eval_every else math.ceil(n / 20)
-    segment_chunks = max(1, min(segment_chunks, n))
-    ends = set(range(segment_chunks, n + 1, segment_chunks)) | {n}
+    if segment_chunks is None:  # then evaluations fall between segments
+        return max(1, min(config.eval_every if config.eval_every else math.ceil(n / 20), n))
+    length = max(1, min(segment_chunks, n))
+    ends = set(range(length, n + 1, length)) | {n}
     if config.eval_every and not set(range(config.eval_every, n + 1, config.eval_every)) <= ends:
         raise SweepError(f"--segment-chunks {segment_chunks} must divide --eval-every {config.eval_every}: "
                          "evaluations run between segments")
-    return segment_chunks
+    return length
 
 
 def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,

@@ -347,8 +347,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 def parse_args(argv=None, prog: str = PROG) -> tuple[Config, dict, list[int], argparse.Namespace]:
     """(base config, grid of vmappable lists, seeds, args); the base config holds each list's first
-    value. SweepError for what the flags alone decide the sweep would refuse (a grid point is
-    validated by `plan`). `prog` names the command in argparse's refusals (a script that runs
+    value. SweepError for what the flags alone decide the sweep would refuse, every grid point
+    validated (`plan`). `prog` names the command in argparse's refusals (a script that runs
     sweeps, say)."""
     args = build_parser(prog).parse_args(argv)
     overrides, grid = explicit_flags(args), {}
@@ -374,6 +374,7 @@ def parse_args(argv=None, prog: str = PROG) -> tuple[Config, dict, list[int], ar
         validate_given(config, overrides)
     except ConfigError as err:
         raise SweepError(str(err)) from None
+    plan(config, grid, seeds)  # validates each grid point: the schedule's counts are positive
     segment_length(config, args.segment_chunks)
     if args.devices and len(jax.devices()) < args.devices:
         raise SweepError(f"--devices {args.devices}: jax sees {len(jax.devices())} {jax.default_backend()} "

@@ -33,6 +33,7 @@ RESULTS = os.path.join(ROOT, "experiments", "results")
     (["--name", "no-such-study", "--", "--seeds", "-3"], "--seeds -3"),
     (["--name", "no-such-study", "--", "--segment-chunks", "5"], "must divide --eval-every 12"),
     (["--name", "no-such-study", "--", "--devices", "64"], "--devices 64: jax sees"),
+    (["--name", "no-such-study", "--", "--steps-per-chunk", "0"], "--steps-per-chunk must be positive"),
 ])
 def test_paper_scripts_refuse_before_making_a_directory(argv, message, refusal, monkeypatch):
     monkeypatch.chdir(ROOT)  # run_paper works from the repository root

@@ -135,6 +135,8 @@ def test_a_run_and_a_sweep_never_share_a_directory(tmp_path, capsys):
     (["--out", ""], "--out is empty"),
     (["--hidden", "64,x"], "is not a comma list of integers"),
     (["--eval-every", "2", "--segment-chunks", "4"], "must divide --eval-every 2"),
+    (["--num-envs", "0"], "--num-envs must be positive"),  # before the schedule divides by it
+    (["--steps-per-chunk", "0"], "--steps-per-chunk must be positive"),
 ])
 def test_bad_sweep_flags_are_one_line_and_exit_2(flags, message, tmp_path, refusal):
     out = tmp_path / "sweep"
