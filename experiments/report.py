@@ -657,9 +657,7 @@ def gif_caption(gif_path: str, out_dir: str) -> str:
         info = _read_json(os.path.splitext(gif_path)[0] + ".json")
     except UsageError:
         return ""
-    if not isinstance(info, dict):
-        return ""
-    if not info or not info.get("episodes"):
+    if not isinstance(info, dict) or not info.get("episodes"):
         return ""
     ep = info["episodes"][0]
     run = os.path.relpath(info["run"], out_dir) if info.get("run") else "?"

@@ -122,7 +122,7 @@ count = _int_at_least(0, "0 or more")  # a count that may be 0
 
 def seed(text: str) -> int:
     """argparse type of a seed: what a run's --seed accepts (validate.SEEDS)."""
-    value = _int_at_least(0, "0 or more")(text)
+    value = count(text)
     if value not in SEEDS:
         raise argparse.ArgumentTypeError(f"must lie in [0, 2^32), got {value}")
     return value
