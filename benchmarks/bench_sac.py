@@ -9,8 +9,9 @@
 
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
 also the product's walker2d defaults (--overrides may name another env, but not in brax mode),
-and compiles as `qdrl-train` does (on a GPU, the training
-as concurrent CUDA graphs and the evaluation under XLA's defaults; at its float32 matmul precision). SPS counts env transitions, summed over envs, per second of training;
+and compiles as `qdrl-train` does (on a GPU, the training and an MLP policy's evaluation as
+concurrent CUDA graphs, a quantum evaluation under XLA's defaults; at its float32 matmul
+precision). SPS counts env transitions, summed over envs, per second of training;
 compilation, the random prefill and evaluation are excluded. --overrides (a JSON dict of Config
 fields, e.g. '{"mjx_step": true}') apply to our trainer only. brax mode saves its JSON after our
 run and again at each of brax's evaluations, so a time limit that cuts brax's run still leaves
@@ -64,9 +65,9 @@ def jit(fn, **kw):
     return jax.jit(fn, compiler_options=cuda_graphs.compiler_options(), **kw)
 
 
-def jit_evaluation(fn):
-    """jax.jit with the compiler options the CLI compiles the evaluation with."""
-    return jax.jit(fn, compiler_options=cuda_graphs.compiler_options(program="evaluation"))
+def jit_evaluation(trainer, fn):
+    """jax.jit with the compiler options the CLI compiles the trainer's evaluation with."""
+    return jax.jit(fn, compiler_options=trainer.evaluation_options)
 
 
 def train_ours(config: Config, eval_every_steps: int, seconds: float = float("inf"), name: str = "ours") -> dict:
@@ -77,7 +78,7 @@ def train_ours(config: Config, eval_every_steps: int, seconds: float = float("in
     prefill_s = time.perf_counter() - t0
     print(f"  {name} {config.kind}: init and prefill {prefill_s:.1f} s", flush=True)  # where a cut came
     chunk = jit(trainer.chunk, donate_argnums=0).lower(state).compile()
-    evaluate = jit_evaluation(trainer.evaluate)
+    evaluate = jit_evaluation(trainer, trainer.evaluate)
     compile_s = time.perf_counter() - t0 - prefill_s
     print(f"  {name} {config.kind}: chunk compiled in {compile_s:.1f} s", flush=True)
     curve, train_s, next_eval = [], 0.0, eval_every_steps
@@ -213,8 +214,7 @@ def eval_programs(config: Config) -> dict:
     zeros = jnp.zeros((n, trainer.env.action_size))
     shot_key = jax.random.PRNGKey(1) if config.shots else None
 
-    def loop(body, init, length):  # the evaluation's loop (train.py)
-        return jax.lax.scan(body, init, None, length=length)
+    loop, jit_fn = trainer.eval_loop, lambda fn: jit_evaluation(trainer, fn)
 
     def policy_loop(state, obs):  # the state an argument, as in the evaluation: no constant folding
         def trip(obs, _):
@@ -223,9 +223,9 @@ def eval_programs(config: Config) -> dict:
         return loop(trip, obs, length)[0]
 
     return {
-        "evaluation": (jit_evaluation(trainer.evaluate_policy), (sac_state, key)),
-        "env_steps": (env_steps_alone(trainer, length, loop, jit_evaluation), (env_state, zeros)),
-        "policy": (jit_evaluation(policy_loop), (sac_state, env_state.obs)),
+        "evaluation": (jit_fn(trainer.evaluate_policy), (sac_state, key)),
+        "env_steps": (env_steps_alone(trainer, length, loop, jit_fn), (env_state, zeros)),
+        "policy": (jit_fn(policy_loop), (sac_state, env_state.obs)),
     }
 
 

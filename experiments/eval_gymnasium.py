@@ -90,7 +90,8 @@ def gymnasium_returns(run, episodes: int, seed: int) -> list[dict]:
 def mjx_returns(run, episodes: int, seed: int) -> dict:
     # eval_episodes only sizes the evaluation, not the state, so the restored state fits this trainer.
     evaluator = make_train(dataclasses.replace(run.config, eval_episodes=episodes))
-    return jax.device_get(jax.jit(evaluator.evaluate_policy)(run.state, jax.random.PRNGKey(seed)))
+    evaluate = jax.jit(evaluator.evaluate_policy, compiler_options=evaluator.evaluation_options)
+    return jax.device_get(evaluate(run.state, jax.random.PRNGKey(seed)))
 
 
 def evaluate_run(run_dir: str, episodes: int, mjx_episodes: int, seed: int, which: str = "best") -> dict:

@@ -76,7 +76,9 @@ def evaluate_grid(run_dir: str, shots: list[int], ps: list[float], episodes: int
     sac_state, info = run.state, run.info
     key = jax.random.PRNGKey(seed)
     print(f"compiling {len(configs)} evaluations", flush=True)
-    lowered = {point: jax.jit(make_train(cfg).evaluate_policy).lower(sac_state, key) for point, cfg in configs.items()}
+    trainers = {point: make_train(cfg) for point, cfg in configs.items()}
+    lowered = {point: jax.jit(t.evaluate_policy, compiler_options=t.evaluation_options).lower(sac_state, key)
+               for point, t in trainers.items()}
     compiled = compile_cache.compile_all(lowered)
     cells = []
     for (n, p), program in compiled.items():

@@ -183,7 +183,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         k_train, k_eval = jax.random.split(jax.random.PRNGKey(config.seed))
         t_start = time.perf_counter()
         options = {"init": cuda_graphs.compiler_options(), "chunk": cuda_graphs.compiler_options(),
-                   "evaluation": cuda_graphs.compiler_options(program="evaluation")}
+                   "evaluation": trainer.evaluation_options}
         # Every program compiles before the first env step, so that what follows is training alone
         # and the progress bar's ETA holds from its first line. Tracing holds the GIL; XLA's
         # compiles do not, and run side by side (or load from the persistent cache). The state's
@@ -192,11 +192,11 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                              trainer.init, {}),
                     "chunk": (f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
                               f"{config.updates_per_step} updates per step", trainer.chunk, {"donate_argnums": 0}),
-                    # The policy's evaluation, as eval_gymnasium.py and render compile it (one cache entry).
+                    # The policy's evaluation, as eval_gymnasium.py compiles it.
                     "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, {})}
         if resume:
             del programs["init"]
-        stores = program_cache and compile_cache.stores_programs(config, trainer.env)
+        stores = program_cache and compile_cache.stores_programs(trainer.env)
         key = compile_cache.programs_key(config, options) if stores else None
         stored = None
         if key and compile_cache.has_programs(key, programs):

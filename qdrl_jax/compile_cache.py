@@ -93,21 +93,20 @@ _JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_p
 # Where any loaded program has run. A program that crashes on load cannot fall back, and tracing
 # does more than trace: lowering a LAPACK call is what points jaxlib's CPU kernels at scipy's
 # LAPACK (hence _prepare_kernels). On a GPU, loaded programs have run at a compiled one's speed
-# where they hold no kernel of their own, only XLA's fusions and cuBLAS (stores_programs). Those
-# with a Pallas circuit kernel or cuSOLVER's factorisation (humanoid's and --mjx-step's env step)
-# have loaded there only in runs too short to show that.
+# where the env step records whole (walker2d's default step), the quantum circuit's Pallas kernel
+# included (stores_programs). Those with cuSOLVER's factorisation (humanoid's and --mjx-step's env
+# step) have loaded there only in runs too short to show that.
 LOADING_BACKENDS = ("cpu",)
 
 
-def stores_programs(config, env) -> bool:
-    """Whether qdrl-train stores the programs of config (on env) whole and loads them here: on
-    LOADING_BACKENDS, and on a GPU for MLP actor and critics on an env step without a library
-    factorisation (env.records_whole: walker2d's default step)."""
+def stores_programs(env) -> bool:
+    """Whether qdrl-train stores its programs on env whole and loads them here, for any actor and
+    critics: on LOADING_BACKENDS, and on a GPU for an env step without a library factorisation
+    (env.records_whole: walker2d's default step)."""
     backend = jax.default_backend()
     if backend in LOADING_BACKENDS:
         return True
-    return (backend == "gpu" and getattr(env, "records_whole", False)
-            and not (config.quantum or config.quantum_critic))
+    return backend == "gpu" and getattr(env, "records_whole", False)
 
 
 def programs_key(config, compiler_options: dict) -> str:

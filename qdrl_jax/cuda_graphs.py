@@ -12,19 +12,19 @@ change what is computed.
 
 A loop stays on the host when its body holds a call XLA cannot record, such as MJX's Newton
 while loop around cuSOLVER's Cholesky. Walker2d's default step has neither
-(qdrl_jax/mjx_patches.py), so the whole env step records. Then the training's loops over env
-steps (the prefill, a chunk's steps, a run's chunks) would be unrolled into graphs of 64 or more
-env steps and their updates, hundreds of thousands of nodes, while a loop of unknown length
-recorded inside an unrolled one is refused by XLA. `scan` with `hide_length` runs those loops as
-while loops whose length XLA cannot see, so that each records once, as a loop on the device. The same holds for the updates' loop under `--shots`, whose binomial draws
-are loops of unknown length (sac.py).
+(qdrl_jax/mjx_patches.py), so the whole env step records. Then the loops over env steps (the
+prefill, a chunk's steps, a run's chunks, an evaluation's episode) would be unrolled into graphs of
+64 or more env steps and their updates, hundreds of thousands of nodes, while a loop of unknown
+length recorded inside an unrolled one is refused by XLA. `scan` with `hide_length` runs those loops as
+while loops whose length XLA cannot see, so that each records once, as a loop on the device. The
+same holds for the updates' loop under `--shots`, whose binomial draws are loops of unknown
+length (sac.py).
 
-The policy's evaluation is the exception: it compiles under XLA's defaults, its loop over an
-episode's steps a plain scan that the host drives a trip at a time
-(``compiler_options(program="evaluation")``). Each trip is one env step of a few envs and one
-policy pass, so a program of the training's kind gains little there, and recorded as one device
-loop a quantum evaluation ran several times slower (BENCHMARKS.md, "Why a quantum evaluation is
-slow").
+The evaluation (1,000 trips of one env step of a few envs and one policy pass) records whole in
+the same way where its policy is an MLP, and then runs at the env step's own speed. A circuit's policy
+recorded in such a loop ran several times slower than the same loop under XLA's defaults, driven
+from the host a trip at a time, so a quantum evaluation compiles that way (make_train's
+``evaluation_options`` and ``eval_loop``; BENCHMARKS.md, "The evaluation's compile").
 """
 
 from __future__ import annotations
@@ -43,16 +43,10 @@ CONCURRENT_GRAPHS = {
 }
 
 
-PROGRAMS = ("training", "evaluation")
-
-
-def compiler_options(backend: str | None = None, program: str = "training") -> dict:
-    """The jax.jit compiler options of a program: concurrent graphs for the training programs
-    (init, chunks, sweep segments) on a GPU; XLA's defaults for the evaluation and off a GPU."""
-    if program not in PROGRAMS:
-        raise ValueError(f"compiler_options: program {program!r} is not one of {PROGRAMS}")
-    on_gpu = (backend or jax.default_backend()) == "gpu"
-    return dict(CONCURRENT_GRAPHS) if on_gpu and program == "training" else {}
+def compiler_options(backend: str | None = None) -> dict:
+    """The jax.jit compiler options of the training programs (init, chunks, sweep segments):
+    concurrent graphs on a GPU, none elsewhere."""
+    return dict(CONCURRENT_GRAPHS) if (backend or jax.default_backend()) == "gpu" else {}
 
 
 def scan(body, init, length: int, hide_length: bool, xs=None):

@@ -136,10 +136,9 @@ def segment_length(config: Config, segment_chunks: int | None = None) -> int:
 def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,
                compiler_options: dict | None = None) -> Sweep:
     """The members' compiled functions; ``compiler_options`` go to every jax.jit after the options
-    of its kind of program (cuda_graphs.compiler_options)."""
+    of its kind of program (cuda_graphs.compiler_options, the trainer's evaluation_options)."""
     extra = compiler_options or {}
     compiler_options = {**cuda_graphs.compiler_options(), **extra}
-    evaluation_options = {**cuda_graphs.compiler_options(program="evaluation"), **extra}
     members = plan(config, dict(grid or {}), list(seeds))
     # The trainer of grid point 0: where the grid turns an averaged actor on, its state holds one.
     trainer = make_train(dataclasses.replace(config, **members[0].swept))
@@ -159,7 +158,8 @@ def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chu
         segment=jax.jit(jax.vmap(segment_fn(trainer, segment_chunks, masked=n % segment_chunks != 0),
                                  in_axes=(0, None)), donate_argnums=0,
                         compiler_options=compiler_options),
-        evaluate=jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None)), compiler_options=evaluation_options),
+        evaluate=jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None)),
+                         compiler_options={**trainer.evaluation_options, **extra}),
         train_keys=keys[:, 0], eval_keys=keys[:, 1], hparams=hparams,
     )
 

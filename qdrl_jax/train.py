@@ -47,6 +47,8 @@ class Trainer(NamedTuple):
     env: Any
     sac: Any
     env_loop: Callable  # (body, init, length, xs=None) -> scan's (carry, ys), as the loops of env steps compile
+    eval_loop: Callable  # (body, init, length) -> the same, as the evaluation's loop over an episode compiles
+    evaluation_options: dict  # jax.jit compiler options of evaluate and evaluate_policy (cuda_graphs.py)
 
 
 def all_finite(tree) -> jax.Array:
@@ -91,8 +93,8 @@ def evaluation_count(config: Config, num_chunks: int, after: int = 0) -> int:
 
 def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
     """The trainer of `config`. ``hide_env_loops`` (default: on a GPU where the env step records
-    whole) runs the training loops over env steps with their length hidden from XLA; the
-    evaluation's stays a plain scan, compiled under XLA's defaults (cuda_graphs.py)."""
+    whole) runs the loops over env steps with their length hidden from XLA; a quantum policy's
+    evaluation stays a plain scan, compiled under XLA's defaults (cuda_graphs.py)."""
     env = make_env(config)
     obs_dim, act_dim = env.observation_size, env.action_size
     sac = make_sac(config, obs_dim, act_dim)
@@ -107,6 +109,13 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
 
     def env_loop(body, init, length, xs=None):
         return cuda_graphs.scan(body, init, length, hide_env_loops, xs)
+
+    # An MLP policy's evaluation records whole, as the training does; a circuit's runs faster as
+    # a plain scan under XLA's defaults (cuda_graphs.py).
+    hide_eval_loop = hide_env_loops and not config.quantum
+
+    def eval_loop(body, init, length):
+        return cuda_graphs.scan(body, init, length, hide_eval_loop)
 
     def transition(env_state, action, next_state) -> replay.Transition:
         return replay.Transition(
@@ -196,8 +205,7 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
             return ((env_state, alive, ret, vel, length), k_shots), None
 
         carry = ((env_state, jnp.ones(config.eval_episodes), zeros, zeros, zeros), k_shots)
-        # A plain scan: the evaluation compiles under XLA's defaults, which unroll nothing (cuda_graphs.py).
-        ((_, _, ret, vel, length), _), _ = jax.lax.scan(step, carry, None, length=config.episode_length)
+        ((_, _, ret, vel, length), _), _ = eval_loop(step, carry, config.episode_length)
         return {"return": ret, "forward_velocity": vel, "length": length}
 
     def train(rng, hparams=None):
@@ -208,7 +216,8 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
 
     return Trainer(config=config, init=init, chunk=chunk, evaluate=evaluate, evaluate_policy=evaluate_policy,
                    train=train, num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac,
-                   env_loop=env_loop)
+                   env_loop=env_loop, eval_loop=eval_loop,
+                   evaluation_options=cuda_graphs.compiler_options() if hide_eval_loop else {})
 
 
 if __name__ == "__main__":  # python -m qdrl_jax.train: the CLI, as qdrl-train

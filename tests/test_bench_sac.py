@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from qdrl_jax import cuda_graphs, envs, train
+from qdrl_jax import envs, train
 from qdrl_jax.cli import build_parser
 from qdrl_jax.config import Config
 from qdrl_jax.flags import explicit_flags
@@ -46,8 +46,8 @@ def test_eval_mode_times_the_clis_evaluation_program():
     programs = bench_sac.eval_programs(config)
     fn, (sac_state, key) = programs["evaluation"]
     like = jax.eval_shape(lambda: sac_state)
-    cli_program = jax.jit(train.make_train(config).evaluate_policy,
-                          compiler_options=cuda_graphs.compiler_options(program="evaluation"))
+    trainer = train.make_train(config)
+    cli_program = jax.jit(trainer.evaluate_policy, compiler_options=trainer.evaluation_options)
     assert fn.lower(*programs["evaluation"][1]).as_text() == cli_program.lower(like, key).as_text()
     policy, (state, obs) = programs["policy"]
     expected, sac = obs, train.make_train(config).sac

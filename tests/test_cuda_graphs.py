@@ -1,5 +1,5 @@
-"""The GPU graph options: chosen only on a GPU for the training programs, and the very settings the
-benchmarks set as flags."""
+"""The GPU graph options: chosen only on a GPU, for the training programs and an MLP policy's
+evaluation, and the very settings the benchmarks set as flags."""
 
 import dataclasses
 import glob
@@ -105,26 +105,26 @@ def test_hidden_length_scan_reads_and_writes_rows_exactly():
         cuda_graphs.scan(body, jnp.int32(0), 3, True, xs)
 
 
-def test_the_evaluation_compiles_under_xla_defaults_with_its_loop_shown(monkeypatch):
-    """On a GPU too the evaluation gets no graph options, and its loop over an episode's steps is a
-    plain scan where the training loops hide their length."""
+@pytest.mark.parametrize("quantum", [False, True])
+def test_an_mlp_policys_evaluation_records_as_the_training_does_and_a_circuits_does_not(monkeypatch, quantum):
+    """Where the training loops hide their length (on a GPU, faked here), an MLP policy's
+    evaluation hides its loop too and compiles with the graph options; a circuit's evaluation is a
+    plain scan under XLA's defaults."""
     from qdrl_jax.config import Config
     from qdrl_jax.train import make_train, with_env_defaults
 
-    assert cuda_graphs.compiler_options(backend="gpu", program="evaluation") == {}
-    assert cuda_graphs.compiler_options(backend="gpu", program="training") == cuda_graphs.CONCURRENT_GRAPHS
-    with pytest.raises(ValueError, match="not one of"):
-        cuda_graphs.compiler_options(program="eval")
-    config = with_env_defaults(Config(), {"env": "point", "num_envs": 2, "eval_episodes": 2, "hidden": (8,),
-                                          "buffer_size": 64, "learning_starts": 8, "episode_length": 5})
+    config = with_env_defaults(Config(), {"env": "point", "quantum": quantum, "num_envs": 2, "eval_episodes": 2,
+                                          "hidden": (8,), "buffer_size": 64, "learning_starts": 8, "episode_length": 5})
+    monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None: {"graphs": 1})
     trainer, key, hidden = make_train(config, hide_env_loops=True), jax.random.PRNGKey(0), []
     real_scan = cuda_graphs.scan
     monkeypatch.setattr(cuda_graphs, "scan", lambda body, init, length, hide, xs=None:
                         hidden.append(hide) or real_scan(body, init, length, hide, xs))
-    jax.jit(trainer.evaluate_policy).lower(trainer.sac.init(key), key)
-    assert hidden == []
+    jax.eval_shape(trainer.evaluate_policy, trainer.sac.init(key), key)
+    assert hidden == [not quantum]
+    assert trainer.evaluation_options == ({} if quantum else {"graphs": 1})
     jax.eval_shape(trainer.init, key)
-    assert hidden == [True]
+    assert hidden[1:] == [True]
 
 
 def test_env_loops_hide_their_length_on_a_gpu_where_the_env_step_records_whole(monkeypatch):

@@ -198,25 +198,27 @@ def test_segments_must_line_up_with_evaluations():
     assert sweep.make_sweep(config, {}, [0]).segment_chunks == 2
 
 
-def test_the_sweep_compiles_training_and_evaluation_with_their_own_options(monkeypatch):
-    """On a GPU (faked here) the segments and init get the training programs' graph options and
-    the evaluation XLA's defaults, each with the caller's options after them."""
+@pytest.mark.parametrize("quantum", [False, True])
+def test_the_sweep_compiles_training_and_evaluation_with_their_own_options(monkeypatch, quantum):
+    """On a GPU (faked here, with the env loops hidden as where the env step records whole) the
+    segments, init and an MLP policy's evaluation get the graph options, a circuit's evaluation
+    XLA's defaults, each with the caller's options after them."""
     from qdrl_jax import cuda_graphs
 
-    seen, real_jit = [], jax.jit
+    seen, real_jit, real_make_train = [], jax.jit, sweep.make_train
 
     def recording_jit(fn, compiler_options=None, **kw):  # make_train's env jits pass none
         if compiler_options is not None:
             seen.append(compiler_options)
         return real_jit(fn, compiler_options=compiler_options, **kw)
 
-    monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None, program="training":
-                        {"training": {"graphs": 1}, "evaluation": {}}[program])
+    monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None: {"graphs": 1})
+    monkeypatch.setattr(sweep, "make_train", lambda config: real_make_train(config, hide_env_loops=True))
     monkeypatch.setattr(sweep.jax, "jit", recording_jit)
-    sweep.make_sweep(point(), {}, [0], compiler_options=FAST_COMPILE)
+    sweep.make_sweep(point(quantum=quantum), {}, [0], compiler_options=FAST_COMPILE)
     init, segment, evaluate = seen
     assert init == segment == {"graphs": 1, **FAST_COMPILE}
-    assert evaluate == FAST_COMPILE
+    assert evaluate == ({} if quantum else {"graphs": 1}) | FAST_COMPILE
 
 
 def test_ctrl_c_stops_a_sweep_after_its_segment_and_each_member_resumes_as_a_run(tmp_path):

@@ -319,18 +319,19 @@ def test_compile_cache_folder_and_switch(monkeypatch, tmp_path):
 
 
 def test_programs_are_stored_whole_where_loaded_ones_have_run(monkeypatch):
-    """Every program on a CPU; on a GPU only those without kernels of their own (walker2d's default
-    step, MLP actor and critics), not a Pallas circuit's or cuSOLVER's; none on other backends."""
+    """Every program on a CPU; on a GPU those on walker2d's default step, whose kernels are XLA's
+    and the Pallas circuit's (classical or quantum actor and critics), not cuSOLVER's; none on other
+    backends."""
     from qdrl_jax import compile_cache
 
     walker = Config(env="walker2d")
-    others = [dataclasses.replace(walker, **kw) for kw in
-              ({"quantum": True}, {"quantum_critic": True}, {"mjx_step": True}, {"env": "humanoid"})]
-    env = {c: train.make_env(c) for c in [walker, *others]}
-    for backend, classical, rest in (("cpu", True, True), ("gpu", True, False), ("tpu", False, False)):
+    whole = [dataclasses.replace(walker, **kw) for kw in ({}, {"quantum": True}, {"quantum_critic": True})]
+    factorising = [dataclasses.replace(walker, **kw) for kw in ({"mjx_step": True}, {"env": "humanoid"})]
+    env = {c: train.make_env(c) for c in whole + factorising}
+    for backend, stores_whole, stores_factorising in (("cpu", True, True), ("gpu", True, False), ("tpu", False, False)):
         monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
-        assert compile_cache.stores_programs(walker, env[walker]) is classical, backend
-        assert [compile_cache.stores_programs(c, env[c]) for c in others] == [rest] * len(others), backend
+        assert [compile_cache.stores_programs(env[c]) for c in whole] == [stores_whole] * len(whole), backend
+        assert [compile_cache.stores_programs(env[c]) for c in factorising] == [stores_factorising] * 2, backend
 
 
 def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_path, monkeypatch):
