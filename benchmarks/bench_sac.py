@@ -9,9 +9,8 @@
 
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
 also the product's walker2d defaults (--overrides may name another env, but not in brax mode),
-and compiles as `qdrl-train` does (on a GPU, the training and an MLP policy's evaluation as
-concurrent CUDA graphs, a quantum evaluation under XLA's defaults; at its float32 matmul
-precision). SPS counts env transitions, summed over envs, per second of training;
+and compiles as `qdrl-train` does (on a GPU, the training as concurrent CUDA graphs, and an MLP
+policy's evaluation too where the env step records whole; at its float32 matmul precision). SPS counts env transitions, summed over envs, per second of training;
 compilation, the random prefill and evaluation are excluded. --overrides (a JSON dict of Config
 fields, e.g. '{"mjx_step": true}') apply to our trainer only. brax mode saves its JSON after our
 run and again at each of brax's evaluations, so a time limit that cuts brax's run still leaves

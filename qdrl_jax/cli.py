@@ -192,7 +192,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                              trainer.init, {}),
                     "chunk": (f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
                               f"{config.updates_per_step} updates per step", trainer.chunk, {"donate_argnums": 0}),
-                    # The policy's evaluation, as eval_gymnasium.py compiles it.
+                    # The policy's evaluation, compiled as eval_gymnasium.py and hardware_eval.py compile it.
                     "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, {})}
         if resume:
             del programs["init"]

@@ -110,8 +110,8 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
     def env_loop(body, init, length, xs=None):
         return cuda_graphs.scan(body, init, length, hide_env_loops, xs)
 
-    # An MLP policy's evaluation records whole, as the training does; a circuit's runs faster as
-    # a plain scan under XLA's defaults (cuda_graphs.py).
+    # An MLP policy's evaluation hides its loop where the training's loops do, to record whole; a
+    # circuit's runs faster as a plain scan under XLA's defaults (cuda_graphs.py).
     hide_eval_loop = hide_env_loops and not config.quantum
 
     def eval_loop(body, init, length):

@@ -39,18 +39,37 @@ def test_every_mode_trains_what_the_cli_trains_for_walker2d():
                                                                   "--circuit-method", "heisenberg")
 
 
-def test_eval_mode_times_the_clis_evaluation_program():
-    """The evaluation eval mode times lowers to the program qdrl-train compiles (cli.run lowers
-    it on the state's shapes), and its policy loop carries its actions from trip to trip."""
-    config = bench_sac.eval_config("quantum", {"env": "point", "episode_length": 6, "eval_episodes": 2})
+@pytest.mark.parametrize("kind", ["classical", "quantum"])
+def test_eval_mode_times_the_clis_evaluation_program(monkeypatch, kind):
+    """The evaluation eval mode times is the program qdrl-train compiles: the same lowered text
+    (cli.run lowers it on the state's shapes) and compiler options, its loop hidden where make_train
+    hides it (faked here, as on a GPU where the env step records whole: an MLP policy's); and its
+    policy loop carries its actions from trip to trip."""
+    from qdrl_jax import cuda_graphs
+
+    graphs, options, real_jit, real_make_train = {"xla_backend_optimization_level": 0}, {}, jax.jit, bench_sac.make_train
+
+    def recording_jit(fn, compiler_options=None, **kw):
+        options[getattr(fn, "__name__", None)] = compiler_options
+        return real_jit(fn, compiler_options=compiler_options, **kw)
+
+    monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None: graphs)
+    monkeypatch.setattr(bench_sac, "make_train", lambda config: real_make_train(config, hide_env_loops=True))
+    config = bench_sac.eval_config(kind, {"env": "point", "episode_length": 6, "eval_episodes": 2})
+    monkeypatch.setattr(jax, "jit", recording_jit)
     programs = bench_sac.eval_programs(config)
+    monkeypatch.setattr(jax, "jit", real_jit)
     fn, (sac_state, key) = programs["evaluation"]
-    like = jax.eval_shape(lambda: sac_state)
-    trainer = train.make_train(config)
+    trainer = train.make_train(config, hide_env_loops=True)
+    assert options["evaluate_policy"] == trainer.evaluation_options == ({} if kind == "quantum" else graphs)
     cli_program = jax.jit(trainer.evaluate_policy, compiler_options=trainer.evaluation_options)
-    assert fn.lower(*programs["evaluation"][1]).as_text() == cli_program.lower(like, key).as_text()
+    text = fn.lower(sac_state, key).as_text()
+    assert text == cli_program.lower(jax.eval_shape(lambda: sac_state), key).as_text()
+    assert ("optimization_barrier" in text) is (kind == "classical")  # cuda_graphs.scan's hidden bound
+    if kind == "classical":
+        return
     policy, (state, obs) = programs["policy"]
-    expected, sac = obs, train.make_train(config).sac
+    expected, sac = obs, trainer.sac
     for _ in range(config.episode_length):  # each trip's action fed into the next trip's observation
         action = sac.deterministic_policy(state, expected, None)
         expected = expected.at[:, :action.shape[1]].add(1e-3 * action)

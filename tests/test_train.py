@@ -196,6 +196,34 @@ def test_walker2d_defaults_record_the_env_step_whole_and_mjx_step_gives_mjx_own(
         assert (env.solver_loop, env.cholesky) == ("while", "library") and not env.records_whole, argv
 
 
+def test_the_cli_compiles_each_program_with_its_options(tmp_path, monkeypatch):
+    """init and the chunk get the training programs' options (cuda_graphs.compiler_options), the
+    evaluation its trainer's (make_train's evaluation_options), as qdrl-sweep and the benchmarks
+    compile them; stopped before any compile."""
+    from qdrl_jax import cuda_graphs
+
+    training, evaluation, seen = {"xla_backend_optimization_level": 1}, {"xla_backend_optimization_level": 0}, {}
+    real_jit, real_make_train = jax.jit, cli.make_train
+
+    class Traced(Exception):
+        pass
+
+    def recording_jit(fn, compiler_options=None, **kw):
+        name = getattr(fn, "__name__", None)
+        if name in ("init", "chunk", "evaluate_policy"):
+            seen[name] = compiler_options
+            if name == "evaluate_policy":
+                raise Traced
+        return real_jit(fn, compiler_options=compiler_options, **kw)
+
+    monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None: training)
+    monkeypatch.setattr(cli, "make_train", lambda config: real_make_train(config)._replace(evaluation_options=evaluation))
+    monkeypatch.setattr(jax, "jit", recording_jit)
+    with pytest.raises(Traced):
+        run(point(total_steps=4000, out=str(tmp_path / "run")), log=lambda *_: None)
+    assert seen == {"init": training, "chunk": training, "evaluate_policy": evaluation}
+
+
 def test_existing_run_dir_is_not_overwritten(tmp_path, capsys):
     out = str(tmp_path / "run")
     assert cli.main(["--env", "point", "--total-steps", "1000", "--out", out]) == 0
@@ -319,18 +347,17 @@ def test_compile_cache_folder_and_switch(monkeypatch, tmp_path):
 
 
 def test_programs_are_stored_whole_where_loaded_ones_have_run(monkeypatch):
-    """Every program on a CPU; on a GPU those on walker2d's default step, whose kernels are XLA's
-    and the Pallas circuit's (classical or quantum actor and critics), not cuSOLVER's; none on other
-    backends."""
+    """Every program on a CPU; on a GPU those on walker2d's default step, for any actor and critics
+    (their kernels are XLA's and the Pallas circuit's), not those on cuSOLVER's factorisation; none
+    on other backends."""
     from qdrl_jax import compile_cache
 
     walker = Config(env="walker2d")
-    whole = [dataclasses.replace(walker, **kw) for kw in ({}, {"quantum": True}, {"quantum_critic": True})]
     factorising = [dataclasses.replace(walker, **kw) for kw in ({"mjx_step": True}, {"env": "humanoid"})]
-    env = {c: train.make_env(c) for c in whole + factorising}
+    env = {c: train.make_env(c) for c in [walker, *factorising]}
     for backend, stores_whole, stores_factorising in (("cpu", True, True), ("gpu", True, False), ("tpu", False, False)):
         monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
-        assert [compile_cache.stores_programs(env[c]) for c in whole] == [stores_whole] * len(whole), backend
+        assert compile_cache.stores_programs(env[walker]) is stores_whole, backend
         assert [compile_cache.stores_programs(env[c]) for c in factorising] == [stores_factorising] * 2, backend
 
 
