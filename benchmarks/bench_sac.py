@@ -10,16 +10,17 @@
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
 also the product's walker2d defaults (--overrides may name another env, but not in brax mode),
 and compiles as `qdrl-train` does (on a GPU, the training as concurrent CUDA graphs, and an MLP
-policy's evaluation too where the env step records whole; at its float32 matmul precision). SPS counts env transitions, summed over envs, per second of training;
-compilation, the random prefill and evaluation are excluded. --overrides (a JSON dict of Config
-fields, e.g. '{"mjx_step": true}') apply to our trainer only. brax mode saves its JSON after our
-run and again at each of brax's evaluations, so a time limit that cuts brax's run still leaves
-the ratio at the steps it reached ("complete": false); --baseline first trains ours at the
-product's defaults too ("ours_baseline", "baseline_speedup"). profile times, per vectorised env
-step: the whole training step (a chunk divided by its steps), the env step alone, the step's
-updates_per_step SAC updates, and one actor and one critic forward+backward pass per update,
-with the kernels each launches (work-launching ops of the compiled program). eval times the
-CLI's evaluation program per env step, and its env steps and policy alone, compiled as it is.
+policy's evaluation too where the env step records whole; at its float32 matmul precision). SPS
+counts env transitions, summed over envs, per second of training; compilation, the random prefill
+and evaluation are excluded. --overrides (a JSON dict of Config fields, e.g. '{"mjx_step": true}')
+apply to our trainer only. brax mode saves its JSON after our run and again at each of brax's
+evaluations, so a time limit that cuts brax's run still leaves the ratio at the steps it reached
+("complete": false); --baseline first trains ours at the product's defaults too ("ours_baseline",
+"baseline_speedup"). profile times, per vectorised env step: the whole training step (a chunk
+divided by its steps), the env step alone, the step's updates_per_step SAC updates, and one actor
+and one critic forward+backward pass per update, with the kernels each launches (work-launching
+ops of the compiled program). eval times the CLI's evaluation program per env step, and its env
+steps and policy alone, compiled as it is.
 
 Each mode prints a table and writes JSON to --out.
 """

@@ -15,15 +15,15 @@ while loop around cuSOLVER's Cholesky. Walker2d's default step has neither
 (qdrl_jax/mjx_patches.py), so the whole env step records. Then the loops over env steps (the
 prefill, a chunk's steps, a run's chunks, an evaluation's episode) would be unrolled into graphs of
 64 or more env steps and their updates, hundreds of thousands of nodes, while a loop of unknown
-length recorded inside an unrolled one is refused by XLA. `scan` with `hide_length` runs those loops as
-while loops whose length XLA cannot see, so that each records once, as a loop on the device. The
-same holds for the updates' loop under `--shots`, whose binomial draws are loops of unknown
-length (sac.py).
+length recorded inside an unrolled one is refused by XLA. `scan` with `hide_length` runs those
+loops as while loops whose length XLA cannot see, so that each records once, as a loop on the
+device. The same holds for the updates' loop under `--shots`, whose binomial draws are loops of
+unknown length (sac.py).
 
 The evaluation (1,000 trips of one env step of a few envs and one policy pass) records whole in
-the same way where its policy is an MLP, and then runs at the env step's own speed. A circuit's policy
-recorded in such a loop ran several times slower than the same loop under XLA's defaults, driven
-from the host a trip at a time, so a quantum evaluation compiles that way (make_train's
+the same way where its policy is an MLP, and then runs at the env step's own speed. A circuit's
+policy recorded in such a loop ran several times slower than the same loop under XLA's defaults,
+driven from the host a trip at a time, so a quantum evaluation compiles that way (make_train's
 ``evaluation_options`` and ``eval_loop``; BENCHMARKS.md, "The evaluation's compile").
 """
 
