@@ -6,6 +6,7 @@
   python benchmarks/bench_sac.py profile --overrides '{"buffer_size": 20000, "learning_starts": 1024}'  # CPU
   python benchmarks/bench_sac.py profile --kinds quantum,shots,depolarizing,parameter-shift   # a QPU's costs
   python benchmarks/bench_sac.py eval --kinds classical,quantum,quantum-xla   # where an evaluation's time goes
+  python benchmarks/bench_sac.py compile --variants cli,no-unroll,xla   # each program's compile against its speed
 
 Every mode trains brax's training-notebook SAC settings on walker2d (BRAX_CONFIG), which are
 also the product's walker2d defaults (--overrides may name another env, but not in brax mode),
@@ -20,7 +21,9 @@ evaluations, so a time limit that cuts brax's run still leaves the ratio at the 
 divided by its steps), the env step alone, the step's updates_per_step SAC updates, and one actor
 and one critic forward+backward pass per update, with the kernels each launches (work-launching
 ops of the compiled program). eval times the CLI's evaluation program per env step, and its env
-steps and policy alone, compiled as it is.
+steps and policy alone, compiled as it is. compile compiles the CLI's three programs side by side
+and times each program's compile, init, and a chunk and an evaluation per env step, as the CLI
+compiles them and in other ways (--variants).
 
 Each mode prints a table and writes JSON to --out.
 """
@@ -261,6 +264,64 @@ def mode_eval(args) -> dict:
     return {"eval": rows, "overrides": overrides}
 
 
+# compile's variants: (hide the env loops, the training programs' options, the evaluation's) as
+# make_train and the CLI compile them ("cli"), with loops of known length left as loops inside the
+# graphs ("no-unroll"), and every program as plain scans under XLA's defaults ("xla").
+NO_UNROLL = {**cuda_graphs.CONCURRENT_GRAPHS, "xla_gpu_command_buffer_unroll_loops": False}
+COMPILE_VARIANTS = ("cli", "no-unroll", "xla")
+
+
+def variant_programs(kind: str, variant: str, overrides: dict) -> tuple[Config, dict]:
+    """(config, name -> (jitted function, arguments)): the CLI's three programs of `kind` (as eval
+    mode's kinds) compiled as `variant` says; the chunk does not donate its state, so that it can
+    be timed again."""
+    config = eval_config(kind, overrides)
+    validate(config)
+    gpu = bool(cuda_graphs.compiler_options())
+    trainer = make_train(config, hide_env_loops=None if variant != "xla" else False)
+    training = {"cli": cuda_graphs.compiler_options(), "no-unroll": NO_UNROLL if gpu else {}, "xla": {}}[variant]
+    evaluation = training if trainer.evaluation_options else {}
+    key = jax.random.PRNGKey(0)
+    like = jax.eval_shape(trainer.init, key)
+    return config, {"init": (jax.jit(trainer.init, compiler_options=training), (key,)),
+                    "chunk": (jax.jit(trainer.chunk, compiler_options=training), (like,)),
+                    "evaluation": (jax.jit(trainer.evaluate_policy, compiler_options=evaluation), (like.sac, key))}
+
+
+def compile_parts(kind: str, variant: str, overrides: dict) -> dict:
+    """Each program's compile seconds (side by side, as the CLI compiles them), init's seconds, and
+    milliseconds per env step of the chunk and of the evaluation."""
+    config, programs = variant_programs(kind, variant, overrides)
+    timed = Phases()
+    t0 = time.perf_counter()
+    compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in programs.items()}, timed)
+    row = {"kind": kind, "variant": variant, "compile_s": time.perf_counter() - t0,
+           **{f"compile_{name}_s": timed.seconds[f"compiling {name}"] for name in programs}}
+    key = jax.random.PRNGKey(0)
+    row["init_s"] = time_fn(compiled["init"], key, repeats=1)
+    state = compiled["init"](key)
+    row["chunk_ms"] = 1e3 * time_fn(compiled["chunk"], state, repeats=3) / config.steps_per_chunk
+    row["evaluation_ms"] = 1e3 * time_fn(compiled["evaluation"], state.sac, key, repeats=3) / config.episode_length
+    return row
+
+
+def mode_compile(args) -> dict:
+    overrides, kinds, variants = dict(args.overrides), kind_list(args.kinds), kind_list(args.variants)
+    rows = []
+    for kind in kinds:
+        for variant in variants:  # saved per row, so a time limit keeps those before
+            rows.append(compile_parts(kind, variant, overrides))
+            write_json(args, {"compile": rows, "overrides": overrides})
+            print(f"  {kind} {variant}: " + ", ".join(f"{k} {v:.2f}" for k, v in rows[-1].items()
+                                                   if isinstance(v, float)), flush=True)
+    keys = [k for k in rows[0] if k not in ("kind", "variant")]
+    print(f"\nthe CLI's programs: compile s (side by side), init s, ms per env step ({device_name()})")
+    print(f"{'':<22}" + "".join(f"{r['kind'] + ' ' + r['variant']:>22}" for r in rows))
+    for k in keys:
+        print(f"{k:<22}" + "".join(f"{r[k]:>22.3f}" for r in rows))
+    return {"compile": rows, "overrides": overrides}
+
+
 def mode_quantum(args) -> dict:
     overrides = {"env": "walker2d", "quantum": True, "total_steps": args.steps, "eval_episodes": 16,
                  **dict(args.overrides)}
@@ -422,7 +483,7 @@ def _seconds(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("mode", choices=["brax", "quantum", "profile", "eval"])
+    parser.add_argument("mode", choices=["brax", "quantum", "profile", "eval", "compile"])
     # None: not given, so that a mode which ignores a flag refuses it (MODE_FLAGS, DEFAULTS)
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="env steps to train (brax, quantum; default: 1,000,000)")
@@ -435,17 +496,21 @@ def build_parser() -> argparse.ArgumentParser:
                              "for both ratios from one command")
     parser.add_argument("--kinds", default=None,
                         help=f"profile: comma list of {', '.join(KINDS)} (shots: 1000; depolarizing: 1e-3 per gate; "
-                             "parameter-shift: 1000 shots, gradients by the shift rule); eval: of "
+                             "parameter-shift: 1000 shots, gradients by the shift rule); eval and compile: of "
                              f"{', '.join(EVAL_KINDS)} (quantum-xla: the circuit as XLA ops, not the Pallas kernel); "
                              "default: classical,quantum")
+    parser.add_argument("--variants", default=None,
+                        help=f"compile: comma list of {', '.join(COMPILE_VARIANTS)} (cli: as qdrl-train compiles; "
+                             "no-unroll: loops of known length left as loops in the CUDA graphs; xla: plain scans "
+                             "under XLA's defaults); default: cli")
     parser.add_argument("--out", type=output_file, default="bench_out/sac.json", help="JSON path")
     return parser
 
 
 # The modes that read each flag, and the defaults of those left unset.
 MODE_FLAGS = {"steps": ("brax", "quantum"), "evals": ("brax", "quantum"), "seconds": ("quantum",),
-              "baseline": ("brax",), "kinds": ("profile", "eval")}
-DEFAULTS = {"steps": 1_000_000, "evals": 10, "seconds": float("inf"), "kinds": "classical,quantum"}
+              "baseline": ("brax",), "kinds": ("profile", "eval", "compile"), "variants": ("compile",)}
+DEFAULTS = {"steps": 1_000_000, "evals": 10, "seconds": float("inf"), "kinds": "classical,quantum", "variants": "cli"}
 
 
 def main(argv=None) -> int:
@@ -458,11 +523,14 @@ def main(argv=None) -> int:
             setattr(args, name, DEFAULTS[name])
     if args.mode == "brax" and args.overrides.get("env", "walker2d") != "walker2d":
         parser.error("brax mode compares walker2d only: brax's SAC trains its own walker2d")
-    known = {"profile": KINDS, "eval": EVAL_KINDS}.get(args.mode)
+    known = {"profile": KINDS, "eval": EVAL_KINDS, "compile": EVAL_KINDS}.get(args.mode)
     if known is not None and (not kind_list(args.kinds) or set(kind_list(args.kinds)) - set(known)):
         parser.error(f"{args.mode}: --kinds takes a comma list of {', '.join(known)}")
     use_training_precision()  # the float32 matmul precision qdrl-train runs at
-    modes = {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile, "eval": mode_eval}
+    if args.mode == "compile" and (not kind_list(args.variants) or set(kind_list(args.variants)) - set(COMPILE_VARIANTS)):
+        parser.error(f"compile: --variants takes a comma list of {', '.join(COMPILE_VARIANTS)}")
+    modes = {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile, "eval": mode_eval,
+             "compile": mode_compile}
     try:
         result = modes[args.mode](args)
     except ConfigError as err:  # each mode validates its configs before training

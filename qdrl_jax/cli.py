@@ -186,8 +186,9 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                    "evaluation": trainer.evaluation_options}
         # Every program compiles before the first env step, so that what follows is training alone
         # and the progress bar's ETA holds from its first line. Tracing holds the GIL; XLA's
-        # compiles do not, and run side by side (or load from the persistent cache). The state's
-        # shapes come from tracing init, whose env step the other programs then reuse.
+        # compiles do not: each program compiles on a thread of its own from when it is traced,
+        # while the next one traces, and they run side by side (or load from the persistent cache).
+        # The state's shapes come from tracing init, whose env step the other programs then reuse.
         programs = {"init": (f"{trainer.prefill_steps} random-action steps x {config.num_envs} envs",
                              trainer.init, {}),
                     "chunk": (f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
@@ -202,33 +203,42 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         if key and compile_cache.has_programs(key, programs):
             with phases(f"loading compiled programs ({', '.join(programs)})"):
                 stored = compile_cache.load_programs(key, programs)
-        if stored:
-            like = stored[1]
-        else:
-            lowered = {}
-            with phases(f"tracing ({', '.join(programs)})"):
-                with phases.time("tracing shapes"):
-                    like = jax.eval_shape(trainer.init, k_train)
-                arguments = {"init": (k_train,), "chunk": (like,), "evaluation": (like.sac, k_eval)}
-                for name, (_, fn, jit_args) in programs.items():
-                    with phases.time(f"tracing {name}"):
-                        lowered[name] = jax.jit(fn, compiler_options=options[name], **jit_args).lower(
-                            *arguments[name])
-        if resume:  # before minutes of compiling, which a refused resume would waste
-            state = restore_newest(checkpoints, like, log)
-            log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
-        finished = resume and int(state.chunk) >= trainer.num_chunks  # nothing to train: nothing to compile
-        if stored:
-            compiled = stored[0]
-        elif finished:
-            compiled = {}
-        else:
-            with phases("compiling (" + "; ".join(f"{name}: {p[0]}" for name, p in programs.items()) + ")"):
-                with compile_cache.CacheHits() as hits:
-                    compiled = compile_cache.compile_all(lowered, phases)
-            if key:  # those compiled here, not loaded from jax's cache (CacheHits)
-                with phases.time("storing compiled programs"):
-                    compile_cache.save_programs(key, {n: c for n, c in compiled.items() if n not in hits.names}, like)
+        compiles, lowered = compile_cache.SideBySide(phases), {}
+        with compile_cache.CacheHits() as hits:  # the compiles' threads, from the first to the last
+            if stored:
+                like = stored[1]
+            else:
+                with phases(f"tracing ({', '.join(programs)})"):
+                    if resume:
+                        with phases.time("tracing shapes"):
+                            like = jax.eval_shape(trainer.init, k_train)
+                    arguments = {"init": lambda: (k_train,), "chunk": lambda: (like,),
+                                 "evaluation": lambda: (like.sac, k_eval)}  # like: init's shapes, once traced
+                    for name, (_, fn, jit_args) in programs.items():
+                        with phases.time(f"tracing {name}"):
+                            traced = jax.jit(fn, compiler_options=options[name], **jit_args).trace(*arguments[name]())
+                            lowered[name] = traced.lower()
+                        if name == "init":
+                            like = traced.out_info
+                        if not resume:  # a resume's compile waits for its restore, which may refuse it
+                            compiles.start(name, lowered[name].compile)
+            if resume:
+                state = restore_newest(checkpoints, like, log)
+                log(f"resumed {run_dir} at chunk {int(state.chunk)} ({int(state.env_steps):,} env steps)")
+            finished = resume and int(state.chunk) >= trainer.num_chunks  # nothing to train: nothing to compile
+            if stored:
+                compiled = stored[0]
+            elif finished:
+                compiled = {}
+            else:
+                with phases("compiling (" + "; ".join(f"{name}: {p[0]}" for name, p in programs.items()) + ")"):
+                    for name, program in lowered.items():
+                        if not compiles.started(name):
+                            compiles.start(name, program.compile)
+                    compiled = compiles.results()
+        if key and not stored and not finished:  # those compiled here, not loaded from jax's cache (CacheHits)
+            with phases.time("storing compiled programs"):
+                compile_cache.save_programs(key, {n: c for n, c in compiled.items() if n not in hits.names}, like)
         init_fn, chunk_fn, eval_fn = compiled.get("init"), compiled.get("chunk"), compiled.get("evaluation")
         if not resume:
             with phases("prefill"):

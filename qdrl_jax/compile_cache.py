@@ -53,30 +53,51 @@ def compile_all(lowered: dict, phases=None) -> dict:
 
 
 def side_by_side(work: dict, phases=None, label: str = COMPILING) -> dict:
-    """name -> the result of each of `work`'s calls (name -> a function of no argument), each on
-    its own thread: XLA releases the GIL while it compiles or loads a program, so the run waits
-    for the slowest, not for their sum. Each call's seconds go to `phases` as "<label> <name>". A
-    failed call raises its error here. The threads are daemons: a Ctrl-C need not wait for XLA."""
-    results, errors = {}, {}
+    """name -> the result of each of `work`'s calls (name -> a function of no argument), run at
+    once by SideBySide."""
+    runs = SideBySide(phases, label)
+    for name, call in work.items():
+        runs.start(name, call)
+    return runs.results()
 
-    def one(name, call):
-        t0 = time.perf_counter()
-        try:
-            results[name] = call()
-        except BaseException as err:  # noqa: BLE001 - re-raised on the calling thread
-            errors[name] = err
-        if phases is not None:
-            phases.seconds[f"{label} {name}"] = time.perf_counter() - t0
 
-    threads = [threading.Thread(target=one, args=item, daemon=True, name=f"{label} {item[0]}") for item in work.items()]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    for name in work:
-        if name in errors:
-            raise errors[name]
-    return {name: results[name] for name in work}
+class SideBySide:
+    """Calls that run side by side, each on its own thread from when it is started: XLA releases
+    the GIL while it compiles or loads a program, so the caller waits for the slowest, not for
+    their sum, and may trace the next program while the last one started compiles. Each call's
+    seconds go to `phases` as "<label> <name>". The threads are daemons: a Ctrl-C need not wait
+    for XLA."""
+
+    def __init__(self, phases=None, label: str = COMPILING):
+        self.phases, self.label = phases, label
+        self._threads: dict[str, threading.Thread] = {}
+        self._results, self._errors = {}, {}
+
+    def start(self, name: str, call) -> None:
+        def one():
+            t0 = time.perf_counter()
+            try:
+                self._results[name] = call()
+            except BaseException as err:  # noqa: BLE001 - re-raised on the calling thread
+                self._errors[name] = err
+            if self.phases is not None:
+                self.phases.seconds[f"{self.label} {name}"] = time.perf_counter() - t0
+
+        self._threads[name] = threading.Thread(target=one, daemon=True, name=f"{self.label} {name}")
+        self._threads[name].start()
+
+    def started(self, name: str) -> bool:
+        return name in self._threads
+
+    def results(self) -> dict:
+        """name -> the result of each call started, in the order they started, once all have
+        returned; a failed call raises its error here."""
+        for thread in self._threads.values():
+            thread.join()
+        for name in self._threads:
+            if name in self._errors:
+                raise self._errors[name]
+        return {name: self._results[name] for name in self._threads}
 
 
 # Whole compiled programs, kept beside jax's entries so that a run whose programs are already

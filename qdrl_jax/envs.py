@@ -47,13 +47,14 @@ record it whole (cuda_graphs.py). The line search converges within 2 steps almos
 capping it at 4 reproduces the XML settings' physics to f32 rounding, while 3 does not; Newton
 iterations cannot be cut (BENCHMARKS.md, "Env step").
 
-The auto-reset is exact and cheap: `mjx.step` recomputes every derived field from qpos,
-qvel, ctrl, act and qacc_warmstart, and `pipeline_init` leaves qacc_warmstart at zero. So the
-just-stepped state with fresh qpos/qvel, zeroed warmstart and recomputed kinematics (humanoid's
-obs and brax's `x`/`xd` need them) steps exactly like `pipeline_init`'s state, at the cost of
-kinematics instead of a whole forward pass. Only contact/constraint diagnostics of a just-reset
-pipeline_state are stale (finite) until the next step. Under vmap the reset is evaluated every
-step (a select), so its cost is what matters.
+Resets are exact and cheap: `mjx.step` recomputes every derived field from qpos, qvel, ctrl,
+act and qacc_warmstart, and `pipeline_init` leaves qacc_warmstart at zero. So a state with fresh
+qpos/qvel, zeroed warmstart and recomputed kinematics (humanoid's obs and brax's `x`/`xd` need
+them) steps exactly like `pipeline_init`'s, at the cost of kinematics instead of a whole forward
+pass: `reset` builds it on `mjx.make_data`'s state, the auto-reset on the just-stepped one. Only
+contact/constraint diagnostics of a just-reset pipeline_state are stale (finite) until the next
+step. Under vmap the auto-reset is evaluated every step (a select), so its cost is what matters;
+the forward pass would also put MJX's constraint solver into every program that resets.
 """
 
 import contextlib
@@ -70,6 +71,7 @@ import jax.numpy as jnp
 from brax import envs as brax_envs
 from brax.base import Motion, Transform
 from brax.envs.base import State as BraxState
+from brax.mjx import pipeline as brax_pipeline
 from mujoco import mjx
 
 from qdrl_jax.config import ENVS, MJX_SOLVER
@@ -214,9 +216,9 @@ class Env:
         qpos = self.sys.init_q + jax.random.uniform(k_q, (self.sys.q_size(),), minval=-s, maxval=s)
         return qpos, jax.random.uniform(k_qd, (self.sys.qd_size(),), minval=-s, maxval=s)
 
-    def _restart(self, ps, key):
-        """Fresh state built on `ps` (see module docstring for why this is exact)."""
-        qpos, qvel = self._sample(key)
+    def _start(self, ps, qpos, qvel):
+        """An episode's start at qpos/qvel built on `ps` (the module docstring says why this is
+        exact): -> (pipeline_state, obs)."""
         zero = jnp.zeros_like
         d = ps.replace(qpos=qpos, qvel=qvel, qacc_warmstart=zero(ps.qacc_warmstart),
                        ctrl=zero(ps.ctrl), act=zero(ps.act), time=zero(ps.time))
@@ -224,10 +226,19 @@ class Env:
         ps = d.replace(q=d.qpos, qd=d.qvel, **_brax_frames(self.sys, d))
         return ps, self._obs(ps, jnp.zeros(self.action_size))
 
+    def _restart(self, ps, key):
+        """A fresh episode's start built on the just-stepped `ps`."""
+        return self._start(ps, *self._sample(key))
+
+    def _blank(self):
+        """`pipeline_init`'s state before its forward pass: mjx.make_data's, as brax's State."""
+        data = mjx.make_data(self.sys)
+        fields = dict(data.__dict__, contact=brax_pipeline._reformat_contact(self.sys, data.contact))
+        return brax_pipeline.State(q=data.qpos, qd=data.qvel, **_brax_frames(self.sys, data), **fields)
+
     def reset_to(self, rng: jax.Array, qpos: jax.Array, qvel: jax.Array) -> EnvState:
         """Episode start at the given qpos/qvel; `rng` seeds later auto-resets."""
-        ps = self._brax.pipeline_init(qpos, qvel)
-        obs = self._obs(ps, jnp.zeros(self.action_size))
+        ps, obs = self._start(self._blank(), qpos, qvel)
         f0, i0 = jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32)
         metrics = EpisodeMetrics(f0, i0, f0, f0, i0, f0, i0, i0)
         return EnvState(ps, obs, f0, f0, f0, f0, obs, jnp.ones((), jnp.float32), metrics, rng, i0)

@@ -133,12 +133,15 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         f"{config.steps_per_chunk} steps x {config.num_envs} envs x {m_count} members) and evaluation ...")
     t_start = time.perf_counter()
     # The three programs compile side by side before init runs, the segment and the evaluation on
-    # the state's shapes (XLA releases the GIL while it compiles: the wait is the slowest of them).
+    # the state's shapes. Each compiles from when it is traced, while the next one traces (XLA
+    # releases the GIL while it compiles): the wait is the slowest of them.
+    compiles = compile_cache.SideBySide()
     init = sweep.init.trace(*init_args)
+    compiles.start("init", init.lower().compile)
     like = sharding.leading_shapes(init.out_info, mesh)
-    compiled = compile_cache.compile_all({"init": init.lower(),
-                                          "segment": sweep.segment.lower(like, jnp.int32(sweep.segment_chunks)),
-                                          "evaluation": sweep.evaluate.lower(like, eval_keys, jnp.int32(0))})
+    compiles.start("segment", sweep.segment.lower(like, jnp.int32(sweep.segment_chunks)).compile)
+    compiles.start("evaluation", sweep.evaluate.lower(like, eval_keys, jnp.int32(0)).compile)
+    compiled = compiles.results()
     segment, evaluate = compiled["segment"], compiled["evaluation"]
     compile_s = time.perf_counter() - t_start
     state = jax.block_until_ready(sharding.shard_leading(compiled["init"](*init_args), mesh))

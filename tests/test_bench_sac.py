@@ -4,6 +4,7 @@ counts kernels from the compiled program."""
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 
@@ -75,6 +76,51 @@ def test_eval_mode_times_the_clis_evaluation_program(monkeypatch, kind):
         expected = expected.at[:, :action.shape[1]].add(1e-3 * action)
     assert not jnp.array_equal(expected, obs)
     np.testing.assert_allclose(policy(state, obs), expected, rtol=1e-5, atol=1e-7)
+
+
+def test_compile_modes_variants_compile_as_they_say(monkeypatch):
+    """compile mode's "cli" variant is the CLI's options (the evaluation's from its trainer) with the
+    env loops hidden (faked here, as on a GPU where the env step records whole), "no-unroll" the
+    same graphs with XLA's loop unrolling off, "xla" XLA's defaults with plain scans."""
+    from qdrl_jax import cuda_graphs
+
+    graphs, real_jit, real_make_train = {"xla_backend_optimization_level": 0}, jax.jit, bench_sac.make_train
+    monkeypatch.setattr(cuda_graphs, "compiler_options", lambda backend=None: graphs)
+    monkeypatch.setattr(bench_sac, "make_train",
+                        lambda config, hide_env_loops=None: real_make_train(config, hide_env_loops=hide_env_loops
+                                                                            is not False))
+    overrides = {"env": "point", "episode_length": 6, "eval_episodes": 2}
+    for variant, training in [("cli", graphs), ("no-unroll", bench_sac.NO_UNROLL), ("xla", {})]:
+        options = {}
+
+        def recording_jit(fn, compiler_options=None, **kw):
+            if fn.__name__ in ("init", "chunk", "evaluate_policy"):
+                options[fn.__name__] = compiler_options
+            return real_jit(fn, compiler_options=compiler_options, **kw)
+
+        monkeypatch.setattr(jax, "jit", recording_jit)
+        _, programs = bench_sac.variant_programs("classical", variant, overrides)
+        monkeypatch.setattr(jax, "jit", real_jit)
+        assert options == {"init": training, "chunk": training, "evaluate_policy": training}, variant
+        text = programs["init"][0].lower(*programs["init"][1]).as_text()
+        assert ("optimization_barrier" in text) is (variant != "xla"), variant  # cuda_graphs.scan's hidden bound
+    assert {k: v for k, v in bench_sac.NO_UNROLL.items() if k != "xla_gpu_command_buffer_unroll_loops"} == \
+        {k: v for k, v in cuda_graphs.CONCURRENT_GRAPHS.items() if k != "xla_gpu_command_buffer_unroll_loops"}
+    assert bench_sac.NO_UNROLL["xla_gpu_command_buffer_unroll_loops"] is False
+
+
+def test_compile_mode_times_each_program(tmp_path, refusal, capsys):
+    out = tmp_path / "c.json"
+    assert bench_sac.main(["compile", "--kinds", "classical", "--variants", "xla", "--out", str(out), "--overrides",
+                           '{"env": "point", "episode_length": 6, "eval_episodes": 2}']) == 0
+    (row,) = json.loads(out.read_text())["compile"]
+    assert {k for k, v in row.items() if isinstance(v, float) and v > 0} == {
+        "compile_s", "compile_init_s", "compile_chunk_s", "compile_evaluation_s", "init_s", "chunk_ms",
+        "evaluation_ms"}
+    assert row["compile_s"] >= max(row["compile_init_s"], row["compile_chunk_s"], row["compile_evaluation_s"])
+    capsys.readouterr()  # the table
+    assert "--variants takes" in refusal(lambda: bench_sac.main(["compile", "--variants", "fast"]))
+    assert "--variants applies to compile" in refusal(lambda: bench_sac.main(["eval", "--variants", "xla"]))
 
 
 def test_baseline_runs_the_product_defaults_before_the_overrides(tmp_path, monkeypatch):

@@ -381,16 +381,23 @@ def test_auto_reset_is_fresh_and_exact(request, name):
     if name == "walker":  # humanoid's quaternion is renormalised after the draw
         assert np.all(np.abs(qpos - np.asarray(env.sys.init_q)) <= noise + 1e-7)
     assert np.all(np.abs(qvel) <= noise + 1e-7)
-    # The cheap in-step reset equals a full pipeline_init at the same qpos/qvel, and steps identically.
+    # The cheap resets, the in-step one and reset_to's (kinematics on make_data's state), equal a
+    # full pipeline_init (a forward pass) at the same qpos/qvel, and step identically.
+    pipeline_init = _compile(env._brax.pipeline_init, qpos[0], qvel[0])
     for fresh in starts:
-        full = h.reset_to(fresh.pipeline_state.qpos, fresh.pipeline_state.qvel)
-        np.testing.assert_allclose(fresh.obs, full.obs, atol=1e-5)
-        _leaves_close((fresh.pipeline_state.x, fresh.pipeline_state.xd), (full.pipeline_state.x, full.pipeline_state.xd), 1e-5)
-        stepped, reference = h.step(fresh, actions[0]), h.step(full, actions[0])
-        # 1e-5: reset_to renormalises humanoid's already-unit quaternion, moving its last bits.
-        _leaves_close((stepped.pipeline_state.qpos, stepped.pipeline_state.qvel),
-                      (reference.pipeline_state.qpos, reference.pipeline_state.qvel), 1e-5)
-        _leaves_close((stepped.obs, stepped.reward), (reference.obs, reference.reward), 1e-4)
+        started = h.reset_to(fresh.pipeline_state.qpos, fresh.pipeline_state.qvel)
+        ps = pipeline_init(fresh.pipeline_state.qpos, fresh.pipeline_state.qvel)
+        full = started.replace(pipeline_state=ps, obs=env._obs(ps, jnp.zeros(env.action_size)))
+        reference = h.step(full, actions[0])
+        for cheap in (fresh, started):
+            np.testing.assert_allclose(cheap.obs, full.obs, atol=1e-5)
+            _leaves_close((cheap.pipeline_state.x, cheap.pipeline_state.xd),
+                          (full.pipeline_state.x, full.pipeline_state.xd), 1e-5)
+            stepped = h.step(cheap, actions[0])
+            # 1e-5: pipeline_init renormalises humanoid's already-unit quaternion, moving its last bits.
+            _leaves_close((stepped.pipeline_state.qpos, stepped.pipeline_state.qvel),
+                          (reference.pipeline_state.qpos, reference.pipeline_state.qvel), 1e-5)
+            _leaves_close((stepped.obs, stepped.reward), (reference.obs, reference.reward), 1e-4)
 
 
 @pytest.mark.parametrize("poison", [np.nan, np.inf])

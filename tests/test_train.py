@@ -224,6 +224,44 @@ def test_the_cli_compiles_each_program_with_its_options(tmp_path, monkeypatch):
     assert seen == {"init": training, "chunk": training, "evaluate_policy": evaluation}
 
 
+def test_the_cli_compiles_each_program_while_the_next_one_traces(tmp_path, monkeypatch):
+    """A fresh run starts each program's compile as soon as that program is traced, so that the
+    compiles (which release the GIL) hide the later programs' tracing; a resume starts its
+    compiles only after its restore, which may refuse it."""
+    import contextlib
+
+    from qdrl_jax import compile_cache
+    from qdrl_jax.runlog import Phases
+
+    events, real_start, real_time, real_restore = [], compile_cache.SideBySide.start, Phases.time, cli.restore_newest
+
+    def start(self, name, call):
+        events.append(f"compile {name}")
+        return real_start(self, name, call)
+
+    @contextlib.contextmanager
+    def timed(self, name):
+        events.append(name)
+        with real_time(self, name):
+            yield
+
+    def restore(*args, **kw):
+        events.append("restore")
+        return real_restore(*args, **kw)
+
+    monkeypatch.setattr(compile_cache.SideBySide, "start", start)
+    monkeypatch.setattr(Phases, "time", timed)
+    monkeypatch.setattr(cli, "restore_newest", restore)
+    out = str(tmp_path / "run")
+    run(point(total_steps=1000, out=out), log=lambda *_: None)
+    assert events == ["tracing init", "compile init", "tracing chunk", "compile chunk",
+                      "tracing evaluation", "compile evaluation"]
+    events.clear()
+    run(point(total_steps=2000, out=out), resume=True, log=lambda *_: None)
+    assert events == ["tracing shapes", "tracing chunk", "tracing evaluation", "restore",
+                      "compile chunk", "compile evaluation"]
+
+
 def test_existing_run_dir_is_not_overwritten(tmp_path, capsys):
     out = str(tmp_path / "run")
     assert cli.main(["--env", "point", "--total-steps", "1000", "--out", out]) == 0
@@ -395,7 +433,8 @@ def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_p
 def test_side_by_side_runs_its_calls_at_once_and_keeps_their_order():
     """compile_cache.side_by_side, which compile_all and load_programs run through, runs its calls at
     once (each waits here for all of them), keeps their order and seconds, and raises a failed
-    call's error on the calling thread."""
+    call's error on the calling thread; SideBySide, which the CLIs start a compile at a time with,
+    runs each call from its start."""
     import threading
 
     from qdrl_jax import compile_cache
@@ -407,5 +446,11 @@ def test_side_by_side_runs_its_calls_at_once_and_keeps_their_order():
                                          phases, "loading")
     assert list(results.items()) == [("a", "a"), ("b", "b"), ("c", "c")]
     assert {"loading a", "loading b", "loading c"} <= set(phases.seconds)
+    # A call runs from its start, not from when the results are asked for.
+    ran, runs = threading.Event(), compile_cache.SideBySide()
+    runs.start("first", ran.set)
+    assert ran.wait(timeout=30) and runs.started("first") and not runs.started("second")
+    runs.start("second", lambda: 2)
+    assert runs.results() == {"first": None, "second": 2}
     with pytest.raises(ZeroDivisionError):
         compile_cache.side_by_side({"ok": lambda: 1, "bad": lambda: 1 / 0})
