@@ -21,9 +21,9 @@ evaluations, so a time limit that cuts brax's run still leaves the ratio at the 
 divided by its steps), the env step alone, the step's updates_per_step SAC updates, and one actor
 and one critic forward+backward pass per update, with the kernels each launches (work-launching
 ops of the compiled program). eval times the CLI's evaluation program per env step, and its env
-steps and policy alone, compiled as it is. compile compiles the CLI's three programs side by side
-and times each program's compile, init, and a chunk and an evaluation per env step, as the CLI
-compiles them and in other ways (--variants).
+steps and policy alone, compiled as it is. compile traces the CLI's three programs, then compiles
+them side by side, and times each program's compile, init, and a chunk and an evaluation per env
+step, with the CLI's compile options and others (--variants).
 
 Each mode prints a table and writes JSON to --out.
 """
@@ -289,13 +289,15 @@ def variant_programs(kind: str, variant: str, overrides: dict) -> tuple[Config, 
 
 
 def compile_parts(kind: str, variant: str, overrides: dict) -> dict:
-    """Each program's compile seconds (side by side, as the CLI compiles them), init's seconds, and
-    milliseconds per env step of the chunk and of the evaluation."""
+    """Seconds tracing the three programs, then compiling them side by side (the slowest, and each
+    one's), init's seconds, and milliseconds per env step of the chunk and of the evaluation."""
     config, programs = variant_programs(kind, variant, overrides)
     timed = Phases()
     t0 = time.perf_counter()
-    compiled = compile_all({name: fn.lower(*a) for name, (fn, a) in programs.items()}, timed)
-    row = {"kind": kind, "variant": variant, "compile_s": time.perf_counter() - t0,
+    lowered = {name: fn.lower(*a) for name, (fn, a) in programs.items()}
+    t1 = time.perf_counter()
+    compiled = compile_all(lowered, timed)
+    row = {"kind": kind, "variant": variant, "trace_s": t1 - t0, "compile_s": time.perf_counter() - t1,
            **{f"compile_{name}_s": timed.seconds[f"compiling {name}"] for name in programs}}
     key = jax.random.PRNGKey(0)
     row["init_s"] = time_fn(compiled["init"], key, repeats=1)
@@ -315,7 +317,8 @@ def mode_compile(args) -> dict:
             print(f"  {kind} {variant}: " + ", ".join(f"{k} {v:.2f}" for k, v in rows[-1].items()
                                                    if isinstance(v, float)), flush=True)
     keys = [k for k in rows[0] if k not in ("kind", "variant")]
-    print(f"\nthe CLI's programs: compile s (side by side), init s, ms per env step ({device_name()})")
+    print(f"\nthe CLI's programs: trace s (all three), compile s (side by side), init s, ms per env step "
+          f"({device_name()})")
     print(f"{'':<22}" + "".join(f"{r['kind'] + ' ' + r['variant']:>22}" for r in rows))
     for k in keys:
         print(f"{k:<22}" + "".join(f"{r[k]:>22.3f}" for r in rows))
@@ -518,7 +521,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     for name, modes in MODE_FLAGS.items():
         if getattr(args, name) not in (None, False) and args.mode not in modes:
-            parser.error(f"--{name} applies to {' and '.join(modes)} mode{'s' if len(modes) > 1 else ''} only")
+            listed = " and ".join(modes) if len(modes) < 3 else f"{', '.join(modes[:-1])} and {modes[-1]}"
+            parser.error(f"--{name} applies to {listed} mode{'s' if len(modes) > 1 else ''} only")
         if getattr(args, name) is None:
             setattr(args, name, DEFAULTS[name])
     if args.mode == "brax" and args.overrides.get("env", "walker2d") != "walker2d":

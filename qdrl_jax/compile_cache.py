@@ -43,7 +43,7 @@ def enable(off: bool = False) -> str | None:
     return folder
 
 
-COMPILING = "compiling"  # compile_all's label: its threads' names, by which CacheHits tells the programs
+COMPILING = "compiling"  # the compiles' label: their threads' names, by which CacheHits tells the programs
 
 
 def compile_all(lowered: dict, phases=None) -> dict:
@@ -66,7 +66,7 @@ class SideBySide:
     the GIL while it compiles or loads a program, so the caller waits for the slowest, not for
     their sum, and may trace the next program while the last one started compiles. Each call's
     seconds go to `phases` as "<label> <name>". The threads are daemons: a Ctrl-C need not wait
-    for XLA."""
+    for XLA, and calls started by a caller that stops before `results` finish on their own."""
 
     def __init__(self, phases=None, label: str = COMPILING):
         self.phases, self.label = phases, label
@@ -74,6 +74,9 @@ class SideBySide:
         self._results, self._errors = {}, {}
 
     def start(self, name: str, call) -> None:
+        if name in self._threads:
+            raise ValueError(f"{name} is already started")
+
         def one():
             t0 = time.perf_counter()
             try:
@@ -179,7 +182,7 @@ def _read_lines(path: str) -> list[str]:
 
 
 class CacheHits:
-    """The programs (by compile_all's thread names) that jax loaded from its persistent cache
+    """The programs (by their compile threads' names) that jax loaded from its persistent cache
     while entered. Such a program serializes incompletely (on a CPU without its kernels' code:
     loading it fails with "Function ... not found"), so only those compiled afresh are stored. A
     program jax's cache already holds, stored under no key (the same HLO after an edit of this

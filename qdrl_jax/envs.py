@@ -51,10 +51,12 @@ Resets are exact and cheap: `mjx.step` recomputes every derived field from qpos,
 act and qacc_warmstart, and `pipeline_init` leaves qacc_warmstart at zero. So a state with fresh
 qpos/qvel, zeroed warmstart and recomputed kinematics (humanoid's obs and brax's `x`/`xd` need
 them) steps exactly like `pipeline_init`'s, at the cost of kinematics instead of a whole forward
-pass: `reset` builds it on `mjx.make_data`'s state, the auto-reset on the just-stepped one. Only
-contact/constraint diagnostics of a just-reset pipeline_state are stale (finite) until the next
-step. Under vmap the auto-reset is evaluated every step (a select), so its cost is what matters;
-the forward pass would also put MJX's constraint solver into every program that resets.
+pass: `reset` builds it on `mjx.make_data`'s state, the auto-reset on the just-stepped one. The
+fields kinematics does not compute (contacts, constraint and dynamics terms, forces, sensors) keep
+make_data's zeros or the last step's values, finite, until the next step; nothing reads them.
+Under vmap the auto-reset is evaluated every step (a select), so its cost is what matters; the
+forward pass would also put a constraint solve, with MJX's own while loop and library Cholesky,
+into every program that resets (init, the evaluation).
 """
 
 import contextlib

@@ -115,9 +115,10 @@ def test_compile_mode_times_each_program(tmp_path, refusal, capsys):
                            '{"env": "point", "episode_length": 6, "eval_episodes": 2}']) == 0
     (row,) = json.loads(out.read_text())["compile"]
     assert {k for k, v in row.items() if isinstance(v, float) and v > 0} == {
-        "compile_s", "compile_init_s", "compile_chunk_s", "compile_evaluation_s", "init_s", "chunk_ms",
+        "trace_s", "compile_s", "compile_init_s", "compile_chunk_s", "compile_evaluation_s", "init_s", "chunk_ms",
         "evaluation_ms"}
-    assert row["compile_s"] >= max(row["compile_init_s"], row["compile_chunk_s"], row["compile_evaluation_s"])
+    slowest = max(row["compile_init_s"], row["compile_chunk_s"], row["compile_evaluation_s"])
+    assert slowest <= row["compile_s"] < slowest + 1.0  # the wait for the slowest, tracing apart
     capsys.readouterr()  # the table
     assert "--variants takes" in refusal(lambda: bench_sac.main(["compile", "--variants", "fast"]))
     assert "--variants applies to compile" in refusal(lambda: bench_sac.main(["eval", "--variants", "xla"]))
@@ -166,7 +167,7 @@ def test_brax_mode_refuses_what_the_cli_refuses_before_training(monkeypatch, ref
     (["--overrides", '{"quantum": 1}'], "quantum takes true or false, got 1"),
     (["--overrides", '{"gamma": "0.99"}'], 'gamma takes a number, got "0.99"'),
     (["--overrides", '{"hidden": [32, "a"]}'], 'hidden takes a list of integers, got [32, "a"]'),
-    (["--kinds", "foo"], "--kinds applies to profile and eval modes only"),
+    (["--kinds", "foo"], "--kinds applies to profile, eval and compile modes only"),
     (["--out", os.path.join(os.path.abspath(__file__), "sac.json")], "test_bench_sac.py is a file"),
 ])
 def test_bad_arguments_are_one_line_before_anything_trains(flags, message, refusal, monkeypatch):
@@ -182,7 +183,7 @@ def test_overrides_of_the_right_types_make_the_clis_config():
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["brax", "--kinds", "classical"], "--kinds applies to profile and eval modes only"),
+    (["brax", "--kinds", "classical"], "--kinds applies to profile, eval and compile modes only"),
     (["profile", "--steps", "1000"], "--steps applies to brax and quantum modes only"),
     (["eval", "--evals", "3"], "--evals applies to brax and quantum modes only"),
     (["brax", "--seconds", "60"], "--seconds applies to quantum mode only"),

@@ -394,10 +394,23 @@ def test_auto_reset_is_fresh_and_exact(request, name):
             _leaves_close((cheap.pipeline_state.x, cheap.pipeline_state.xd),
                           (full.pipeline_state.x, full.pipeline_state.xd), 1e-5)
             stepped = h.step(cheap, actions[0])
-            # 1e-5: pipeline_init renormalises humanoid's already-unit quaternion, moving its last bits.
+            # 1e-5: the auto-reset renormalises humanoid's already-unit quaternion, moving its last bits.
             _leaves_close((stepped.pipeline_state.qpos, stepped.pipeline_state.qvel),
                           (reference.pipeline_state.qpos, reference.pipeline_state.qvel), 1e-5)
             _leaves_close((stepped.obs, stepped.reward), (reference.obs, reference.reward), 1e-4)
+        stepped = h.step(started, actions[0])  # reset_to's state steps bit for bit as pipeline_init's
+        for ours, theirs in [(stepped.pipeline_state.qpos, reference.pipeline_state.qpos),
+                             (stepped.pipeline_state.qvel, reference.pipeline_state.qvel),
+                             (stepped.obs, reference.obs), (stepped.reward, reference.reward)]:
+            np.testing.assert_array_equal(ours, theirs)
+
+
+@pytest.mark.parametrize("name", ["walker2d", "humanoid"])
+def test_a_reset_runs_no_constraint_solve(name):
+    """reset builds its state with kinematics: no while loop (MJX's Newton solver) and no
+    factorisation in it, so that the programs that reset (init, the evaluation) hold none."""
+    text = str(jax.make_jaxpr(envs.make(name).reset)(jax.random.PRNGKey(0)))
+    assert "while[" not in text and "cholesky" not in text and "lu[" not in text
 
 
 @pytest.mark.parametrize("poison", [np.nan, np.inf])

@@ -199,7 +199,10 @@ def test_walker2d_defaults_record_the_env_step_whole_and_mjx_step_gives_mjx_own(
 def test_the_cli_compiles_each_program_with_its_options(tmp_path, monkeypatch):
     """init and the chunk get the training programs' options (cuda_graphs.compiler_options), the
     evaluation its trainer's (make_train's evaluation_options), as qdrl-sweep and the benchmarks
-    compile them; stopped before any compile."""
+    compile them; stopped at the evaluation's trace, after which init's and the chunk's compiles,
+    already started, are waited for."""
+    import threading
+
     from qdrl_jax import cuda_graphs
 
     training, evaluation, seen = {"xla_backend_optimization_level": 1}, {"xla_backend_optimization_level": 0}, {}
@@ -222,6 +225,9 @@ def test_the_cli_compiles_each_program_with_its_options(tmp_path, monkeypatch):
     with pytest.raises(Traced):
         run(point(total_steps=4000, out=str(tmp_path / "run")), log=lambda *_: None)
     assert seen == {"init": training, "chunk": training, "evaluate_policy": evaluation}
+    for thread in threading.enumerate():  # no compile outlives the test
+        if thread.name.startswith("compiling "):
+            thread.join()
 
 
 def test_the_cli_compiles_each_program_while_the_next_one_traces(tmp_path, monkeypatch):
