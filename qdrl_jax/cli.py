@@ -188,9 +188,9 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
         # and the progress bar's ETA holds from its first line. Tracing holds the GIL; XLA's
         # compiles do not: each program compiles on a thread of its own from when it is traced,
         # while the next one traces, and they run side by side (or load from the persistent cache);
-        # a resume's wait for its restore. The state's shapes come from tracing init, whose env step
-        # the other programs then reuse. timings.json: "compiling <name>" from that program's
-        # start, "compiling" the wait after the last trace.
+        # a resume's compiles wait for its restore. The state's shapes come from tracing init,
+        # whose env step the other programs then reuse. timings.json: "compiling <name>" from that
+        # program's start, "compiling" the wait after the last trace.
         programs = {"init": (f"{trainer.prefill_steps} random-action steps x {config.num_envs} envs",
                              trainer.init, {}),
                     "chunk": (f"{config.steps_per_chunk} steps x {config.num_envs} envs, "
