@@ -514,6 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
 MODE_FLAGS = {"steps": ("brax", "quantum"), "evals": ("brax", "quantum"), "seconds": ("quantum",),
               "baseline": ("brax",), "kinds": ("profile", "eval", "compile"), "variants": ("compile",)}
 DEFAULTS = {"steps": 1_000_000, "evals": 10, "seconds": float("inf"), "kinds": "classical,quantum", "variants": "cli"}
+# The comma-list flags: the names each mode takes.
+LISTED = {"kinds": {"profile": KINDS, "eval": EVAL_KINDS, "compile": EVAL_KINDS},
+          "variants": {"compile": COMPILE_VARIANTS}}
 
 
 def main(argv=None) -> int:
@@ -527,12 +530,11 @@ def main(argv=None) -> int:
             setattr(args, name, DEFAULTS[name])
     if args.mode == "brax" and args.overrides.get("env", "walker2d") != "walker2d":
         parser.error("brax mode compares walker2d only: brax's SAC trains its own walker2d")
-    known = {"profile": KINDS, "eval": EVAL_KINDS, "compile": EVAL_KINDS}.get(args.mode)
-    if known is not None and (not kind_list(args.kinds) or set(kind_list(args.kinds)) - set(known)):
-        parser.error(f"{args.mode}: --kinds takes a comma list of {', '.join(known)}")
+    for name, by_mode in LISTED.items():
+        known, given = by_mode.get(args.mode), kind_list(getattr(args, name))
+        if known is not None and (not given or set(given) - set(known)):
+            parser.error(f"{args.mode}: --{name} takes a comma list of {', '.join(known)}")
     use_training_precision()  # the float32 matmul precision qdrl-train runs at
-    if args.mode == "compile" and (not kind_list(args.variants) or set(kind_list(args.variants)) - set(COMPILE_VARIANTS)):
-        parser.error(f"compile: --variants takes a comma list of {', '.join(COMPILE_VARIANTS)}")
     modes = {"brax": mode_brax, "quantum": mode_quantum, "profile": mode_profile, "eval": mode_eval,
              "compile": mode_compile}
     try:

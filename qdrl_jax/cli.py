@@ -214,11 +214,11 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                     if resume:
                         with phases.time("tracing shapes"):
                             like = jax.eval_shape(trainer.init, k_train)
-                    arguments = {"init": lambda: (k_train,), "chunk": lambda: (like,),
-                                 "evaluation": lambda: (like.sac, k_eval)}  # like: init's shapes, once traced
                     for name, (_, fn, jit_args) in programs.items():
+                        # like: init's shapes, once init is traced
+                        arguments = (k_train,) if name == "init" else (like,) if name == "chunk" else (like.sac, k_eval)
                         with phases.time(f"tracing {name}"):
-                            traced = jax.jit(fn, compiler_options=options[name], **jit_args).trace(*arguments[name]())
+                            traced = jax.jit(fn, compiler_options=options[name], **jit_args).trace(*arguments)
                             lowered[name] = traced.lower()
                         if name == "init":
                             like = traced.out_info
