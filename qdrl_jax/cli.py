@@ -199,7 +199,7 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                     "evaluation": (f"{config.eval_episodes} episodes", trainer.evaluate_policy, {})}
         if resume:
             del programs["init"]
-        stores = program_cache and compile_cache.stores_programs(trainer.env)
+        stores = program_cache and compile_cache.stores_programs()
         key = compile_cache.programs_key(config, options) if stores else None
         stored = None
         if key and compile_cache.has_programs(key, programs):

@@ -114,23 +114,17 @@ HOST_FIELDS = ("out", "seed", "total_steps", "eval_every", "checkpoint_every")
 _PACKAGES = ("jax", "jaxlib", "jax-cuda12-plugin", "jax-cuda12-pjrt", "mujoco", "mujoco-mjx", "brax", "flax",
              "optax", "numpy")
 _JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable")
-# Where any loaded program has run. A program that crashes on load cannot fall back, and tracing
-# does more than trace: lowering a LAPACK call is what points jaxlib's CPU kernels at scipy's
-# LAPACK (hence _prepare_kernels). On a GPU, loaded programs have run at a compiled one's speed
-# where the env step records whole (walker2d's default step), the quantum circuit's Pallas kernel
-# included (stores_programs). Those with cuSOLVER's factorisation (humanoid's and --mjx-step's env
-# step) have loaded there only in runs too short to show that.
-LOADING_BACKENDS = ("cpu",)
+# Where loaded programs have run, for any env, actor and critics. A program that crashes on load
+# cannot fall back, and tracing does more than trace: lowering a LAPACK call is what points
+# jaxlib's CPU kernels at scipy's LAPACK (hence _prepare_kernels). On a GPU, loaded programs have
+# run at a compiled one's speed in 1M-step runs: walker2d's default step (whose graphs record
+# whole), the quantum circuit's Pallas kernel, and humanoid's step with cuSOLVER's factorisation.
+LOADING_BACKENDS = ("cpu", "gpu")
 
 
-def stores_programs(env) -> bool:
-    """Whether qdrl-train stores its programs on env whole and loads them here, for any actor and
-    critics: on LOADING_BACKENDS, and on a GPU for an env step without a library factorisation
-    (env.records_whole: walker2d's default step)."""
-    backend = jax.default_backend()
-    if backend in LOADING_BACKENDS:
-        return True
-    return backend == "gpu" and getattr(env, "records_whole", False)
+def stores_programs() -> bool:
+    """Whether qdrl-train stores its programs whole and loads them on this backend."""
+    return jax.default_backend() in LOADING_BACKENDS
 
 
 def programs_key(config, compiler_options: dict) -> str:

@@ -391,18 +391,12 @@ def test_compile_cache_folder_and_switch(monkeypatch, tmp_path):
 
 
 def test_programs_are_stored_whole_where_loaded_ones_have_run(monkeypatch):
-    """Every program on a CPU; on a GPU those on walker2d's default step, for any actor and critics
-    (their kernels are XLA's and the Pallas circuit's), not those on cuSOLVER's factorisation; none
-    on other backends."""
+    """On a CPU and a GPU, where loaded programs have run at a compiled one's speed; nowhere else."""
     from qdrl_jax import compile_cache
 
-    walker = Config(env="walker2d")
-    factorising = [dataclasses.replace(walker, **kw) for kw in ({"mjx_step": True}, {"env": "humanoid"})]
-    env = {c: train.make_env(c) for c in [walker, *factorising]}
-    for backend, stores_whole, stores_factorising in (("cpu", True, True), ("gpu", True, False), ("tpu", False, False)):
+    for backend, stores in (("cpu", True), ("gpu", True), ("tpu", False)):
         monkeypatch.setattr(jax, "default_backend", lambda b=backend: b)
-        assert compile_cache.stores_programs(env[walker]) is stores_whole, backend
-        assert [compile_cache.stores_programs(env[c]) for c in factorising] == [stores_factorising] * 2, backend
+        assert compile_cache.stores_programs() is stores, backend
 
 
 def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_path, monkeypatch):
