@@ -20,10 +20,11 @@ evaluations, so a time limit that cuts brax's run still leaves the ratio at the 
 "baseline_speedup"). profile times, per vectorised env step: the whole training step (a chunk
 divided by its steps), the env step alone, the step's updates_per_step SAC updates, and one actor
 and one critic forward+backward pass per update, with the kernels each launches (work-launching
-ops of the compiled program). eval times the CLI's evaluation program per env step, and its env
-steps and policy alone, compiled as it is. compile traces the CLI's three programs, then compiles
-them side by side, and times each program's compile, init, and a chunk and an evaluation per env
-step, with the CLI's compile options and others (--variants).
+ops of the compiled program) and, of an update's, those on its longest dependency chain. eval
+times the CLI's evaluation program per env step, and its env steps and policy alone, compiled as
+it is. compile traces the CLI's three programs, then compiles them side by side, and times each
+program's compile, init, and a chunk and an evaluation per env step, with the CLI's compile
+options and others (--variants).
 
 Each mode prints a table and writes JSON to --out.
 """
@@ -44,7 +45,7 @@ from optax.tree_utils import tree_sum
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from hlo import entry_ops, kernel_count  # noqa: E402  (benchmarks/, the script's own folder)
+from hlo import entry_ops, kernel_count, longest_chain  # noqa: E402  (benchmarks/, the script's own folder)
 from qdrl_jax import cuda_graphs, envs, replay  # noqa: E402
 from qdrl_jax.compile_cache import compile_all  # noqa: E402
 from qdrl_jax.config import Config  # noqa: E402
@@ -395,24 +396,26 @@ def profile_kind(kind: str, overrides: dict) -> dict:
             return jax.lax.scan(lambda acc, b: (acc + pass_of(sac_state, b), None), 0.0, batches)[0]
         return time_fn(run, state.sac) / g
 
-    def kernels(fn, *args):
+    def compiled(fn, *args):
         # XLA's default compile, whatever concurrent graphs would do to the optimised HLO.
-        return kernel_count(jax.jit(fn).lower(*args).compile())
+        return jax.jit(fn).lower(*args).compile()
 
     first = jax.tree_util.tree_map(lambda x: x[0], batches)
     actions = jnp.zeros((config.num_envs, trainer.env.action_size))
     env_steps = env_steps_alone(trainer, steps)
     updates = jit(lambda s: sac.update_many(s, batches, key)[0])
+    update = compiled(sac.update_many, state.sac, one_batch, key)
     return {
         "kind": kind,
         "full_step_s": time_fn(jit(trainer.chunk), state, repeats=3) / steps,
         "env_step_s": time_fn(env_steps, state.env_state, actions) / steps,
         "sac_updates_per_env_step_s": time_fn(updates, state.sac),
-        "kernels_per_update": kernels(sac.update_many, state.sac, one_batch, key),
+        "kernels_per_update": kernel_count(update),
+        "chain_kernels_per_update": longest_chain(update),
         "actor_fwd_bwd_per_update_s": per_update(actor_grad),
         "critic_fwd_bwd_per_update_s": per_update(critic_grad),
-        "actor_fwd_bwd_kernels": kernels(actor_grad, state.sac, first),
-        "critic_fwd_bwd_kernels": kernels(critic_grad, state.sac, first),
+        "actor_fwd_bwd_kernels": kernel_count(compiled(actor_grad, state.sac, first)),
+        "critic_fwd_bwd_kernels": kernel_count(compiled(critic_grad, state.sac, first)),
     }
 
 

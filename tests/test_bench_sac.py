@@ -269,6 +269,16 @@ def test_kernel_count_counts_the_work_launching_ops_of_the_entry_computation():
     assert bench_sac.kernel_count(jax.jit(lambda a: jnp.sin(a) * 2 + 1).lower(x).compile()) == 1  # one fused kernel
 
 
+def test_longest_chain_counts_the_kernels_that_must_run_one_after_another():
+    # The mock's three kernels all read only the parameter: none waits for another.
+    assert bench_sac.longest_chain(_Compiled()) == 1
+    x, w = jnp.ones((8, 8)), jnp.eye(8) * 0.5
+    chained = jax.jit(lambda a: jnp.sin(jnp.sin(a @ w) @ w) @ w).lower(x).compile()
+    side_by_side = jax.jit(lambda a: (a @ w, jnp.sin(a) @ (w + 1.0), jnp.cos(a) @ (w * 3.0))).lower(x).compile()
+    assert bench_sac.longest_chain(chained) >= 3  # each product needs the one before it
+    assert bench_sac.longest_chain(side_by_side) < bench_sac.kernel_count(side_by_side)
+
+
 def test_entry_ops_counts_the_entry_computations_ops_by_name():
     assert bench_sac.entry_ops(_Compiled()) == {"parameter": 1, "constant": 1, "fusion": 1, "copy": 1,
                                                 "bitcast": 1, "custom-call": 1, "get-tuple-element": 1, "tuple": 1}
