@@ -40,11 +40,14 @@ def evaluation_slots(trainer, slots: int):
     if config.shots:
         raise ValueError("evaluation slots do not sample shots")
     e = config.eval_episodes
-    v_reset, v_step = jax.vmap(trainer.env.reset), jax.vmap(trainer.env.step)
+    v_reset, v_step = jax.vmap(jax.jit(trainer.env.reset)), jax.vmap(jax.jit(trainer.env.step))
 
     def start(sac_state, key):
         keys = jnp.concatenate([jax.random.split(jax.random.fold_in(key, i), e) for i in range(slots)])
-        snapshot = jax.tree_util.tree_map(lambda x: jnp.stack([x] * slots), sac_state)
+        # What deterministic_policy reads: the evaluated actor, the observation statistics, hparams.
+        policy = sac_state.replace(critic_params=None, target_critic_params=None, actor_opt=None,
+                                   critic_opt=None, alpha_opt=None)
+        snapshot = jax.tree_util.tree_map(lambda x: jnp.stack([x] * slots), policy)
         return {"env": v_reset(keys), "alive": jnp.ones(slots * e), "return": jnp.zeros(slots * e),
                 "policy": snapshot}
 

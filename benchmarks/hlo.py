@@ -14,7 +14,7 @@ def entry_ops(compiled) -> Counter:
     time; one that records into a CUDA graph is inside a `call` of a command buffer instead."""
     ops = Counter()
     for line in _entry(compiled):
-        op = re.search(r"=\s.*?\b([a-z][a-z\-]*)\(", line)
+        op = re.search(r"=\s.*?\b([a-z][a-z0-9\-]*)\(", line)
         if op:
             ops[op.group(1)] += 1
     return ops
@@ -37,16 +37,17 @@ def _entry(compiled) -> list[str]:
 def longest_chain(compiled) -> int:
     """Work-launching instructions on the longest dependency path through the entry computation:
     kernels that must run one after another however the CUDA graphs schedule the rest, so that a
-    latency-bound program takes about this many kernels' latencies."""
+    latency-bound program takes about this many kernels' latencies. Read it off XLA's default
+    compile: a loop or command buffer in the entry counts as one, whatever it holds."""
     depth = {}
     for line in _entry(compiled):
-        found = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = .*?\b([a-z][a-z\-]*)\(", line)
+        found = re.match(r"\s*(?:ROOT )?%([\w.\-]+) = .*?\b([a-z][a-z0-9\-]*)\(", line)
         if not found:
             continue
         name, op = found.groups()
         i = open_at = found.end()  # the operands end at the matching parenthesis; attributes follow
         level = 1
-        while level:
+        while level and i < len(line):
             level += {"(": 1, ")": -1}.get(line[i], 0)
             i += 1
         operands = re.findall(r"%([\w.\-]+)", line[open_at:i])

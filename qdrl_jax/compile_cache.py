@@ -114,11 +114,10 @@ HOST_FIELDS = ("out", "seed", "total_steps", "eval_every", "checkpoint_every")
 _PACKAGES = ("jax", "jaxlib", "jax-cuda12-plugin", "jax-cuda12-pjrt", "mujoco", "mujoco-mjx", "brax", "flax",
              "optax", "numpy")
 _JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable")
-# Where loaded programs have run, for any env, actor and critics. A program that crashes on load
-# cannot fall back, and tracing does more than trace: lowering a LAPACK call is what points
-# jaxlib's CPU kernels at scipy's LAPACK (hence _prepare_kernels). On a GPU, loaded programs have
-# run at a compiled one's speed in 1M-step runs: walker2d's default step (whose graphs record
-# whole), the quantum circuit's Pallas kernel, and humanoid's step with cuSOLVER's factorisation.
+# The backends where stored programs load, for any env, actor and critics: those where loaded
+# ones have run at a compiled one's speed (BENCHMARKS.md, "Stored programs"), since a program that
+# crashes on load cannot fall back. Tracing does more than trace: lowering a LAPACK call is what
+# points jaxlib's CPU kernels at scipy's LAPACK (hence _prepare_kernels).
 LOADING_BACKENDS = ("cpu", "gpu")
 
 
