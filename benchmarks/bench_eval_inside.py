@@ -24,12 +24,12 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from bench_sac import _overrides, device_name, jit, jit_evaluation, time_fn  # noqa: E402
+from bench_sac import _overrides, device_name, jit, jit_evaluation, profile_config, time_fn  # noqa: E402
 from qdrl_jax.compile_cache import compile_all  # noqa: E402
-from qdrl_jax.config import Config  # noqa: E402
 from qdrl_jax.precision import use_training_precision  # noqa: E402
 from qdrl_jax.runlog import Phases  # noqa: E402
-from qdrl_jax.train import make_train, with_env_defaults  # noqa: E402
+from qdrl_jax.train import make_train  # noqa: E402
+from qdrl_jax.validate import validate  # noqa: E402
 
 
 def evaluation_slots(trainer, slots: int):
@@ -82,7 +82,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     counts = [int(s) for s in args.slots.split(",")]
     use_training_precision()
-    config = with_env_defaults(Config(), {"env": "walker2d", **args.overrides})
+    config = profile_config(False, args.overrides)  # the CLI's walker2d config, as profile mode trains it
+    validate(config)
     trainer = make_train(config)
     key = jax.random.PRNGKey(0)
     like = jax.eval_shape(trainer.init, key)
