@@ -39,7 +39,6 @@ class Trainer(NamedTuple):
     config: Config
     init: Callable  # (rng, hparams=None) -> TrainState
     chunk: Callable  # TrainState -> (TrainState, ChunkOutput dict)
-    step: Callable  # (TrainState, _) -> (TrainState, (episodes, losses)): one env step and its updates, chunk's body
     evaluate: Callable  # (TrainState, rng) -> dict of [eval_episodes] arrays
     evaluate_policy: Callable  # (SACState, rng) -> the same; evaluate reads nothing else
     train: Callable  # (rng, hparams=None) -> (TrainState, stacked chunk outputs, final eval)
@@ -215,9 +214,9 @@ def make_train(config: Config, hide_env_loops: bool | None = None) -> Trainer:
         state, outs = env_loop(lambda s, _: chunk(s), state, num_chunks)
         return state, outs, evaluate(state, k_eval)
 
-    return Trainer(config=config, init=init, chunk=chunk, step=train_step, evaluate=evaluate,
-                   evaluate_policy=evaluate_policy, train=train, num_chunks=num_chunks, prefill_steps=prefill_steps,
-                   env=env, sac=sac, env_loop=env_loop, eval_loop=eval_loop,
+    return Trainer(config=config, init=init, chunk=chunk, evaluate=evaluate, evaluate_policy=evaluate_policy,
+                   train=train, num_chunks=num_chunks, prefill_steps=prefill_steps, env=env, sac=sac,
+                   env_loop=env_loop, eval_loop=eval_loop,
                    evaluation_options=cuda_graphs.compiler_options() if hide_eval_loop else {})
 
 
