@@ -311,7 +311,8 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
             out = jax.device_get(out)
             dt = time.perf_counter() - t0
             train_s += dt
-            row, rows = chunk_row(out, c + 1, episodes_so_far, config)
+            with phases.time("logging"):  # timings.json: the loop is training, evaluation, logging, checkpoints
+                row, rows = chunk_row(out, c + 1, episodes_so_far, config)
             row.update(sps=per_chunk / dt, wall_s=time.perf_counter() - t_start)
             episodes_so_far = row["episodes"]
             last = c + 1 == trainer.num_chunks
@@ -327,23 +328,27 @@ def run(config: Config, resume: bool = False, log=print, program_cache: bool = F
                     best_return = row["eval_return"]
                     best_pending = (policy_of(state.sac), row["env_steps"], c + 1, best_return)
             _check_finite(row, out, checkpoints)
-            runlog.write(row, rows)
-            progress.update(row["env_steps"], row["sps"], row["avg_return"],
-                            pending_s=evals_left * eval_s / evals_done if evals_done else 0.0)
+            with phases.time("logging"):
+                runlog.write(row, rows)
+                progress.update(row["env_steps"], row["sps"], row["avg_return"],
+                                pending_s=evals_left * eval_s / evals_done if evals_done else 0.0)
             interrupted = stop is not None and stop.requested
             if last or interrupted or (c + 1) % config.checkpoint_every == 0:
-                checkpoints.save(c + 1, state)
-                save_policy(run_dir, state.sac, row["env_steps"], c + 1, eval_return=row.get("eval_return", np.nan))
-                if best_pending is not None:
-                    save_policy(run_dir, *best_pending[:3], which="best", eval_return=best_pending[3])
-                    best = dict(zip(("env_steps", "chunk", "eval_return"), best_pending[1:]))
-                    best_pending = None
+                with phases.time("checkpoints"):  # the policy files with them
+                    checkpoints.save(c + 1, state)
+                    save_policy(run_dir, state.sac, row["env_steps"], c + 1,
+                                eval_return=row.get("eval_return", np.nan))
+                    if best_pending is not None:
+                        save_policy(run_dir, *best_pending[:3], which="best", eval_return=best_pending[3])
+                        best = dict(zip(("env_steps", "chunk", "eval_return"), best_pending[1:]))
+                        best_pending = None
             summary = row
             if interrupted and not last:
                 checkpoints.wait()  # the checkpoint the message promises is complete
                 raise Interrupted(f"stopped after chunk {c + 1} ({row['env_steps']:,} env steps); "
                                   f"continue with --resume --out {run_dir}")
-        checkpoints.wait()  # a failed background write surfaces here, before the run counts as done
+        with phases.time("checkpoints"):
+            checkpoints.wait()  # a failed background write surfaces here, before the run counts as done
         if start_chunk < trainer.num_chunks:  # the phases of this invocation (a resume's, after one)
             phases.write_json(os.path.join(run_dir, "timings.json"), train_s=train_s, eval_s=eval_s,
                               wall_s=time.perf_counter() - t_start)

@@ -161,10 +161,11 @@ class Phases:
 
     @contextlib.contextmanager
     def time(self, name: str):
-        """A phase timed for timings.json alone (a part of a printed one, say)."""
+        """A phase timed for timings.json alone (a part of a printed one, say); a name timed again
+        adds up (the checkpoints of a run)."""
         t0 = time.perf_counter()
         yield
-        self.seconds[name] = time.perf_counter() - t0
+        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
 
     @contextlib.contextmanager
     def __call__(self, name: str):

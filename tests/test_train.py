@@ -247,7 +247,8 @@ def test_the_cli_compiles_each_program_while_the_next_one_traces(tmp_path, monke
 
     @contextlib.contextmanager
     def timed(self, name):
-        events.append(name)
+        if name.startswith("tracing"):  # not the loop's logging and checkpoints
+            events.append(name)
         with real_time(self, name):
             yield
 
@@ -328,6 +329,8 @@ def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
     compile_s = {"first": timings["first"]["tracing_s"] + timings["first"]["compiling_s"],
                  "second": timings["second"]["loading_compiled_programs_s"]}
     assert compile_s["first"] >= 3 * compile_s["second"], timings
+    loop = [timings["second"][k] for k in ("train_s", "eval_s", "logging_s", "checkpoints_s")]
+    assert min(loop) > 0 and sum(loop) <= timings["second"]["wall_s"], timings  # the loop's parts, each timed once
     assert deterministic_rows(str(tmp_path / "first")) == deterministic_rows(str(tmp_path / "second"))
     third = _cli(["--env", "point", "--total-steps", "1500", "--eval-episodes", "2", "--seed", "4",
                   "--eval-every", "1", "--out", "third"], tmp_path, cache)
