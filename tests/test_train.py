@@ -330,7 +330,7 @@ def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
                  "second": timings["second"]["loading_compiled_programs_s"]}
     assert compile_s["first"] >= 3 * compile_s["second"], timings
     loop = [timings["second"][k] for k in ("train_s", "eval_s", "logging_s", "checkpoints_s")]
-    assert min(loop) > 0 and sum(loop) <= timings["second"]["wall_s"], timings  # the loop's parts, each timed once
+    assert min(loop) > 0 and sum(loop) <= timings["second"]["wall_s"], timings  # disjoint parts of wall_s
     assert deterministic_rows(str(tmp_path / "first")) == deterministic_rows(str(tmp_path / "second"))
     third = _cli(["--env", "point", "--total-steps", "1500", "--eval-episodes", "2", "--seed", "4",
                   "--eval-every", "1", "--out", "third"], tmp_path, cache)
@@ -431,6 +431,23 @@ def test_stored_programs_round_trip_are_pruned_and_a_broken_one_is_dropped(tmp_p
     finally:
         jax.config.update("jax_enable_compilation_cache", before[0])
         jax.config.update("jax_compilation_cache_dir", before[1])
+
+
+def test_a_phase_timed_again_adds_up(tmp_path):
+    """Phases.time adds the seconds of a name timed again (the loop's logging and checkpoints, once
+    per chunk), and timings.json names each phase by its words."""
+    import time
+
+    from qdrl_jax.runlog import Phases
+
+    phases = Phases()
+    for _ in range(2):
+        with phases.time("checkpoints"):
+            time.sleep(0.05)
+    assert phases.seconds["checkpoints"] >= 0.1
+    phases.write_json(str(tmp_path / "timings.json"), train_s=1.0)
+    assert json.loads((tmp_path / "timings.json").read_text()) == {"checkpoints_s": phases.seconds["checkpoints"],
+                                                                    "train_s": 1.0}
 
 
 def test_side_by_side_runs_its_calls_at_once_and_keeps_their_order():
