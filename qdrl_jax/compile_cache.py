@@ -6,7 +6,7 @@ the jax and XLA versions: an entry is reused only for the same program (hence th
 shapes and constants) on the same kind of device and software, never for another. Finding it
 takes the program's trace, which for an MJX env is most of a warm start. So qdrl-train also
 stores its compiled programs whole, keyed by what they are built from (programs_key), and a run
-whose key is stored loads them without tracing.
+whose key is stored loads them without tracing, and so does qdrl-sweep on one device.
 """
 
 from __future__ import annotations
@@ -122,14 +122,15 @@ LOADING_BACKENDS = ("cpu", "gpu")
 
 
 def stores_programs() -> bool:
-    """Whether qdrl-train stores its programs whole and loads them on this backend."""
+    """Whether qdrl-train and qdrl-sweep store their programs whole and load them on this backend."""
     return jax.default_backend() in LOADING_BACKENDS
 
 
-def programs_key(config, compiler_options: dict) -> str:
+def programs_key(config, compiler_options: dict, shapes: dict | None = None) -> str:
     """The stored programs' key: everything that decides what they compute and where they run --
-    the config but its HOST_FIELDS, their compile options, this package's source, the versions of
-    jax and of the libraries it traces, the backend, its devices and the host's CPU, jax's numeric
+    the config but its HOST_FIELDS, their compile options, what else decides their shapes and
+    loops (`shapes`: a sweep's members and segment), this package's source, the versions of jax
+    and of the libraries it traces, the backend, its devices and the host's CPU, jax's numeric
     options and the JAX_/XLA_ environment variables (XLA_FLAGS among them)."""
     import dataclasses
     import hashlib
@@ -156,6 +157,7 @@ def programs_key(config, compiler_options: dict) -> str:
     parts = {
         "config": {k: v for k, v in dataclasses.asdict(config).items() if k not in HOST_FIELDS},
         "compiler_options": compiler_options,
+        "shapes": shapes,
         "source": source.hexdigest(),
         "versions": {name: version(name) for name in _PACKAGES},
         "backend": [jax.default_backend(), jax.extend.backend.get_backend().platform_version,

@@ -164,6 +164,15 @@ def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chu
     )
 
 
+def programs_config(sweep: Sweep) -> Config:
+    """The config that decides what the sweep's programs compute, for their stored programs' key:
+    grid point 0's, less the swept fields' values, which the programs take as arguments (hparams);
+    whether an averaged actor exists is static (tests/test_sweep.py compares the lowered programs)."""
+    config = sweep.members[0].config
+    values = {name: 0.0 for name in VMAPPABLE if name != "actor_ema"}
+    return dataclasses.replace(config, **values, actor_ema=float(bool(config.actor_ema)))
+
+
 def member_slice(tree, i: int):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qdrl_jax import compile_cache, networks, sharding, stats
+from qdrl_jax import compile_cache, cuda_graphs, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
 from qdrl_jax.cli import SUMMARY_KEYS, Interrupted, StopFlag, chunk_row, circuit_methods, interrupted, writable_dir
 from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags, positive_int,
@@ -31,8 +31,8 @@ from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import RunLog, json_safe
 from qdrl_jax.sac import METRICS
-from qdrl_jax.sweep import (Member, Sweep, SweepError, make_sweep, member_slice, plan, segment_length,
-                            shardable_circuits)
+from qdrl_jax.sweep import (Member, Sweep, SweepError, make_sweep, member_slice, plan, programs_config,
+                            segment_length, shardable_circuits)
 from qdrl_jax.train import evaluates, with_env_defaults
 from qdrl_jax.trained import holds_sweep
 from qdrl_jax.validate import ConfigError, validate_given
@@ -101,6 +101,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         writable_dir(out_dir)
     except UsageError as err:
         raise SweepError(str(err)) from None
+    built_here = sweep is None  # a caller's sweep may carry compile options the programs' key cannot see
     if sweep is None:
         try:
             sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
@@ -129,24 +130,41 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         f"{sweep.num_segments} segments of {sweep.segment_chunks} on {mesh.devices.size} device(s)")
     if config.quantum or config.quantum_critic:  # "auto" depends on the backend (and the devices): say what runs
         log("circuit simulator: " + circuit_methods(config))
-    log(f"compiling init ({trainer.prefill_steps} random-action steps), segment ({sweep.segment_chunks} chunks x "
-        f"{config.steps_per_chunk} steps x {config.num_envs} envs x {m_count} members) and evaluation ...")
     t_start = time.perf_counter()
-    # The three programs compile side by side before init runs, the segment and the evaluation on
-    # the state's shapes. Each compiles from when it is traced, while the next one traces (XLA
-    # releases the GIL while it compiles): the wait is the slowest of them.
-    compiles = compile_cache.SideBySide()
-    init = sweep.init.trace(*init_args)
-    compiles.start("init", init.lower().compile)
-    like = sharding.leading_shapes(init.out_info, mesh)
-    compiles.start("segment", sweep.segment.lower(like, jnp.int32(sweep.segment_chunks)).compile)
-    compiles.start("evaluation", sweep.evaluate.lower(like, eval_keys, jnp.int32(0)).compile)
-    compiled = compiles.results()
+    # On one device the programs are stored whole, as qdrl-train stores its own (compile_cache.py),
+    # keyed by their config and what else shapes them: the members and the segment's loop (its
+    # length, and whether a shorter last segment masks chunks; not the run's length).
+    names = ("init", "segment", "evaluation")
+    key = compile_cache.programs_key(
+        programs_config(sweep), {"programs": cuda_graphs.compiler_options(), "evaluation": trainer.evaluation_options},
+        {"members": m_count, "segment_chunks": sweep.segment_chunks,
+         "masked": trainer.num_chunks % sweep.segment_chunks != 0}
+    ) if built_here and mesh.devices.size == 1 and compile_cache.stores_programs() else None
+    stored = compile_cache.load_programs(key, names) if key and compile_cache.has_programs(key, names) else None
+    if stored:
+        log(f"loading compiled programs ({', '.join(names)}) ...")
+        compiled = stored[0]
+    else:
+        log(f"compiling init ({trainer.prefill_steps} random-action steps), segment ({sweep.segment_chunks} chunks x "
+            f"{config.steps_per_chunk} steps x {config.num_envs} envs x {m_count} members) and evaluation ...")
+        # The three programs compile side by side before init runs, the segment and the evaluation
+        # on the state's shapes. Each compiles from when it is traced, while the next one traces
+        # (XLA releases the GIL while it compiles): the wait is the slowest of them.
+        compiles = compile_cache.SideBySide()
+        with compile_cache.CacheHits() as hits:
+            init = sweep.init.trace(*init_args)
+            compiles.start("init", init.lower().compile)
+            like = sharding.leading_shapes(init.out_info, mesh)
+            compiles.start("segment", sweep.segment.lower(like, jnp.int32(sweep.segment_chunks)).compile)
+            compiles.start("evaluation", sweep.evaluate.lower(like, eval_keys, jnp.int32(0)).compile)
+            compiled = compiles.results()
+        if key:  # those compiled here, not loaded from jax's cache (CacheHits)
+            compile_cache.save_programs(key, {n: c for n, c in compiled.items() if n not in hits.names})
     segment, evaluate = compiled["segment"], compiled["evaluation"]
     compile_s = time.perf_counter() - t_start
     state = jax.block_until_ready(sharding.shard_leading(compiled["init"](*init_args), mesh))
     init_s = time.perf_counter() - t_start - compile_s
-    log(f"compiled in {compile_s:.1f} s; init+prefill {init_s:.1f} s")
+    log(f"{'loaded' if stored else 'compiled'} in {compile_s:.1f} s; init+prefill {init_s:.1f} s")
     counts = {"actor": networks.count_params(member_slice(state.sac.actor_params, 0)),
               "critic": networks.count_params(member_slice(state.sac.critic_params, 0))}
     for ml in logs:

@@ -247,3 +247,62 @@ def test_ctrl_c_stops_a_sweep_after_its_segment_and_each_member_resumes_as_a_run
     assert [r["chunk"] for r in read_jsonl(str(member / "metrics.jsonl"))] == [1, 2]
     assert cli.main(["--resume", "--out", str(member)]) == 0
     assert [r["chunk"] for r in read_jsonl(str(member / "metrics.jsonl"))] == [1, 2, 3]
+
+
+def test_sweeps_that_differ_in_values_seeds_and_length_lower_to_the_same_programs():
+    """What the stored programs' key leaves out (compile_cache.programs_key of sweep.programs_config,
+    less the run's length) changes no program: the swept values and the seeds are arguments."""
+    import dataclasses
+
+    from qdrl_jax.compile_cache import HOST_FIELDS
+
+    def lowered(config, grid, seeds):
+        sw = sweep.make_sweep(config, grid, seeds)
+        init = sw.init.trace(sw.train_keys, sw.hparams)
+        like = init.out_info
+        keyed = {k: v for k, v in dataclasses.asdict(sweep.programs_config(sw)).items() if k not in HOST_FIELDS}
+        return keyed, [init.lower().as_text(), sw.segment.lower(like, 2).as_text(),
+                       sw.evaluate.lower(like, sw.eval_keys, 0).as_text()]
+
+    base = lowered(point(), {"actor_lr": [1e-3, 3e-3]}, [0, 1])
+    # 5 chunks, not 3: segments of 2, the last one masked in both
+    assert base == lowered(point(total_steps=512 + 16 * 10 * 5, critic_lr=1e-4), {"actor_lr": [2e-3, 5e-3]}, [7, 8])
+    ema = lowered(point(), {"actor_ema": [1.0, 0.01]}, [0, 1])  # an averaged actor is static
+    assert ema[0] != base[0] and ema[1] != base[1]
+
+
+def _sweep_cli(args, cwd, cache) -> str:
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "QDRL_JAX_CACHE": str(cache), "PYTHONUNBUFFERED": "1",
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",  # the point task's programs compile in < 1 s
+           "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
+    proc = subprocess.run([sys.executable, "-m", "qdrl_jax.sweep", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_a_sweep_stores_its_programs_and_another_of_the_same_shapes_loads_them(tmp_path):
+    """On one device qdrl-sweep stores its three programs whole; a sweep of other seeds, values
+    and length (the same members and segments) loads them without tracing and trains as a
+    compile afresh (--no-compile-cache) does."""
+    import os
+
+    cache = tmp_path / "cache"
+    common = ["--env", "point", "--seeds", "2", "--eval-every", "2", "--eval-episodes", "2", "--no-checkpoints"]
+    first = _sweep_cli(common + ["--actor-lr", "1e-3,3e-3", "--total-steps", "1500", "--out", "first"], tmp_path, cache)
+    assert "compiling init" in first and "loading compiled programs" not in first
+    assert len(os.listdir(cache / "programs")) == 3
+    other = ["--seed", "7", "--actor-lr", "2e-3,4e-3", "--total-steps", "3000"]  # 4 chunks in 2 segments, not 2 in 1
+    second = _sweep_cli(common + other + ["--out", "second"], tmp_path, cache)
+    assert "loading compiled programs (init, segment, evaluation) ..." in second and "compiling" not in second
+    _sweep_cli(common + other + ["--out", "third", "--no-compile-cache"], tmp_path, cache)
+    for member in ("c0-s7", "c1-s8"):
+        rows = [[{k: v for k, v in r.items() if k not in ("sps", "wall_s")}
+                 for r in read_jsonl(str(tmp_path / run / "members" / member / "metrics.jsonl"))]
+                for run in ("second", "third")]
+        assert len(rows[0]) == 4 and rows[0] == rows[1]
+    assert len(os.listdir(cache / "programs")) == 3  # nothing new
