@@ -272,17 +272,9 @@ def test_sweeps_that_differ_in_values_seeds_and_length_lower_to_the_same_program
 
 
 def _sweep_cli(args, cwd, cache) -> str:
-    import os
-    import subprocess
-    import sys
+    from cli_runs import run_cli
 
-    env = {**os.environ, "QDRL_JAX_CACHE": str(cache), "PYTHONUNBUFFERED": "1",
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",  # the point task's programs compile in < 1 s
-           "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
-    proc = subprocess.run([sys.executable, "-m", "qdrl_jax.sweep", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    return proc.stdout
+    return run_cli("qdrl_jax.sweep", args, cwd, cache)
 
 
 def test_a_sweep_stores_its_programs_and_another_of_the_same_shapes_loads_them(tmp_path):

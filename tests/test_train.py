@@ -294,16 +294,9 @@ def test_training_clis_default_to_highest_matmul_precision():
 
 
 def _cli(args, cwd, cache) -> str:
-    import subprocess
-    import sys
+    from cli_runs import run_cli
 
-    env = {**os.environ, "QDRL_JAX_CACHE": str(cache), "PYTHONUNBUFFERED": "1",
-           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",  # the point task's programs compile in < 1 s
-           "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
-    proc = subprocess.run([sys.executable, "-m", "qdrl_jax.train", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    return proc.stdout
+    return run_cli("qdrl_jax.train", args, cwd, cache)
 
 
 def test_second_identical_run_compiles_from_the_persistent_cache(tmp_path):
