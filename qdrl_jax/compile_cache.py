@@ -6,7 +6,7 @@ the jax and XLA versions: an entry is reused only for the same program (hence th
 shapes and constants) on the same kind of device and software, never for another. Finding it
 takes the program's trace, which for an MJX env is most of a warm start. So qdrl-train also
 stores its compiled programs whole, keyed by what they are built from (programs_key), and a run
-whose key is stored loads them without tracing, and so does qdrl-sweep on one device.
+whose key is stored loads them without tracing, and so does qdrl-sweep on one CPU.
 """
 
 from __future__ import annotations
@@ -119,11 +119,13 @@ _JAX_OPTIONS = ("jax_default_matmul_precision", "jax_enable_x64", "jax_default_p
 # crashes on load cannot fall back. Tracing does more than trace: lowering a LAPACK call is what
 # points jaxlib's CPU kernels at scipy's LAPACK (hence _prepare_kernels).
 LOADING_BACKENDS = ("cpu", "gpu")
+SWEEP_LOADING_BACKENDS = ("cpu",)  # a sweep's vmapped programs: not yet loaded on a GPU
 
 
-def stores_programs() -> bool:
-    """Whether qdrl-train and qdrl-sweep store their programs whole and load them on this backend."""
-    return jax.default_backend() in LOADING_BACKENDS
+def stores_programs(backends=LOADING_BACKENDS) -> bool:
+    """Whether a CLI stores its programs whole and loads them on this backend (qdrl-sweep's:
+    SWEEP_LOADING_BACKENDS)."""
+    return jax.default_backend() in backends
 
 
 def programs_key(config, compiler_options: dict, shapes: dict | None = None) -> str:
@@ -197,11 +199,12 @@ class CacheHits:
         jax.monitoring.unregister_event_listener(self._on_event)
 
 
-def _programs_path(key: str, name: str) -> str | None:
+def _programs_path(key, name: str) -> str | None:
+    """Where program `name` is stored under `key` (one for all, or a dict of each program's key)."""
     folder = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
     if not folder:
         return None
-    return os.path.join(folder, PROGRAMS_DIR, f"{key}-{name}.pkl.z")
+    return os.path.join(folder, PROGRAMS_DIR, f"{key[name] if isinstance(key, dict) else key}-{name}.pkl.z")
 
 
 def _discard(path: str) -> None:
@@ -218,12 +221,12 @@ def _prepare_kernels() -> None:
     jax.jit(jnp.linalg.cholesky).lower(jnp.eye(2, dtype=jnp.float32))
 
 
-def has_programs(key: str, names) -> bool:
+def has_programs(key, names) -> bool:
     paths = [_programs_path(key, name) for name in names]
     return all(path and os.path.exists(path) for path in paths)
 
 
-def load_programs(key: str, names):
+def load_programs(key, names):
     """(name -> compiled program, extra) as save_programs stored them, or None where they cannot
     be loaded; a file that cannot is deleted, so that the run's fresh compile may store it anew.
     The programs load side by side, as they compile."""
@@ -251,7 +254,7 @@ class _Unloadable(Exception):
     """A stored program that this software cannot load (its file is deleted)."""
 
 
-def _load(key: str, name: str, program):
+def _load(key, name: str, program):
     from jax.experimental import serialize_executable
 
     try:
@@ -261,7 +264,7 @@ def _load(key: str, name: str, program):
         raise _Unloadable(name) from None
 
 
-def save_programs(key: str, compiled: dict, extra=None) -> list[str]:
+def save_programs(key, compiled: dict, extra=None) -> list[str]:
     """Store each compiled program (with `extra`, a picklable value such as the state's shapes)
     under `key`, then keep the MAX_STORED newest; returns the names stored (none where the cache
     is off or the backend cannot serialize them)."""

@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from qdrl_jax import cuda_graphs, quantum, sharding
+from qdrl_jax import compile_cache, cuda_graphs, quantum, sharding
 from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.sac import default_hparams
 from qdrl_jax.train import make_train, schedule
@@ -61,6 +61,8 @@ class Sweep(NamedTuple):
     train_keys: jax.Array
     eval_keys: jax.Array
     hparams: dict
+    masked: bool  # whether the segment skips chunks past n_active (a shorter last segment)
+    compiler_options: dict  # jax.jit's options: "programs" (init, segment), "evaluation"
 
 
 def config_label(swept: dict) -> str:
@@ -144,6 +146,8 @@ def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chu
     trainer = make_train(dataclasses.replace(config, **members[0].swept))
     n = trainer.num_chunks
     segment_chunks = segment_length(config, segment_chunks)
+    masked = n % segment_chunks != 0
+    evaluation_options = {**trainer.evaluation_options, **extra}
     keys = jnp.stack([jnp.stack(jax.random.split(jax.random.PRNGKey(m.seed))) for m in members])
     per_member = [default_hparams(m.config) for m in members]
     hparams = {k: jnp.stack([hp[k] for hp in per_member]) for k in per_member[0]}
@@ -155,22 +159,33 @@ def make_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chu
         config=config, members=members, trainer=trainer, segment_chunks=segment_chunks,
         num_segments=math.ceil(n / segment_chunks),
         init=jax.jit(jax.vmap(trainer.init), compiler_options=compiler_options),
-        segment=jax.jit(jax.vmap(segment_fn(trainer, segment_chunks, masked=n % segment_chunks != 0),
-                                 in_axes=(0, None)), donate_argnums=0,
-                        compiler_options=compiler_options),
-        evaluate=jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None)),
-                         compiler_options={**trainer.evaluation_options, **extra}),
-        train_keys=keys[:, 0], eval_keys=keys[:, 1], hparams=hparams,
+        segment=jax.jit(jax.vmap(segment_fn(trainer, segment_chunks, masked=masked), in_axes=(0, None)),
+                        donate_argnums=0, compiler_options=compiler_options),
+        evaluate=jax.jit(jax.vmap(evaluate, in_axes=(0, 0, None)), compiler_options=evaluation_options),
+        train_keys=keys[:, 0], eval_keys=keys[:, 1], hparams=hparams, masked=masked,
+        compiler_options={"programs": compiler_options, "evaluation": evaluation_options},
     )
 
 
 def programs_config(sweep: Sweep) -> Config:
-    """The config that decides what the sweep's programs compute, for their stored programs' key:
-    grid point 0's, less the swept fields' values, which the programs take as arguments (hparams);
-    whether an averaged actor exists is static (tests/test_sweep.py compares the lowered programs)."""
+    """The config that decides what the sweep's programs compute: grid point 0's, with every
+    vmappable field zeroed, as the programs take those values as arguments (hparams), and
+    whether an averaged actor exists kept, as it is static (tests/test_sweep.py compares the
+    lowered programs)."""
     config = sweep.members[0].config
     values = {name: 0.0 for name in VMAPPABLE if name != "actor_ema"}
     return dataclasses.replace(config, **values, actor_ema=float(bool(config.actor_ema)))
+
+
+def programs_keys(sweep: Sweep, devices) -> dict[str, str]:
+    """Each program's key for compile_cache's stored programs: its config and compile options, the
+    members and the devices; the segment's also its loop (its length, and whether it masks
+    chunks), on which init and the evaluation do not depend."""
+    shapes = {"members": len(sweep.members), "devices": [d.id for d in devices]}
+    programs = compile_cache.programs_key(programs_config(sweep), sweep.compiler_options, shapes)
+    segment = compile_cache.programs_key(programs_config(sweep), sweep.compiler_options,
+                                         {**shapes, "segment_chunks": sweep.segment_chunks, "masked": sweep.masked})
+    return {"init": programs, "segment": segment, "evaluation": programs}
 
 
 def member_slice(tree, i: int):

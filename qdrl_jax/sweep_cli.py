@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qdrl_jax import compile_cache, cuda_graphs, networks, sharding, stats
+from qdrl_jax import compile_cache, networks, sharding, stats
 from qdrl_jax.checkpoint import policy_of
 from qdrl_jax.cli import SUMMARY_KEYS, Interrupted, StopFlag, chunk_row, circuit_methods, interrupted, writable_dir
 from qdrl_jax.flags import (Parser, UsageError, add_config_flags, add_runtime_flags, explicit_flags, positive_int,
@@ -31,8 +31,8 @@ from qdrl_jax.config import VMAPPABLE, Config
 from qdrl_jax.precision import precision_line, use_training_precision
 from qdrl_jax.runlog import RunLog, json_safe
 from qdrl_jax.sac import METRICS
-from qdrl_jax.sweep import (Member, Sweep, SweepError, make_sweep, member_slice, plan, programs_config,
-                            segment_length, shardable_circuits)
+from qdrl_jax.sweep import (Member, Sweep, SweepError, make_sweep, member_slice, plan, programs_keys, segment_length,
+                            shardable_circuits)
 from qdrl_jax.train import evaluates, with_env_defaults
 from qdrl_jax.trained import holds_sweep
 from qdrl_jax.validate import ConfigError, validate_given
@@ -82,12 +82,15 @@ class _MemberLog:
 
 def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chunks: int | None = None,
               checkpoints: bool = True, command: list | None = None, log=print, progress=None,
-              sweep: Sweep | None = None, devices=None) -> dict:
+              sweep: Sweep | None = None, devices=None, program_cache: bool = False) -> dict:
     """Train the whole grid into config.out; returns the summary also written to summary.json.
 
     ``sweep``: a ``make_sweep`` result to use instead of building one
     from config, grid, seeds and segment_chunks. ``devices``: where the members run, sharded along
     the member axis (default: every local device that divides the member count evenly).
+    ``program_cache`` (the CLI's default): on one device, load the compiled programs stored under
+    their keys, or store them (compile_cache.py); off for callers that may have patched what the
+    programs trace, which the keys cannot see.
     """
     progress = progress or (lambda line: print(line, file=sys.stderr, flush=True))
     out_dir = config.out or os.path.join("runs", f"sweep-{config.env}-{config.kind}-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -101,7 +104,6 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         writable_dir(out_dir)
     except UsageError as err:
         raise SweepError(str(err)) from None
-    built_here = sweep is None  # a caller's sweep may carry compile options the programs' key cannot see
     if sweep is None:
         try:
             sweep = make_sweep(dataclasses.replace(config, out=out_dir), grid, seeds, segment_chunks)
@@ -132,17 +134,15 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         log("circuit simulator: " + circuit_methods(config))
     t_start = time.perf_counter()
     # On one device the programs are stored whole, as qdrl-train stores its own (compile_cache.py),
-    # keyed by their config and what else shapes them: the members and the segment's loop (its
-    # length, and whether a shorter last segment masks chunks; not the run's length).
+    # each under the key of what shapes it (sweep.programs_keys).
     names = ("init", "segment", "evaluation")
-    key = compile_cache.programs_key(
-        programs_config(sweep), {"programs": cuda_graphs.compiler_options(), "evaluation": trainer.evaluation_options},
-        {"members": m_count, "segment_chunks": sweep.segment_chunks,
-         "masked": trainer.num_chunks % sweep.segment_chunks != 0}
-    ) if built_here and mesh.devices.size == 1 and compile_cache.stores_programs() else None
-    stored = compile_cache.load_programs(key, names) if key and compile_cache.has_programs(key, names) else None
-    if stored:
+    loads = program_cache and mesh.devices.size == 1 and compile_cache.stores_programs(compile_cache.SWEEP_LOADING_BACKENDS)
+    keys = programs_keys(sweep, list(mesh.devices.flat)) if loads else None
+    stored = None
+    if keys and compile_cache.has_programs(keys, names):
         log(f"loading compiled programs ({', '.join(names)}) ...")
+        stored = compile_cache.load_programs(keys, names)
+    if stored:
         compiled = stored[0]
     else:
         log(f"compiling init ({trainer.prefill_steps} random-action steps), segment ({sweep.segment_chunks} chunks x "
@@ -158,8 +158,8 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
             compiles.start("segment", sweep.segment.lower(like, jnp.int32(sweep.segment_chunks)).compile)
             compiles.start("evaluation", sweep.evaluate.lower(like, eval_keys, jnp.int32(0)).compile)
             compiled = compiles.results()
-        if key:  # those compiled here, not loaded from jax's cache (CacheHits)
-            compile_cache.save_programs(key, {n: c for n, c in compiled.items() if n not in hits.names})
+        if keys:  # those compiled here, not loaded from jax's cache (CacheHits)
+            compile_cache.save_programs(keys, {n: c for n, c in compiled.items() if n not in hits.names})
     segment, evaluate = compiled["segment"], compiled["evaluation"]
     compile_s = time.perf_counter() - t_start
     state = jax.block_until_ready(sharding.shard_leading(compiled["init"](*init_args), mesh))
@@ -245,7 +245,7 @@ def run_sweep(config: Config, grid: dict | None = None, seeds=(0,), segment_chun
         "members": member_summaries,
         "configs": aggregate(member_summaries),
         "env_steps_per_member": member_summaries[0]["env_steps"],
-        "init_s": init_s, "compile_s": compile_s, "train_s": train_s, "eval_s": eval_s,
+        "init_s": init_s, "compile_s": compile_s, "programs_loaded": bool(stored), "train_s": train_s, "eval_s": eval_s,
         "sps_total": m_count * trainer.num_chunks * per_chunk / max(train_s, 1e-9),
         "device": meta["device"],
     }
@@ -410,7 +410,8 @@ def main(argv=None) -> int:
         prepare_runtime(args)
         use_training_precision()
         run_sweep(config, grid, seeds, args.segment_chunks, args.checkpoints,
-                  command=[PROG, *argv], devices=jax.devices()[:args.devices] if args.devices else None)
+                  command=[PROG, *argv], devices=jax.devices()[:args.devices] if args.devices else None,
+                  program_cache=not getattr(args, "no_compile_cache", False))
     except SweepError as err:
         return refuse(PROG, err)
     except (Interrupted, KeyboardInterrupt) as err:

@@ -430,9 +430,9 @@ def test_a_sweeps_lines_reach_a_pipe_as_it_prints_them(tmp_path):
         lines = []
         for line in proc.stdout:
             lines.append(line)
-            if line.startswith("compiling init"):
+            if line.startswith(("compiling init", "loading compiled programs")):  # the suite's cache may hold them
                 break
-        assert lines and lines[-1].startswith("compiling init"), lines
+        assert lines and lines[-1].startswith(("compiling init", "loading compiled programs")), lines
         assert not (tmp_path / "sweep" / "summary.json").exists()  # still to compile and train
     finally:
         proc.kill()

@@ -249,26 +249,29 @@ def test_ctrl_c_stops_a_sweep_after_its_segment_and_each_member_resumes_as_a_run
     assert [r["chunk"] for r in read_jsonl(str(member / "metrics.jsonl"))] == [1, 2, 3]
 
 
-def test_sweeps_that_differ_in_values_seeds_and_length_lower_to_the_same_programs():
-    """What the stored programs' key leaves out (compile_cache.programs_key of sweep.programs_config,
-    less the run's length) changes no program: the swept values and the seeds are arguments."""
-    import dataclasses
-
-    from qdrl_jax.compile_cache import HOST_FIELDS
+def test_sweeps_whose_programs_share_a_key_lower_to_the_same_programs():
+    """What the stored programs' keys leave out (sweep.programs_keys) changes no program: the swept
+    values and the seeds are arguments, and the run's length reaches only the segment's loop,
+    which its key holds; init and the evaluation do not depend on it."""
+    import jax.numpy as jnp
 
     def lowered(config, grid, seeds):
         sw = sweep.make_sweep(config, grid, seeds)
         init = sw.init.trace(sw.train_keys, sw.hparams)
         like = init.out_info
-        keyed = {k: v for k, v in dataclasses.asdict(sweep.programs_config(sw)).items() if k not in HOST_FIELDS}
-        return keyed, [init.lower().as_text(), sw.segment.lower(like, 2).as_text(),
-                       sw.evaluate.lower(like, sw.eval_keys, 0).as_text()]
+        keys = sweep.programs_keys(sw, jax.devices()[:1])
+        return [keys["init"], keys["segment"], keys["evaluation"]], [
+            init.lower().as_text(), sw.segment.lower(like, jnp.int32(2)).as_text(),
+            sw.evaluate.lower(like, sw.eval_keys, jnp.int32(0)).as_text()]
 
     base = lowered(point(), {"actor_lr": [1e-3, 3e-3]}, [0, 1])
     # 5 chunks, not 3: segments of 2, the last one masked in both
     assert base == lowered(point(total_steps=512 + 16 * 10 * 5, critic_lr=1e-4), {"actor_lr": [2e-3, 5e-3]}, [7, 8])
+    unmasked = lowered(point(total_steps=512 + 16 * 10 * 4), {"actor_lr": [1e-3, 3e-3]}, [0, 1])
+    assert [k == b for k, b in zip(unmasked[0], base[0])] == [True, False, True]
+    assert [t == b for t, b in zip(unmasked[1], base[1])] == [True, False, True]
     ema = lowered(point(), {"actor_ema": [1.0, 0.01]}, [0, 1])  # an averaged actor is static
-    assert ema[0] != base[0] and ema[1] != base[1]
+    assert ema[0][0] != base[0][0] and ema[1][0] != base[1][0]
 
 
 def _sweep_cli(args, cwd, cache) -> str:
@@ -291,7 +294,8 @@ def test_a_sweep_stores_its_programs_and_another_of_the_same_shapes_loads_them(t
     other = ["--seed", "7", "--actor-lr", "2e-3,4e-3", "--total-steps", "3000"]  # 4 chunks in 2 segments, not 2 in 1
     second = _sweep_cli(common + other + ["--out", "second"], tmp_path, cache)
     assert "loading compiled programs (init, segment, evaluation) ..." in second and "compiling" not in second
-    _sweep_cli(common + other + ["--out", "third", "--no-compile-cache"], tmp_path, cache)
+    assert "compiling init" in _sweep_cli(common + other + ["--out", "third", "--no-compile-cache"], tmp_path, cache)
+    assert json.loads((tmp_path / "second" / "summary.json").read_text())["programs_loaded"]
     for member in ("c0-s7", "c1-s8"):
         rows = [[{k: v for k, v in r.items() if k not in ("sps", "wall_s")}
                  for r in read_jsonl(str(tmp_path / run / "members" / member / "metrics.jsonl"))]
