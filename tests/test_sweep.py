@@ -281,7 +281,7 @@ def _sweep_cli(args, cwd, cache) -> str:
 
 
 def test_a_sweep_stores_its_programs_and_another_of_the_same_shapes_loads_them(tmp_path):
-    """On one device qdrl-sweep stores its three programs whole; a sweep of other seeds, values
+    """On one CPU qdrl-sweep stores its three programs whole; a sweep of other seeds, values
     and length (the same members and segments) loads them without tracing and trains as a
     compile afresh (--no-compile-cache) does."""
     import os
