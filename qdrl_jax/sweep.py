@@ -181,9 +181,9 @@ def programs_keys(sweep: Sweep, devices) -> dict[str, str]:
     """Each program's key for compile_cache's stored programs: its config and compile options, the
     members and the devices; the segment's also its loop (its length, and whether it masks
     chunks), on which init and the evaluation do not depend."""
-    shapes = {"members": len(sweep.members), "devices": [d.id for d in devices]}
-    programs = compile_cache.programs_key(programs_config(sweep), sweep.compiler_options, shapes)
-    segment = compile_cache.programs_key(programs_config(sweep), sweep.compiler_options,
+    config, shapes = programs_config(sweep), {"members": len(sweep.members), "devices": [d.id for d in devices]}
+    programs = compile_cache.programs_key(config, sweep.compiler_options, shapes)
+    segment = compile_cache.programs_key(config, sweep.compiler_options,
                                          {**shapes, "segment_chunks": sweep.segment_chunks, "masked": sweep.masked})
     return {"init": programs, "segment": segment, "evaluation": programs}
 
